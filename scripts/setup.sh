@@ -1,0 +1,33 @@
+#!/usr/bin/env bash
+# Set up a fresh machine: Debian GL and allocator packages, a virtual environment in .venv,
+# torch 2.13.0 (CPU build) first so that nothing pulls a CUDA build, then viewimag itself.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+PKGS="libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 libosmesa6 libjemalloc2"
+if command -v dpkg >/dev/null 2>&1; then
+  missing=$(for p in $PKGS; do dpkg -s "$p" >/dev/null 2>&1 || echo "$p"; done)
+  if [ -n "$missing" ]; then
+    echo "setup: installing Debian packages:" $missing
+    sudo=""; [ "$(id -u)" = 0 ] || sudo="sudo"
+    $sudo apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends $missing >/dev/null
+  fi
+else
+  echo "setup: not a Debian system; install EGL (Mesa) or OSMesa and jemalloc yourself" >&2
+fi
+
+PY="${PYTHON:-}"
+if [ -z "$PY" ]; then
+  for candidate in python3.11 python3.12 python3.13 python3; do
+    if command -v "$candidate" >/dev/null 2>&1; then PY="$candidate"; break; fi
+  done
+fi
+"$PY" -c 'import sys; sys.exit(sys.version_info < (3, 11))' || { echo "setup: need Python >= 3.11 (got $("$PY" --version))" >&2; exit 1; }
+[ -x .venv/bin/python ] || "$PY" -m venv .venv
+pip=(.venv/bin/python -m pip install -q --disable-pip-version-check)
+.venv/bin/python -c 'import torch' 2>/dev/null || "${pip[@]}" torch==2.13.0
+"${pip[@]}" -c constraints.txt -e '.[dev]' 2>&1 | grep -v "^WARNING: Location" || true
+.venv/bin/python -c 'import viewimag, robosuite, mujoco, h5py, torch' 2>/dev/null || { echo "setup: import check failed" >&2; exit 1; }
+touch .venv/.setup-done
+echo "setup: ready (.venv)"

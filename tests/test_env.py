@@ -1,0 +1,60 @@
+"""The Gymnasium-style environment: seeding, action repeat, truncation, input checks."""
+
+import numpy as np
+import pytest
+
+from viewimag.envs.tasks import EnvConfig, ViewEnv
+from viewimag.errors import UserError
+
+
+def test_reset_is_seeded(door_env):
+    obs_a, _ = door_env.reset(seed=11)
+    state_a, door_a = door_env.state(), door_env.model.body("Door_main").pos.copy()
+    obs_b, _ = door_env.reset(seed=11)
+    np.testing.assert_array_equal(door_env.state(), state_a)
+    np.testing.assert_array_equal(obs_a["images"], obs_b["images"])
+    door_env.reset(seed=12)
+    assert not np.allclose(door_env.model.body("Door_main").pos, door_a)
+
+
+def test_step_repeats_actions_and_truncates():
+    env = ViewEnv(EnvConfig(task="Lift", views="front", horizon=7, action_repeat=2))
+    obs, info = env.reset(seed=0)
+    assert obs["images"].shape == (1, 64, 64, 3) and obs["images"].dtype == np.uint8
+    assert obs["proprio"].shape == (env._env.observation_spec()["robot0_proprio-state"].shape[0],)
+    assert env.max_steps == 4 and info == {"success": False}
+    t0 = env.data.time
+    steps = 0
+    truncated = False
+    while not truncated:
+        obs, reward, terminated, truncated, info = env.step(np.zeros(env.action_dim))
+        steps += 1
+        assert isinstance(reward, float) and not terminated
+    assert steps == 4
+    # 7 control steps at 20 Hz: the last agent step holds a single control step.
+    assert env.data.time - t0 == pytest.approx(7 / 20)
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(np.zeros(env.action_dim))
+    env.reset()
+    with pytest.raises(ValueError, match=r"shape \(7,\)"):
+        env.step(np.zeros(3))
+    env.close()
+
+
+def test_camera_matrices_for_the_observation_views(lift_env):
+    c2w, K = lift_env.cameras()
+    assert c2w.shape == (1, 4, 4) and K.shape == (1, 3, 3)
+    np.testing.assert_allclose(c2w[0, :3, 3], lift_env.data.cam_xpos[lift_env.model.camera("frontview").id])
+
+
+@pytest.mark.parametrize("change,match", [
+    ({"task": "Stack"}, "unknown task 'Stack'; valid: Lift, Door"),
+    ({"image_size": 0}, "image-size must be a positive integer"),
+    ({"horizon": -5}, "horizon must be a positive integer"),
+    ({"controller": "OSC"}, "unknown controller 'OSC'"),
+    ({"views": "front,nowhere"}, "unknown camera 'nowhere'"),
+])
+def test_bad_config(change, match):
+    cfg = EnvConfig(**change)
+    with pytest.raises(UserError, match=match):
+        cfg.validate()

@@ -1,0 +1,181 @@
+"""The multi-view HDF5 dataset: the contract between data collection and the view synthesizer.
+
+File attributes: ``format`` ("viewimag-multiview"), ``version``, ``task``, ``viewpoint_names``,
+``viewpoints`` (JSON), ``image_size`` (H, W), ``camera_convention``, ``state_layout`` (JSON list of
+[component, size]), ``env_config`` (JSON), ``policy``, ``seed``.
+
+One group ``episode_<k>`` per episode (T agent steps, V viewpoints, P proprio, S state size):
+``images`` (T+1, V, H, W, 3) uint8 for observations 0..T, ``actions`` (T, A), ``rewards`` (T,),
+``success`` (T,), ``proprio`` (T+1, P), ``states`` (T+1, S), ``c2w`` (V, 4, 4), ``intrinsics``
+(V, 3, 3); attributes ``model_xml`` and ``seed``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from viewimag.envs.cameras import Viewpoint
+from viewimag.errors import UserError
+
+FORMAT = "viewimag-multiview"
+VERSION = 1
+FILE_ATTRS = ("format", "version", "task", "viewpoint_names", "viewpoints", "image_size",
+              "camera_convention", "state_layout", "env_config", "policy", "seed")
+JSON_ATTRS = ("viewpoints", "state_layout", "env_config")
+EPISODE_FIELDS = ("images", "actions", "rewards", "success", "proprio", "states", "c2w", "intrinsics")
+
+
+@dataclass
+class Episode:
+    images: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    success: np.ndarray
+    proprio: np.ndarray
+    states: np.ndarray
+    c2w: np.ndarray
+    intrinsics: np.ndarray
+    model_xml: str
+    seed: int
+
+
+def episode_key(k: int) -> str:
+    return f"episode_{k}"
+
+
+def write_attrs(f: h5py.File, attrs: dict) -> None:
+    for key in FILE_ATTRS:
+        value = attrs[key]
+        f.attrs[key] = json.dumps(value) if key in JSON_ATTRS else value
+
+
+def read_attrs(f: h5py.File) -> dict:
+    """File attributes as plain Python values (lists, str, int), JSON attributes decoded."""
+
+    def plain(v):
+        if isinstance(v, np.ndarray):
+            return [plain(x) for x in v]
+        if isinstance(v, bytes):
+            return v.decode()
+        return v.item() if isinstance(v, np.generic) else v
+
+    return {k: json.loads(v) if k in JSON_ATTRS else plain(v) for k, v in f.attrs.items()}
+
+
+def write_episode_file(path: Path, k: int, episode: Episode, attrs: dict) -> None:
+    """Write one episode to its own file atomically: it is either whole or absent."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    with h5py.File(tmp, "w") as f:
+        write_attrs(f, attrs)
+        g = f.create_group(episode_key(k))
+        for name in EPISODE_FIELDS:
+            value = getattr(episode, name)
+            if name == "images":
+                g.create_dataset(name, data=value, chunks=(1, *value.shape[1:]), compression="gzip", compression_opts=4)
+            else:
+                g.create_dataset(name, data=value, compression="gzip" if value.ndim > 1 else None)
+        g.attrs["model_xml"] = episode.model_xml
+        g.attrs["seed"] = episode.seed
+    os.replace(tmp, path)
+
+
+def pack(out: Path, parts: list[Path], attrs: dict) -> None:
+    """Build ``out`` from an existing ``out`` (if any) plus episode files, atomically."""
+    tmp = out.with_name(f".{out.name}.tmp")
+    with h5py.File(tmp, "w") as dst:
+        write_attrs(dst, attrs)
+        sources = ([out] if out.exists() else []) + parts
+        for src_path in sources:
+            with h5py.File(src_path, "r") as src:
+                for key in src:
+                    src.copy(src[key], dst, name=key)
+    os.replace(tmp, out)
+
+
+def _fail(path, problem: str) -> UserError:
+    return UserError(f"{path}: {problem}")
+
+
+class MultiViewDataset:
+    """A validated, read-only multi-view dataset. Opening checks the whole file's structure."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        if not self.path.exists():
+            raise _fail(self.path, "no such file")
+        try:
+            self._file = h5py.File(self.path, "r")
+        except OSError as e:
+            raise _fail(self.path, f"not a readable HDF5 file (truncated or corrupt?): {e}") from None
+        try:
+            self._validate()
+        except UserError:
+            self._file.close()
+            raise
+        except (OSError, KeyError, ValueError) as e:
+            self._file.close()
+            raise _fail(self.path, f"unreadable content (truncated or corrupt?): {e}") from None
+
+    def _validate(self) -> None:
+        a = read_attrs(self._file)
+        if a.get("format") != FORMAT:
+            raise _fail(self.path, f"not a viewimag multi-view dataset (attribute format={a.get('format')!r}, "
+                                   f"expected {FORMAT!r})")
+        missing = [k for k in FILE_ATTRS if k not in a]
+        if missing:
+            raise _fail(self.path, f"missing file attributes {missing}")
+        if int(a["version"]) != VERSION:
+            raise _fail(self.path, f"format version {a['version']} is not supported (this is {VERSION})")
+        self.task = str(a["task"])
+        self.viewpoint_names = [str(n) for n in a["viewpoint_names"]]
+        self.viewpoints = [Viewpoint(**{**v, "lookat": tuple(v["lookat"])}) for v in a["viewpoints"]]
+        self.image_size = tuple(a["image_size"])
+        self.state_layout = [(n, s) for n, s in a["state_layout"]]
+        self.env_config = a["env_config"]
+        self.keys = sorted((k for k in self._file if k.startswith("episode_")), key=lambda k: int(k.split("_")[1]))
+        if not self.keys:
+            raise _fail(self.path, "contains no episodes")
+        V, (H, W), S = len(self.viewpoint_names), self.image_size, sum(s for _, s in self.state_layout)
+        for key in self.keys:
+            g = self._file[key]
+            missing = [n for n in EPISODE_FIELDS if n not in g] + [n for n in ("model_xml", "seed") if n not in g.attrs]
+            if missing:
+                raise _fail(self.path, f"{key}: missing {missing}")
+            T = g["actions"].shape[0]
+            expect = {"images": (T + 1, V, H, W, 3), "rewards": (T,), "success": (T,), "states": (T + 1, S),
+                      "c2w": (V, 4, 4), "intrinsics": (V, 3, 3)}
+            for name, shape in expect.items():
+                if g[name].shape != shape:
+                    raise _fail(self.path, f"{key}/{name} has shape {g[name].shape}, expected {shape} "
+                                           f"(T={T}, {V} viewpoints, {H}x{W} images, state size {S})")
+            if g["proprio"].shape[0] != T + 1:
+                raise _fail(self.path, f"{key}/proprio has {g['proprio'].shape[0]} rows, expected {T + 1}")
+            if g["images"].dtype != np.uint8:
+                raise _fail(self.path, f"{key}/images has dtype {g['images'].dtype}, expected uint8")
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    def episode(self, i: int) -> Episode:
+        g = self._file[self.keys[i]]
+        return Episode(**{n: g[n][()] for n in EPISODE_FIELDS}, model_xml=str(g.attrs["model_xml"]),
+                       seed=int(g.attrs["seed"]))
+
+    def group(self, i: int) -> h5py.Group:
+        """Lazy access to one episode's datasets (images are read chunk by chunk)."""
+        return self._file[self.keys[i]]
+
+    def close(self) -> None:
+        self._file.close()
+
+    def __enter__(self) -> MultiViewDataset:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

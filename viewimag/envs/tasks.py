@@ -1,0 +1,257 @@
+"""robosuite Lift and Door behind a Gymnasium-style interface, seen from any list of viewpoints.
+
+The rest of the project never touches robosuite: it sees ``ViewEnv`` (``reset(seed=...)``,
+``step(action)``), viewpoints and camera matrices, and saved MuJoCo states.
+"""
+
+from __future__ import annotations
+
+import logging
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import mujoco
+import numpy as np
+
+from viewimag.envs.cameras import NAMED_CAMERAS, Viewpoint, camera_name, hemisphere, load_viewpoints
+from viewimag.envs.render import RenderConfig, ViewRenderer, get_state, state_layout
+from viewimag.errors import UserError
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    robosuite_name: str
+    lookat: tuple[float, float, float]  # centre of the workspace that candidate viewpoints look at
+    distance: float  # candidate viewpoints' distance from it
+    target_body: str  # the object whose visibility matters (cube, door handle)
+
+
+TASKS = {
+    "Lift": TaskSpec("Lift", (0.0, 0.0, 0.86), 1.3, "cube_main"),
+    "Door": TaskSpec("Door", (-0.15, -0.2, 1.0), 1.5, "Door_latch"),
+}
+
+CONTROLLERS = ("OSC_POSE", "OSC_POSITION", "JOINT_VELOCITY", "JOINT_POSITION", "IK_POSE")
+NAMED_SETS = (3, 22)
+
+
+@dataclass
+class EnvConfig:
+    """Everything that defines an environment; each field is a command-line flag."""
+
+    task: str = "Lift"
+    views: str = "front"  # a named set (3, 22), a comma list of cameras, or a YAML/JSON file
+    image_size: int = 64
+    horizon: int = 500  # control steps at control_freq (500 = 25 s)
+    action_repeat: int = 2
+    control_freq: int = 20
+    controller: str = "OSC_POSE"
+    reward_shaping: bool = True
+    hard_reset: bool = False  # False keeps resets at ~0.05 s; the door is still randomized
+    render: RenderConfig = field(default_factory=RenderConfig)
+
+    def validate(self) -> None:
+        task_spec(self.task)
+        for key in ("image_size", "horizon", "action_repeat", "control_freq"):
+            if getattr(self, key) <= 0:
+                raise UserError(f"{key.replace('_', '-')} must be a positive integer (got {getattr(self, key)})")
+        if self.controller not in CONTROLLERS:
+            raise UserError(f"unknown controller '{self.controller}'; valid: {', '.join(CONTROLLERS)}")
+        resolve_views(self.views, self.task)
+
+
+def task_spec(task: str) -> TaskSpec:
+    if task not in TASKS:
+        raise UserError(f"unknown task '{task}'; valid: {', '.join(TASKS)}")
+    return TASKS[task]
+
+
+def viewpoint_set(n: int, task: str) -> list[Viewpoint]:
+    """The candidate set of N viewpoints around the task's workspace (N = 3 and 22 in the paper)."""
+    spec = task_spec(task)
+    return hemisphere(n, spec.lookat, spec.distance, prefix=f"v{n}_")
+
+
+def resolve_views(views: str, task: str) -> list[Viewpoint]:
+    """A views spec: a named set ('3', '22'), a comma list of cameras, or a viewpoint file."""
+    spec = views.strip()
+    if spec.isdigit():
+        if int(spec) not in NAMED_SETS:
+            raise UserError(f"unknown viewpoint set '{spec}'; valid: {', '.join(map(str, NAMED_SETS))}, "
+                            f"cameras ({', '.join(NAMED_CAMERAS)}) or a .yaml/.json file")
+        return viewpoint_set(int(spec), task)
+    if spec.endswith((".json", ".yaml", ".yml")):
+        return load_viewpoints(spec)
+    if not spec:
+        return []
+    return [Viewpoint(name, camera_name(name)) for name in (s.strip() for s in spec.split(","))]
+
+
+def import_robosuite():
+    import robosuite
+
+    logging.getLogger("robosuite_logs").setLevel(logging.ERROR)
+    return robosuite
+
+
+def controller_config(controller: str) -> dict:
+    from robosuite.controllers import load_composite_controller_config, load_part_controller_config
+
+    config = load_composite_controller_config(controller="BASIC", robot="Panda")
+    arm = config["body_parts"]["right"]
+    if controller != arm["type"]:
+        arm = {**load_part_controller_config(default_controller=controller), "gripper": arm["gripper"]}
+    config["body_parts"] = {"right": arm}  # a single Panda arm: drop the other parts' configs
+    return config
+
+
+@lru_cache(maxsize=4)
+def _compiled(xml: str) -> mujoco.MjModel:
+    return mujoco.MjModel.from_xml_string(xml)
+
+
+class ViewEnv:
+    """A robosuite task seen from ``viewpoints``: observations are images plus proprioception.
+
+    ``step`` repeats the action ``action_repeat`` times (summing the reward); the episode is
+    truncated after ``horizon`` control steps; it never terminates early, and ``info['success']``
+    tells whether the task is solved.
+    """
+
+    def __init__(self, config: EnvConfig, viewpoints: list[Viewpoint] | None = None):
+        config.validate()
+        self.config = config
+        self.spec = task_spec(config.task)
+        self.viewpoints = resolve_views(config.views, config.task) if viewpoints is None else list(viewpoints)
+        suite = import_robosuite()
+        self._env = suite.make(
+            self.spec.robosuite_name,
+            robots="Panda",
+            controller_configs=controller_config(config.controller),
+            has_renderer=False,
+            has_offscreen_renderer=False,
+            use_camera_obs=False,
+            reward_shaping=config.reward_shaping,
+            control_freq=config.control_freq,
+            horizon=config.horizon,
+            ignore_done=True,  # truncation is ours
+            hard_reset=config.hard_reset,
+        )
+        self._renderer: ViewRenderer | None = None
+        self._steps = 0
+        self._needs_reset = True
+        self.action_dim = self._env.action_spec[0].shape[0]
+
+    # -- simulator access ----------------------------------------------------------------
+    @property
+    def model(self) -> mujoco.MjModel:
+        return self._env.sim.model._model
+
+    @property
+    def data(self) -> mujoco.MjData:
+        return self._env.sim.data._data
+
+    @property
+    def renderer(self) -> ViewRenderer:
+        # A hard reset builds a new MjModel; the renderer must follow it.
+        if self._renderer is None or self._renderer.model is not self.model:
+            if self._renderer is not None:
+                self._renderer.close()
+            size = self.config.image_size
+            self._renderer = ViewRenderer(self.model, size, size, self.config.render)
+        return self._renderer
+
+    @property
+    def max_steps(self) -> int:
+        """Agent steps per episode."""
+        return -(-self.config.horizon // self.config.action_repeat)
+
+    def state(self) -> np.ndarray:
+        return get_state(self.model, self.data)
+
+    def state_layout(self) -> list[tuple[str, int]]:
+        return state_layout(self.model)
+
+    def render(self, viewpoints: list[Viewpoint] | None = None) -> np.ndarray:
+        return self.renderer.render(self.data, self.viewpoints if viewpoints is None else viewpoints)
+
+    def cameras(self, viewpoints: list[Viewpoint] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        return self.renderer.cameras(self.data, self.viewpoints if viewpoints is None else viewpoints)
+
+    def episode_xml(self) -> str:
+        """The MJCF of the current episode, with the poses this reset gave to bodies (the door)."""
+        xml = self._env.model.get_xml()
+        original, model = _compiled(xml), self.model
+        moved = [
+            b for b in range(1, model.nbody)
+            if not (np.allclose(original.body_pos[b], model.body_pos[b], atol=0, rtol=0)
+                    and np.allclose(original.body_quat[b], model.body_quat[b], atol=0, rtol=0))
+        ]
+        if not moved:
+            return xml
+        root = ET.fromstring(xml)
+        bodies = {el.get("name"): el for el in root.iter("body")}
+        for b in moved:
+            el = bodies[model.body(b).name]
+            for attr in ("euler", "axisangle", "xyaxes", "zaxis"):
+                el.attrib.pop(attr, None)
+            el.set("pos", " ".join(repr(float(x)) for x in model.body_pos[b]))
+            el.set("quat", " ".join(repr(float(x)) for x in model.body_quat[b]))
+        return ET.tostring(root, encoding="unicode")
+
+    def target_geoms(self) -> np.ndarray:
+        """Ids of the geoms of the task's target object (the cube, the door handle)."""
+        root = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, self.spec.target_body)
+        bodies = {root}
+        for b in range(root + 1, self.model.nbody):
+            if self.model.body_parentid[b] in bodies:
+                bodies.add(b)
+        return np.flatnonzero(np.isin(self.model.geom_bodyid, list(bodies)))
+
+    # -- Gymnasium-style interface -------------------------------------------------------
+    def _observe(self, obs: dict) -> dict:
+        # mj_step leaves body poses from before its integration; images must show the saved state.
+        mujoco.mj_forward(self.model, self.data)
+        images = self.render() if self.viewpoints else np.zeros((0, *([self.config.image_size] * 2), 3), np.uint8)
+        return {"images": images, "proprio": obs["robot0_proprio-state"].astype(np.float32)}
+
+    def reset(self, seed: int | None = None) -> tuple[dict, dict]:
+        if seed is not None:
+            # Reseed robosuite's generator in place: its samplers hold references to it.
+            self._env.rng.bit_generator.state = np.random.default_rng(seed).bit_generator.state
+        obs = self._env.reset()
+        self._steps, self._needs_reset = 0, False
+        return self._observe(obs), {"success": bool(self._env._check_success())}
+
+    def step(self, action) -> tuple[dict, float, bool, bool, dict]:
+        if self._needs_reset:
+            raise RuntimeError("the episode is over (or never started): call reset() first")
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != (self.action_dim,):
+            raise ValueError(f"action must have shape ({self.action_dim},), got {action.shape}")
+        action = np.clip(action, -1.0, 1.0)
+        reward, success = 0.0, False
+        for _ in range(self.config.action_repeat):
+            obs, r, _, _ = self._env.step(action)
+            reward += float(r)
+            self._steps += 1
+            success = success or bool(self._env._check_success())
+            if self._steps >= self.config.horizon:
+                break
+        truncated = self._steps >= self.config.horizon
+        self._needs_reset = truncated
+        return self._observe(obs), reward, False, truncated, {"success": success}
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        self._env.close()
+
+
+def make_env(config: EnvConfig | None = None, **overrides) -> ViewEnv:
+    config = config or EnvConfig()
+    for key, value in overrides.items():
+        setattr(config, key, value)
+    return ViewEnv(config)

@@ -1,0 +1,31 @@
+"""Choose MuJoCo's offscreen GL backend before mujoco is imported.
+
+EGL covers both an NVIDIA GPU and Mesa's software EGL; OSMesa is the fallback. A user's own
+``MUJOCO_GL`` always wins.
+"""
+
+import ctypes.util
+import os
+
+
+def configure_gl() -> str:
+    """Set ``MUJOCO_GL`` (and ``PYOPENGL_PLATFORM``) if unset; return the backend in use."""
+    backend = os.environ.get("MUJOCO_GL")
+    if not backend:
+        if ctypes.util.find_library("EGL"):
+            backend = "egl"
+        elif ctypes.util.find_library("OSMesa"):
+            backend = "osmesa"
+        else:
+            backend = "egl"  # the renderer reports the missing packages when it starts
+        os.environ["MUJOCO_GL"] = backend
+    os.environ.setdefault("PYOPENGL_PLATFORM", backend if backend in ("egl", "osmesa") else "")
+    if not os.environ["PYOPENGL_PLATFORM"]:
+        del os.environ["PYOPENGL_PLATFORM"]
+    return backend
+
+
+GL_HELP = (
+    "offscreen rendering failed; install the Debian packages 'libegl1 libegl-mesa0 libgl1-mesa-dri "
+    "libgbm1' (MUJOCO_GL=egl) or 'libosmesa6' (MUJOCO_GL=osmesa), or run scripts/setup.sh"
+)

@@ -1,0 +1,197 @@
+"""Record multi-view episodes with a policy, in parallel workers, safe to interrupt and resume.
+
+Each worker writes every finished episode to its own file in ``<out>.partial/`` (atomically:
+written under a temporary name, then renamed). When all episodes are there they are packed into
+the single file ``<out>``, again atomically. Killed at any moment, a collection keeps every whole
+episode, and ``--resume`` continues where it stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from viewimag.envs import dataset as ds
+from viewimag.envs.cameras import CONVENTION
+from viewimag.envs.tasks import EnvConfig, ViewEnv, resolve_views
+from viewimag.errors import UserError
+
+
+class RandomPolicy:
+    """Uniform random actions in [-1, 1]."""
+
+    def __init__(self, env: ViewEnv, rng: np.random.Generator):
+        self.action_dim, self.rng = env.action_dim, rng
+
+    def __call__(self, obs: dict) -> np.ndarray:
+        return self.rng.uniform(-1.0, 1.0, self.action_dim)
+
+
+# Policies that collect data, by name: each is built as ``Policy(env, rng)`` and called on observations.
+POLICIES: dict[str, Callable] = {"random": RandomPolicy}
+
+
+@dataclass
+class CollectConfig:
+    out: str
+    episodes: int = 10
+    workers: int = 2
+    seed: int = 0
+    policy: str = "random"
+    resume: bool = False
+
+    def validate(self) -> None:
+        if self.episodes <= 0:
+            raise UserError(f"episodes must be a positive integer (got {self.episodes})")
+        if self.workers <= 0:
+            raise UserError(f"workers must be a positive integer (got {self.workers})")
+        if self.policy not in POLICIES:
+            raise UserError(f"unknown policy '{self.policy}'; valid: {', '.join(POLICIES)}")
+
+
+def episode_seed(seed: int, k: int) -> int:
+    """Episode k's seed: the same whether it is collected first, last, or after a resume."""
+    return int(np.random.SeedSequence([seed, k]).generate_state(1)[0])
+
+
+def run_episode(env: ViewEnv, policy_name: str, seed: int) -> ds.Episode:
+    policy = POLICIES[policy_name](env, np.random.default_rng(seed))
+    obs, _ = env.reset(seed=seed)
+    c2w, K = env.cameras()
+    images, proprio, states = [obs["images"]], [obs["proprio"]], [env.state()]
+    actions, rewards, success = [], [], []
+    truncated = False
+    while not truncated:
+        action = policy(obs)
+        obs, reward, _, truncated, info = env.step(action)
+        images.append(obs["images"])
+        proprio.append(obs["proprio"])
+        states.append(env.state())
+        actions.append(action)
+        rewards.append(reward)
+        success.append(info["success"])
+    return ds.Episode(
+        images=np.stack(images), actions=np.asarray(actions, np.float32), rewards=np.asarray(rewards, np.float32),
+        success=np.asarray(success, bool), proprio=np.stack(proprio), states=np.stack(states),
+        c2w=c2w, intrinsics=K, model_xml=env.episode_xml(), seed=seed,
+    )
+
+
+def file_attrs(env_cfg: EnvConfig, cfg: CollectConfig) -> dict:
+    """The dataset's file attributes that do not need a live environment."""
+    views = resolve_views(env_cfg.views, env_cfg.task)
+    return {
+        "format": ds.FORMAT, "version": ds.VERSION, "task": env_cfg.task,
+        "viewpoint_names": [v.name for v in views], "viewpoints": [asdict(v) for v in views],
+        "image_size": [env_cfg.image_size, env_cfg.image_size], "camera_convention": CONVENTION,
+        "env_config": asdict(env_cfg), "policy": cfg.policy, "seed": cfg.seed,
+    }
+
+
+# -- worker side ---------------------------------------------------------------------------
+_worker: dict = {}
+
+
+def _init_worker(env_cfg: EnvConfig, cfg: CollectConfig, staging: str, threads: int) -> None:
+    os.environ.setdefault("LP_NUM_THREADS", str(threads))  # Mesa's rasterizer threads per worker
+    env = ViewEnv(env_cfg)
+    attrs = {**file_attrs(env_cfg, cfg), "state_layout": env.state_layout()}
+    _worker.update(env=env, cfg=cfg, staging=Path(staging), attrs=attrs)
+
+
+def _collect_one(k: int) -> tuple[int, int, float, bool, float]:
+    start = time.perf_counter()
+    cfg = _worker["cfg"]
+    episode = run_episode(_worker["env"], cfg.policy, episode_seed(cfg.seed, k))
+    ds.write_episode_file(_worker["staging"] / f"{ds.episode_key(k)}.h5", k, episode, _worker["attrs"])
+    return k, len(episode.actions), float(episode.rewards.sum()), bool(episode.success.any()), \
+        time.perf_counter() - start
+
+
+# -- main side -----------------------------------------------------------------------------
+def _done_episodes(path: Path, expected: dict) -> set[int]:
+    """Episode indices already in a dataset or episode file, after checking it matches this run."""
+    try:
+        with h5py.File(path, "r") as f:
+            attrs = ds.read_attrs(f)
+            for key, value in json.loads(json.dumps(expected)).items():
+                have = attrs.get(key)
+                if have != value:
+                    raise UserError(f"{path}: was collected with {key}={have!r}, this run has {value!r}; "
+                                    "use the same settings to resume, or another --out")
+            return {int(k.split("_")[1]) for k in f if k.startswith("episode_")}
+    except OSError as e:
+        raise UserError(f"{path}: not a readable HDF5 file ({e}); remove it to start again") from None
+
+
+def collect(env_cfg: EnvConfig, cfg: CollectConfig, log: Callable[[str], None] = print) -> Path:
+    """Collect ``cfg.episodes`` episodes into ``cfg.out``; returns the path of the packed file."""
+    env_cfg.validate()
+    cfg.validate()
+    out = Path(cfg.out)
+    staging = out.with_name(out.name + ".partial")
+    if out.exists() and not cfg.resume:
+        raise UserError(f"{out} exists; pass --resume to add episodes to it, or choose another --out")
+    if staging.exists() and not cfg.resume:
+        raise UserError(f"an interrupted collection is in {staging}; pass --resume to continue it")
+    expected = file_attrs(env_cfg, cfg)
+    expected = {k: v for k, v in expected.items() if k not in ("viewpoints", "camera_convention")}
+    done = _done_episodes(out, expected) if out.exists() else set()
+    staging.mkdir(parents=True, exist_ok=True)
+    for stale in staging.glob(".*.tmp"):
+        stale.unlink()
+    parts = sorted(staging.glob("episode_*.h5"))
+    for part in parts:
+        done |= _done_episodes(part, expected)
+    todo = [k for k in range(cfg.episodes) if k not in done]
+    workers = min(cfg.workers, max(1, len(todo)))
+    log(f"collect: {env_cfg.task}, {len(expected['viewpoint_names'])} views, {cfg.episodes} episodes "
+        f"({len(done)} already done), {workers} worker(s) -> {out}")
+
+    start, finished = time.perf_counter(), 0
+    threads = max(1, (os.cpu_count() or 1) // workers)
+
+    def report(result: tuple[int, int, float, bool, float]) -> None:
+        nonlocal finished
+        finished += 1
+        k, steps, ret, success, secs = result
+        rate = (time.perf_counter() - start) / finished
+        log(f"  episode {k}: {steps} steps, return {ret:.2f}, success {success}, {secs:.1f} s | "
+            f"{len(done) + finished}/{cfg.episodes} done, ETA {rate * (len(todo) - finished):.0f} s")
+
+    if todo and workers == 1:
+        _init_worker(env_cfg, cfg, str(staging), threads)
+        try:
+            for k in todo:
+                report(_collect_one(k))
+        finally:
+            _worker.pop("env").close()
+    elif todo:
+        ctx = mp.get_context("spawn")  # GL contexts do not survive fork
+        with ctx.Pool(workers, _init_worker, (env_cfg, cfg, str(staging), threads)) as pool:
+            for result in pool.imap_unordered(_collect_one, todo):
+                report(result)
+
+    parts = sorted(staging.glob("episode_*.h5"))
+    if parts:
+        with h5py.File(parts[0], "r") as f:
+            state_layout = ds.read_attrs(f)["state_layout"]
+        ds.pack(out, parts, {**file_attrs(env_cfg, cfg), "state_layout": state_layout})
+    shutil.rmtree(staging)
+    log(f"collect: wrote {out} ({cfg.episodes} episodes, {out.stat().st_size / 2**20:.1f} MiB)")
+    return out
+
+
+def interrupted_message(cfg: CollectConfig) -> str:
+    staging = Path(cfg.out).with_name(Path(cfg.out).name + ".partial")
+    kept = len(list(staging.glob("episode_*.h5"))) if staging.exists() else 0
+    return f"interrupted: {kept} whole episode(s) kept in {staging}; rerun the same command with --resume"
