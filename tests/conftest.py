@@ -1,6 +1,6 @@
-import viewimag  # noqa: F401  (chooses the GL backend before mujoco is imported)
 import pytest
 
+import viewimag  # noqa: F401  (chooses the GL backend before mujoco is imported)
 from viewimag.envs.tasks import EnvConfig, ViewEnv
 
 

@@ -21,7 +21,7 @@ def views_figure(images: np.ndarray, names: list[str], out: str | Path, title: s
     fig, axes = plt.subplots(rows, cols, figsize=(2.0 * cols, 2.15 * rows + (0.3 if title else 0)), squeeze=False)
     for ax in axes.flat:
         ax.axis("off")
-    for ax, img, name in zip(axes.flat, images, names, strict=True):
+    for ax, img, name in zip(axes.flat, images, names, strict=False):  # the grid may have spare cells
         ax.imshow(img, interpolation="nearest")
         ax.set_title(name, fontsize=9)
     if title:

@@ -21,33 +21,51 @@ from viewimag.run.collect import CollectConfig, collect
 FOUR = ["frontview", "sideview", "birdview", "agentview"]
 
 
-def _rate(step, steps: int, warmup: int = 5) -> float:
+def _paired_rates(step_a, step_b, steps: int, rounds: int = 10, warmup: int = 5) -> tuple[float, float]:
+    """Median steps per second of two step functions over alternating blocks, so load hits both alike."""
     for _ in range(warmup):  # numba compiles robosuite's kernels on the first steps
-        step()
-    start = time.perf_counter()
-    for _ in range(steps):
-        step()
-    return steps / (time.perf_counter() - start)
+        step_a()
+        step_b()
+    n = max(1, steps // rounds)
+    rates: list[list[float]] = [[], []]
+    for _ in range(rounds):
+        for i, step in enumerate((step_a, step_b)):
+            start = time.perf_counter()
+            for _ in range(n):
+                step()
+            rates[i].append(n / (time.perf_counter() - start))
+    return float(np.median(rates[0])), float(np.median(rates[1]))
 
 
-def robosuite_rate(task: str, cameras: list[str], steps: int, size: int = 64) -> float:
+def robosuite_env(task: str, cameras: list[str], size: int = 64):
     suite = import_robosuite()
     env = suite.make(task, robots="Panda", controller_configs=controller_config("OSC_POSE"),
                      has_renderer=False, has_offscreen_renderer=bool(cameras), use_camera_obs=bool(cameras),
                      camera_names=cameras or "frontview", camera_heights=size, camera_widths=size,
                      reward_shaping=True, control_freq=20, horizon=10**6, ignore_done=True, hard_reset=False)
     env.reset()
-    rng = np.random.default_rng(0)
-    rate = _rate(lambda: env.step(rng.uniform(-1, 1, 7)), steps)
-    env.close()
-    return rate
+    return env
 
 
-def ours_rate(task: str, views: str, steps: int) -> tuple[float, ViewEnv]:
-    env = ViewEnv(EnvConfig(task=task, views=views, action_repeat=1, horizon=10**6))
-    env.reset(seed=0)
+def compare(task: str, cameras: list[str], steps: int) -> tuple[float, float, ViewEnv]:
+    """(robosuite, viewimag) control steps per second at equal settings (action repeat 1)."""
+    raw = robosuite_env(task, cameras)
+    ours = ViewEnv(EnvConfig(task=task, views=",".join(cameras), action_repeat=1, horizon=10**6))
+    ours.reset(seed=0)
     rng = np.random.default_rng(0)
-    return _rate(lambda: env.step(rng.uniform(-1, 1, env.action_dim)), steps), env
+    # robosuite renders into whichever GL context is current; make its own current before it renders.
+    context = raw.sim._render_context_offscreen
+
+    def raw_step() -> None:
+        if context is not None:
+            context.gl_ctx.make_current()
+        raw.step(rng.uniform(-1, 1, 7))
+
+    a, b = _paired_rates(raw_step, lambda: ours.step(rng.uniform(-1, 1, 7)), steps)
+    if context is not None:
+        context.gl_ctx.make_current()
+    raw.close()
+    return a, b, ours
 
 
 def collection_rate(workers: int, episodes: int, views: str, horizon: int) -> float:
@@ -69,18 +87,14 @@ def collection_rate(workers: int, episodes: int, views: str, horizon: int) -> fl
 
 def main(args: argparse.Namespace) -> None:
     steps, task = args.steps, "Lift"
-    rows = []
-    raw0 = robosuite_rate(task, [], steps)
-    ours0, env = ours_rate(task, "", steps)
+    raw0, ours0, env = compare(task, [], steps)
     env.close()
-    rows.append(("no camera", raw0, ours0, f"wrapper overhead {100 * (raw0 / ours0 - 1):+.1f}% (goal <= +5%)"))
-    raw1 = robosuite_rate(task, FOUR[:1], steps)
-    ours1, env = ours_rate(task, "front", steps)
+    raw1, ours1, env = compare(task, FOUR[:1], steps)
     env.close()
-    rows.append(("1 view (front)", raw1, ours1, f"{ours1 / raw1:.2f}x robosuite (goal >= 2x)"))
-    raw4 = robosuite_rate(task, FOUR, steps)
-    ours4, env = ours_rate(task, ",".join(FOUR), steps)
-    rows.append(("4 views", raw4, ours4, f"{ours4 / raw4:.2f}x robosuite"))
+    raw4, ours4, env = compare(task, FOUR, steps)
+    rows = [("no camera", raw0, ours0, f"wrapper overhead {100 * (raw0 / ours0 - 1):+.1f}% (goal <= +5%)"),
+            ("1 view (front)", raw1, ours1, f"{ours1 / raw1:.2f}x robosuite (goal >= 2x)"),
+            ("4 views", raw4, ours4, f"{ours4 / raw4:.2f}x robosuite")]
 
     views22 = viewpoint_set(22, task)
     env.render(views22)

@@ -28,7 +28,7 @@ class TaskSpec:
 
 
 TASKS = {
-    "Lift": TaskSpec("Lift", (0.0, 0.0, 0.86), 1.3, "cube_main"),
+    "Lift": TaskSpec("Lift", (0.0, 0.0, 0.85), 1.0, "cube_main"),
     "Door": TaskSpec("Door", (-0.15, -0.2, 1.0), 1.5, "Door_latch"),
 }
 

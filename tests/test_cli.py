@@ -1,0 +1,62 @@
+"""The command line: bad input gets one line, exit code 2, and nothing written."""
+
+import subprocess
+import sys
+
+import pytest
+
+
+def viewimag(*args, timeout=300):
+    return subprocess.run([sys.executable, "-m", "viewimag.cli", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+@pytest.mark.parametrize("args,says", [
+    (["--task", "Stack"], "unknown task 'Stack'; valid: Lift, Door"),
+    (["--views", "front,top"], "unknown camera 'top'; valid: front, side, bird, agent"),
+    (["--views", "5"], "unknown viewpoint set '5'; valid: 3, 22"),
+    (["--image-size", "0"], "image-size must be a positive integer (got 0)"),
+    (["--horizon", "ten"], "argument --horizon: invalid int value: 'ten'"),
+    (["--episodes", "0"], "episodes must be a positive integer"),
+])
+def test_bad_collect_input(tmp_path, args, says):
+    out = tmp_path / "d.h5"
+    r = viewimag("collect", "--out", str(out), *args)
+    assert r.returncode == 2
+    assert r.stderr.strip().count("\n") == 0 and says in r.stderr, r.stderr
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_bad_viewpoint_file(tmp_path):
+    views = tmp_path / "v.json"
+    views.write_text('[{"name": "near", "distance": 0}, {"name": "far", "lookat": [50, 0, 1]}]')
+    r = viewimag("collect", "--out", str(tmp_path / "d.h5"), "--views", str(views))
+    assert r.returncode == 2 and "viewpoint 'near': distance must be > 0" in r.stderr
+    views.write_text('[{"name": "far", "lookat": [50, 0, 1]}]')
+    r = viewimag("views", "--out", str(tmp_path / "v.png"), "--views", str(views))
+    assert r.returncode == 2 and "look-at (50.0, 0.0, 1.0) is outside the scene" in r.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["v.json"]
+
+
+def test_existing_output_is_never_overwritten(tmp_path):
+    out = tmp_path / "d.h5"
+    out.write_bytes(b"precious")
+    r = viewimag("collect", "--out", str(out), "--episodes", "1")
+    assert r.returncode == 2 and "exists; pass --resume" in r.stderr
+    assert out.read_bytes() == b"precious"
+
+
+def test_views_picture(tmp_path):
+    import imageio.v2 as imageio
+
+    out = tmp_path / "views.png"
+    r = viewimag("views", "--task", "Door", "--views", "3", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    img = imageio.imread(out)
+    assert img.shape[0] > 150 and img.shape[1] > 450  # three labelled panels side by side
+    assert img[..., :3].std() > 20
+
+
+def test_help_lists_subcommands():
+    r = viewimag("--help")
+    assert r.returncode == 0 and all(c in r.stdout for c in ("collect", "views", "bench"))
