@@ -93,6 +93,12 @@ def test_hemisphere_spreads_viewpoints():
     assert gaps.min() > 0.2  # no two candidates nearly coincide
 
 
+def test_cameras_and_sets_combine():
+    views = resolve_views("front, 3", "Door")
+    assert [v.name for v in views] == ["front", "v3_00", "v3_01", "v3_02"]
+    assert views[0].camera == "frontview" and all(v.is_free for v in views[1:])
+
+
 def test_user_sets_from_json_and_yaml(tmp_path):
     items = [{"name": "left", "lookat": [0, 0, 0.9], "distance": 1.2, "azimuth": 90, "elevation": -30},
              {"name": "f", "camera": "front"}]

@@ -10,6 +10,8 @@ import argparse
 import dataclasses
 import typing
 
+from viewimag.errors import UserError
+
 
 def _fields(cls, prefix: str = ""):
     hints = typing.get_type_hints(cls)
@@ -54,4 +56,35 @@ def from_args(cls, args: argparse.Namespace, **fixed):
         for part in path[:-1]:
             target = getattr(target, part)
         setattr(target, path[-1], value)
+    return obj
+
+
+def _coerce(kind, text: str, key: str):
+    try:
+        if kind is bool:
+            return _parse_bool(text)
+        if typing.get_origin(kind) is tuple:
+            import json
+
+            value = json.loads(text)
+            return tuple(tuple(v) if isinstance(v, list) else v for v in value)
+        return kind(text)
+    except (ValueError, TypeError, argparse.ArgumentTypeError) as e:
+        name = getattr(kind, "__name__", str(kind))
+        raise UserError(f"{key}={text}: expected a value of type {name} ({e})") from None
+
+
+def apply_overrides(obj, overrides: list[str]):
+    """Apply ``key=value`` overrides (``model.hidden=32``) to a config dataclass, checking keys and types."""
+    known = {name: kind for name, kind, _ in _fields(type(obj))}
+    for item in overrides:
+        key, sep, text = item.partition("=")
+        if not sep:
+            raise UserError(f"override '{item}' is not key=value")
+        if key not in known:
+            raise UserError(f"unknown config key '{key}'; valid: {', '.join(sorted(known))}")
+        target, *path = [obj, *key.split(".")]
+        for part in path[:-1]:
+            target = getattr(target, part)
+        setattr(target, path[-1], _coerce(known[key], text, key))
     return obj

@@ -86,13 +86,26 @@ def intrinsics(fovy: float, height: int, width: int) -> np.ndarray:
     return np.array([[f, 0.0, width / 2], [0.0, f, height / 2], [0.0, 0.0, 1.0]])
 
 
+def rays_through(c2w, K, u, v):
+    """World-space ray origins and unit directions through pixel coordinates (u, v).
+
+    Works on NumPy arrays and on (batched) torch tensors alike: ``c2w`` (..., 4, 4), ``K``
+    (..., 3, 3), ``u`` and ``v`` (..., P) give origins and directions (..., P, 3).
+    """
+    xp = np if isinstance(u, np.ndarray) else __import__("torch")
+    fx, fy, cx, cy = (K[..., i, j][..., None] for i, j in ((0, 0), (1, 1), (0, 2), (1, 2)))
+    d_cam = xp.stack([(u - cx) / fx, -(v - cy) / fy, -xp.ones_like(u)], -1)
+    d = d_cam @ xp.swapaxes(c2w[..., :3, :3], -1, -2)
+    d = d / xp.linalg.norm(d, axis=-1, keepdims=True) if xp is np else d / d.norm(dim=-1, keepdim=True)
+    o = xp.broadcast_to(c2w[..., None, :3, 3], d.shape)
+    return o, d
+
+
 def pixel_rays(c2w: np.ndarray, K: np.ndarray, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
     """World-space ray origins and unit directions, each (H, W, 3), through every pixel centre."""
     u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
-    d_cam = np.stack([(u - K[0, 2]) / K[0, 0], -(v - K[1, 2]) / K[1, 1], -np.ones_like(u)], axis=-1)
-    d = d_cam @ c2w[:3, :3].T
-    d /= np.linalg.norm(d, axis=-1, keepdims=True)
-    return np.broadcast_to(c2w[:3, 3], d.shape).copy(), d
+    o, d = rays_through(c2w, K, u.ravel(), v.ravel())
+    return o.reshape(height, width, 3).copy(), d.reshape(height, width, 3)
 
 
 def hemisphere(

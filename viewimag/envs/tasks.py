@@ -25,12 +25,15 @@ class TaskSpec:
     lookat: tuple[float, float, float]  # centre of the workspace that candidate viewpoints look at
     distance: float  # candidate viewpoints' distance from it
     target_body: str  # the object whose visibility matters (cube, door handle)
+    workspace: tuple[tuple[float, float, float], tuple[float, float, float]]  # box where things move
 
 
 TASKS = {
-    "Lift": TaskSpec("Lift", (0.0, 0.0, 0.85), 1.0, "cube_main"),
-    "Door": TaskSpec("Door", (-0.15, -0.2, 1.0), 1.5, "Door_latch"),
+    "Lift": TaskSpec("Lift", (0.0, 0.0, 0.85), 1.0, "cube_main", ((-0.6, -0.5, 0.78), (0.5, 0.5, 1.6))),
+    "Door": TaskSpec("Door", (-0.15, -0.2, 1.0), 1.5, "Door_latch", ((-0.7, -0.8, 0.75), (0.4, 0.45, 1.7))),
 }
+# The room of robosuite's arenas (floor and walls), which holds every camera.
+ROOM = ((-2.1, -3.1, -0.05), (3.1, 3.1, 3.05))
 
 CONTROLLERS = ("OSC_POSE", "OSC_POSITION", "JOINT_VELOCITY", "JOINT_POSITION", "IK_POSE")
 NAMED_SETS = (3, 22)
@@ -41,7 +44,7 @@ class EnvConfig:
     """Everything that defines an environment; each field is a command-line flag."""
 
     task: str = "Lift"
-    views: str = "front"  # a named set (3, 22), a comma list of cameras, or a YAML/JSON file
+    views: str = "front"  # cameras and named sets, comma-separated ("front,22"), or a YAML/JSON file
     image_size: int = 64
     horizon: int = 500  # control steps at control_freq (500 = 25 s)
     action_repeat: int = 2
@@ -74,28 +77,39 @@ def viewpoint_set(n: int, task: str) -> list[Viewpoint]:
 
 
 def resolve_views(views: str, task: str) -> list[Viewpoint]:
-    """A views spec: a named set ('3', '22'), a comma list of cameras, or a viewpoint file."""
+    """A views spec: a comma list of cameras (front, side, ...) and named sets ('3', '22'), or a file."""
     spec = views.strip()
-    if spec.isdigit():
-        if int(spec) not in NAMED_SETS:
-            raise UserError(f"unknown viewpoint set '{spec}'; valid: {', '.join(map(str, NAMED_SETS))}, "
-                            f"cameras ({', '.join(NAMED_CAMERAS)}) or a .yaml/.json file")
-        return viewpoint_set(int(spec), task)
     if spec.endswith((".json", ".yaml", ".yml")):
         return load_viewpoints(spec)
-    if not spec:
-        return []
-    return [Viewpoint(name, camera_name(name)) for name in (s.strip() for s in spec.split(","))]
+    out: list[Viewpoint] = []
+    for item in filter(None, (s.strip() for s in spec.split(","))):
+        if item.isdigit():
+            if int(item) not in NAMED_SETS:
+                raise UserError(f"unknown viewpoint set '{item}'; valid: {', '.join(map(str, NAMED_SETS))}, "
+                                f"cameras ({', '.join(NAMED_CAMERAS)}) or a .yaml/.json file")
+            out += viewpoint_set(int(item), task)
+        else:
+            out.append(Viewpoint(item, camera_name(item)))
+    return out
 
 
 def import_robosuite():
-    import robosuite
+    """Import robosuite without its import-time chatter (macro-file and optional-package warnings)."""
+    import contextlib
+    import io
 
+    logging.disable(logging.WARNING)
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):
+            import robosuite
+    finally:
+        logging.disable(logging.NOTSET)
     logging.getLogger("robosuite_logs").setLevel(logging.ERROR)
     return robosuite
 
 
 def controller_config(controller: str) -> dict:
+    import_robosuite()
     from robosuite.controllers import load_composite_controller_config, load_part_controller_config
 
     config = load_composite_controller_config(controller="BASIC", robot="Panda")
