@@ -153,3 +153,25 @@ def test_resume_adds_episodes_to_a_finished_file(tmp_path, views_file, dataset):
         assert len(grown) == 3
         np.testing.assert_array_equal(grown.episode(1).images, orig.episode(1).images)
     assert os.listdir(tmp_path) == ["grow.h5"]
+
+
+def test_workers_die_with_a_killed_collection(tmp_path, views_file):
+    out = tmp_path / "door.h5"
+    cmd = [sys.executable, "-m", "viewimag.cli", "collect", "--task", "Door", "--views", str(views_file),
+           "--horizon", "400", "--episodes", "4", "--workers", "2", "--out", str(out)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    children: set[int] = set()
+    deadline = time.time() + 60
+    while len(children) < 2 and time.time() < deadline:
+        time.sleep(0.2)
+        with open(f"/proc/{proc.pid}/task/{proc.pid}/children") as f:
+            children = {int(p) for p in f.read().split()}
+    assert len(children) >= 2
+    time.sleep(8)  # let the workers start their episodes
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    deadline = time.time() + 10
+    while any(os.path.exists(f"/proc/{p}") for p in children) and time.time() < deadline:
+        time.sleep(0.2)
+    alive = [p for p in children if os.path.exists(f"/proc/{p}")]
+    assert not alive, f"orphaned workers {alive} still run"

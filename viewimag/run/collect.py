@@ -12,6 +12,7 @@ import json
 import multiprocessing as mp
 import os
 import shutil
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -101,7 +102,20 @@ def file_attrs(env_cfg: EnvConfig, cfg: CollectConfig) -> dict:
 _worker: dict = {}
 
 
-def _init_worker(env_cfg: EnvConfig, cfg: CollectConfig, staging: str, threads: int) -> None:
+def _die_with_parent(parent: int) -> None:
+    """Linux: a worker whose collection was killed (even with kill -9) must not run on as an orphan."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+        import signal
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGKILL))  # 1 = PR_SET_PDEATHSIG
+    if os.getppid() != parent:  # the parent died before the signal was armed
+        os._exit(1)
+
+
+def _init_worker(env_cfg: EnvConfig, cfg: CollectConfig, staging: str, threads: int, parent: int = 0) -> None:
+    if parent:
+        _die_with_parent(parent)
     os.environ.setdefault("LP_NUM_THREADS", str(threads))  # Mesa's rasterizer threads per worker
     env = ViewEnv(env_cfg)
     attrs = {**file_attrs(env_cfg, cfg), "state_layout": env.state_layout()}
@@ -177,7 +191,7 @@ def collect(env_cfg: EnvConfig, cfg: CollectConfig, log: Callable[[str], None] =
             _worker.pop("env").close()
     elif todo:
         ctx = mp.get_context("spawn")  # GL contexts do not survive fork
-        with ctx.Pool(workers, _init_worker, (env_cfg, cfg, str(staging), threads)) as pool:
+        with ctx.Pool(workers, _init_worker, (env_cfg, cfg, str(staging), threads, os.getpid())) as pool:
             for result in pool.imap_unordered(_collect_one, todo):
                 report(result)
 
