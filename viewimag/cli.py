@@ -73,10 +73,77 @@ def cmd_views(args: argparse.Namespace) -> None:
     print(views_figure(frame, names, args.out, title))
 
 
+def cmd_train_nerf(args: argparse.Namespace) -> None:
+    from viewimag.config import apply_overrides
+    from viewimag.run.train_nerf import preset, train_nerf
+
+    cfg = apply_overrides(preset(args.preset), args.overrides)
+    train_nerf(args.data, args.out, cfg, resume=args.resume, eval_data=args.eval_data,
+               log=lambda line: print(line, flush=True))
+
+
+def _synthesizer(args: argparse.Namespace):
+    from viewimag.synthesis import make_synthesizer
+    from viewimag.synthesis.base import SynthesisConfig
+    from viewimag.synthesis.nerf import load_model
+
+    _, meta = load_model(args.checkpoint)  # the mean images and training views come with the NeRF
+    return make_synthesizer(SynthesisConfig(args.synthesizer, args.checkpoint)), meta
+
+
+def _eval_data(args: argparse.Namespace, meta):
+    from viewimag.envs.dataset import MultiViewDataset
+
+    data = MultiViewDataset(args.data)
+    if data.task != meta.task or data.viewpoint_names != [v.name for v in meta.viewpoints]:
+        data.close()
+        raise UserError(f"{args.data}: task {data.task} with views {data.viewpoint_names[:3]}... does not match "
+                        f"the NeRF's training data (task {meta.task}, {len(meta.viewpoints)} views)")
+    return data
+
+
+def cmd_eval_nerf(args: argparse.Namespace) -> None:
+    from viewimag.analysis import nerf_eval
+
+    synth, meta = _synthesizer(args)
+    with _eval_data(args, meta) as data:
+        results = nerf_eval.evaluate(synth, data, meta.mean_images, args.real_view, args.stride)
+    results.update(checkpoint=args.checkpoint, data=args.data, synthesizer=args.synthesizer)
+    print(nerf_eval.table(results))
+    print(nerf_eval.write(results, args.out))
+
+
+def cmd_nerf_figure(args: argparse.Namespace) -> None:
+    import torch
+
+    from viewimag.analysis.views import true_vs_imagined_figure
+    from viewimag.synthesis.base import Scene
+
+    synth, meta = _synthesizer(args)
+    with _eval_data(args, meta) as data:
+        names = data.viewpoint_names
+        real = names.index(args.real_view)
+        picks = [names.index(n) for n in args.views.split(",")] if args.views else \
+            [i for i in range(len(names)) if i != real][:: max(1, (len(names) - 1) // 4)][:4]
+        rows = []
+        for e in range(min(2, len(data))):
+            g = data.group(e)
+            t = g["images"].shape[0] // 2
+            images = torch.from_numpy(g["images"][t:t + 1, real:real + 1])
+            c2w = torch.from_numpy(g["c2w"][()][None, real:real + 1]).float()
+            K = torch.from_numpy(g["intrinsics"][()][None, real:real + 1]).float()
+            scene = Scene(images, c2w, K, g["states"][t:t + 1], [str(g.attrs["model_xml"])])
+            imagined = synth.synthesize(scene, [data.viewpoints[i] for i in picks])[0].cpu().numpy()
+            rows.append((f"sequence {e + 1}, step {t}", g["images"][t, picks], imagined))
+    title = f"{meta.task}: true (top) and imagined from the {args.real_view} view alone (bottom)"
+    print(true_vs_imagined_figure(rows, [names[i] for i in picks], args.out, title))
+
+
 def cmd_bench(args: argparse.Namespace) -> None:
     from viewimag.benchmarks import env as bench_env
+    from viewimag.benchmarks import nerf as bench_nerf
 
-    {"env": bench_env.main}[args.what](args)
+    {"env": bench_env.main, "nerf": bench_nerf.main}[args.what](args)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -102,10 +169,35 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--step", type=int, default=0)
     p.set_defaults(func=cmd_views)
 
+    p = sub.add_parser("train-nerf", help="train the view synthesizer (a latent-conditioned NeRF) on a dataset")
+    p.add_argument("--data", required=True, help="multi-view .h5 dataset (viewimag collect)")
+    p.add_argument("--out", required=True, help="run directory")
+    p.add_argument("--preset", default="cpu", help="cpu (under an hour here) or paper-gpu")
+    p.add_argument("--eval-data", help="held-out dataset for the TensorBoard pictures")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted run")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="e.g. iterations=2000 model.hidden=32")
+    p.set_defaults(func=cmd_train_nerf)
+
+    for name, func, help_ in (("eval-nerf", cmd_eval_nerf, "PSNR/SSIM of imagined views on held-out episodes"),
+                              ("nerf-figure", cmd_nerf_figure, "true vs imagined views (the paper's Figure 2, left)")):
+        p = sub.add_parser(name, help=help_)
+        p.add_argument("--checkpoint", required=True, help="nerf.pt of a train-nerf run")
+        p.add_argument("--data", required=True, help="held-out multi-view dataset (other seeds)")
+        p.add_argument("--synthesizer", default="nerf", help="nerf, oracle, or package.module:Class")
+        p.add_argument("--real-view", default="front")
+        p.add_argument("--out", required=True, help=".json results" if name == "eval-nerf" else ".png or .pdf")
+        if name == "eval-nerf":
+            p.add_argument("--stride", type=int, default=5, help="evaluate every k-th step")
+        else:
+            p.add_argument("--views", help="four viewpoint names (default: spread over the set)")
+        p.set_defaults(func=func)
+
     p = sub.add_parser("bench", help="benchmarks that print a table against a baseline run alongside")
-    p.add_argument("what", choices=["env"])
-    p.add_argument("--steps", type=int, default=100, help="environment steps per measurement")
-    p.add_argument("--episodes", type=int, default=4, help="episodes per parallel-collection measurement")
+    p.add_argument("what", choices=["env", "nerf"])
+    p.add_argument("--steps", type=int, default=100, help="env: environment steps per measurement")
+    p.add_argument("--episodes", type=int, default=4, help="env: episodes per parallel-collection measurement")
+    p.add_argument("--checkpoint", help="nerf: nerf.pt of a train-nerf run")
+    p.add_argument("--data", help="nerf: held-out dataset to measure PSNR on")
     p.set_defaults(func=cmd_bench)
     return parser
 

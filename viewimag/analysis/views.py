@@ -8,13 +8,27 @@ from pathlib import Path
 import numpy as np
 
 
-def views_figure(images: np.ndarray, names: list[str], out: str | Path, title: str = "") -> Path:
-    """Save a grid of images (V, H, W, 3) with one label per view; PNG or PDF by suffix."""
+def pyplot():
+    """matplotlib's pyplot on the file-only Agg backend (no display needed)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    return plt
+
+
+def save(fig, out: str | Path) -> Path:
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=100)
+    pyplot().close(fig)
+    return out
+
+
+def views_figure(images: np.ndarray, names: list[str], out: str | Path, title: str = "") -> Path:
+    """Save a grid of images (V, H, W, 3) with one label per view; PNG or PDF by suffix."""
+    plt = pyplot()
     n = len(images)
     cols = min(n, 6)
     rows = math.ceil(n / cols)
@@ -27,8 +41,30 @@ def views_figure(images: np.ndarray, names: list[str], out: str | Path, title: s
     if title:
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=100)
-    plt.close(fig)
-    return out
+    return save(fig, out)
+
+
+def true_vs_imagined_figure(rows: list[tuple[str, np.ndarray, np.ndarray]], names: list[str], out: str | Path,
+                            title: str = "") -> Path:
+    """The paper's Figure 2 (left): for each sequence, true views on top and imagined views below.
+
+    ``rows``: (label, true (N, H, W, 3), imagined (N, H, W, 3)) per sequence; ``names``: the N viewpoints.
+    """
+    plt = pyplot()
+    n = len(names)
+    fig, axes = plt.subplots(2 * len(rows), n, figsize=(1.9 * n + 0.8, 2.0 * 2 * len(rows)), squeeze=False)
+    for r, (label, true, imagined) in enumerate(rows):
+        for c in range(n):
+            for k, (img, kind) in enumerate(((true, "true"), (imagined, "imagined"))):
+                ax = axes[2 * r + k, c]
+                ax.imshow(img[c], interpolation="nearest")
+                ax.set_xticks([])
+                ax.set_yticks([])
+                if r == 0 and k == 0:
+                    ax.set_title(names[c], fontsize=9)
+                if c == 0:
+                    ax.set_ylabel(f"{label}\n{kind}", fontsize=8)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return save(fig, out)

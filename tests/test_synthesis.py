@@ -1,0 +1,191 @@
+"""View synthesizers: the interface and registry, the oracle, and the NeRF's rendering and training."""
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from viewimag.envs.cameras import Viewpoint, intrinsics, pixel_rays, rays_through
+from viewimag.envs.dataset import MultiViewDataset
+from viewimag.envs.tasks import EnvConfig
+from viewimag.errors import UserError
+from viewimag.run.collect import CollectConfig, collect
+from viewimag.run.train_nerf import preset, train_nerf
+from viewimag.synthesis import Scene, Synthesizer, make_synthesizer
+from viewimag.synthesis.base import SynthesisConfig
+from viewimag.synthesis.metrics import psnr, ssim
+from viewimag.synthesis.nerf import NerfConfig, ViewNeRF, load_model, ray_box
+
+FREE = [Viewpoint("a", None, (-0.15, -0.2, 1.0), 1.5, 120.0, -30.0), Viewpoint("b", None, (-0.1, -0.2, 1.0), 1.4, 230.0, -50.0)]
+
+
+class Mirror(Synthesizer):
+    """A third-party synthesizer: returns the first input view for every target."""
+
+    def synthesize(self, scene, targets):
+        return scene.images[:, :1].expand(-1, len(targets), -1, -1, -1).to(self.device)
+
+
+@pytest.fixture(scope="module")
+def small_data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("nerfdata") / "door.h5"
+    views = tmp_path_factory.mktemp("views") / "v.json"
+    views.write_text('[{"name": "front", "camera": "front"}, {"name": "a", "lookat": [-0.15, -0.2, 1.0], '
+                     '"distance": 1.5, "azimuth": 120, "elevation": -30}, {"name": "b", "lookat": [-0.1, -0.2, 1.0], '
+                     '"distance": 1.4, "azimuth": 230, "elevation": -50}]')
+    collect(EnvConfig(task="Door", views=str(views), horizon=16), CollectConfig(str(out), episodes=2, workers=1),
+            log=lambda _: None)
+    return out
+
+
+def tiny_config(iterations):
+    cfg = preset("cpu")
+    cfg.iterations, cfg.batch_states, cfg.rays_per_view, cfg.log_every = iterations, 4, 64, 10
+    cfg.image_every = cfg.checkpoint_every = 10**6
+    cfg.model = NerfConfig(latent_dim=64, encoder_depth=8, plane_res=16, plane_channels=8, hidden=32,
+                           workspace_samples=16, room_samples=16, room_res=(48, 56, 28))
+    return cfg
+
+
+def test_registry_and_third_party_synthesizers():
+    images = torch.randint(0, 255, (2, 1, 8, 8, 3), dtype=torch.uint8)
+    scene = Scene(images, torch.eye(4).expand(2, 1, 4, 4), torch.eye(3).expand(2, 1, 3, 3))
+    mirror = make_synthesizer(SynthesisConfig("test_synthesis:Mirror"))
+    assert torch.equal(mirror.synthesize(scene, FREE)[:, 1], images[:, 0])
+    with pytest.raises(UserError, match="unknown synthesizer 'gs'; valid: nerf, oracle"):
+        make_synthesizer(SynthesisConfig("gs"))
+    with pytest.raises(UserError, match="cannot be imported"):
+        make_synthesizer(SynthesisConfig("nowhere.module:Thing"))
+    with pytest.raises(ValueError, match=r"need c2w \(B, V, 4, 4\)"):
+        Scene(images, torch.eye(4).expand(2, 3, 4, 4), torch.eye(3).expand(2, 1, 3, 3))
+
+
+def test_oracle_reproduces_the_recorded_views(small_data):
+    oracle = make_synthesizer(SynthesisConfig("oracle"))
+    with MultiViewDataset(small_data) as data:
+        g = data.group(1)
+        scene = Scene(torch.from_numpy(g["images"][:3, :1]), torch.from_numpy(g["c2w"][()][None, :1]).expand(3, -1, -1, -1),
+                      torch.from_numpy(g["intrinsics"][()][None, :1]).expand(3, -1, -1, -1), g["states"][:3],
+                      [str(g.attrs["model_xml"])] * 3)
+        out = oracle.synthesize(scene, data.viewpoints[1:])
+        assert out.dtype == torch.uint8 and out.shape == (3, 2, 64, 64, 3)
+        np.testing.assert_array_equal(out.numpy(), g["images"][:3, 1:])
+
+
+def test_torch_rays_match_numpy_rays():
+    c2w = np.eye(4)
+    c2w[:3, 3] = [0.3, -0.2, 1.5]
+    K = intrinsics(50.0, 8, 8)
+    o, d = pixel_rays(c2w, K, 8, 8)
+    u, v = torch.meshgrid(torch.arange(8.0) + 0.5, torch.arange(8.0) + 0.5, indexing="xy")
+    ot, dt = rays_through(torch.tensor(c2w), torch.tensor(K), u.reshape(-1), v.reshape(-1))
+    np.testing.assert_allclose(dt.numpy().reshape(8, 8, 3), d, atol=1e-12)
+    np.testing.assert_allclose(ot.numpy().reshape(8, 8, 3), o, atol=1e-12)
+
+
+def test_ray_box_by_hand():
+    o = torch.tensor([[[-2.0, 0.5, 0.5], [-2.0, 3.0, 0.5]]])
+    d = torch.tensor([[[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]]])
+    near, far = ray_box(o, d, ((0, 0, 0), (1, 1, 1)))
+    assert near[0, 0] == pytest.approx(2.0) and far[0, 0] == pytest.approx(3.0)
+    assert far[0, 1] < near[0, 1]  # the second ray passes beside the box
+
+
+def test_volume_rendering_integral_by_hand():
+    # Constant density σ over a segment of length L: transmittance exp(−σL), colour (1 − exp(−σL))·c.
+    t = torch.linspace(0, 2.0, 51)[:-1][None]
+    sigma = torch.full_like(t, 0.7)
+    rgb = torch.tensor([0.2, 0.5, 0.9]).expand(1, 50, 3)
+    color, trans = ViewNeRF._segment(t, sigma, rgb, torch.tensor([2.0]))
+    assert float(trans) == pytest.approx(math.exp(-1.4), rel=1e-5)
+    np.testing.assert_allclose(color[0].numpy(), (1 - math.exp(-1.4)) * np.array([0.2, 0.5, 0.9]), rtol=1e-5)
+
+
+def test_occupancy_skipping_changes_nothing_but_speed():
+    torch.manual_seed(0)
+    model = ViewNeRF(NerfConfig(plane_res=16, room_res=(16, 16, 8)), 64).eval()
+    planes = model.encode(torch.randint(0, 255, (1, 1, 64, 64, 3), dtype=torch.uint8), torch.eye(4)[None, None],
+                          torch.tensor(intrinsics(45, 64, 64), dtype=torch.float32)[None, None])
+    o = torch.tensor([[1.2, -0.2, 1.4]]).expand(1, 256, 3)
+    d = torch.nn.functional.normalize(torch.randn(1, 256, 3) * 0.2 + torch.tensor([-1.0, 0.0, -0.3]), dim=-1)
+    dense = model.render(planes, o, d)
+    everywhere = model.occupancy(planes, threshold=-1.0)
+    assert everywhere.all()
+    torch.testing.assert_close(model.render(planes, o, d, occupancy=everywhere), dense)
+    with torch.no_grad():
+        model.sigma.bias.fill_(-30.0)  # an empty workspace: nothing is occupied, nothing is lost
+    empty = model.occupancy(planes)
+    assert not empty.any()
+    torch.testing.assert_close(model.render(planes, o, d, occupancy=empty), model.render(planes, o, d))
+
+
+def test_metrics_by_hand():
+    a, b = torch.full((1, 16, 16, 3), 0.5), torch.full((1, 16, 16, 3), 0.6)
+    assert psnr(a, b) == pytest.approx(20.0, abs=1e-4)
+    c1 = 0.01**2
+    assert ssim(a, b) == pytest.approx((2 * 0.5 * 0.6 + c1) / (0.25 + 0.36 + c1), rel=1e-4)
+    x = torch.rand(2, 32, 32, 3)
+    assert ssim(x, x) == pytest.approx(1.0, abs=1e-5)
+    assert ssim(x, torch.rand(2, 32, 32, 3)) < 0.2
+
+
+def test_nerf_learns_and_checkpoints(small_data, tmp_path):
+    out = tmp_path / "run"
+    logs = []
+    train_nerf(str(small_data), str(out), tiny_config(120), log=logs.append)
+    rows = [line for line in logs if "iteration" in line]
+    first, last = (float(r.split("loss ")[1].split()[0]) for r in (rows[0], rows[-1]))
+    assert last < 0.5 * first, (first, last)
+    assert (out / "metrics.jsonl").read_text().count("\n") == 12 and (out / "config.json").exists()
+    assert any(p.name.startswith("events") for p in (out / "tb").iterdir())
+    # A finished run is never overwritten.
+    with pytest.raises(UserError, match="holds a finished run"):
+        train_nerf(str(small_data), str(out), tiny_config(120))
+    synth = make_synthesizer(SynthesisConfig("nerf", str(out / "nerf.pt")))
+    with MultiViewDataset(small_data) as data:
+        g = data.group(0)
+        scene = Scene(torch.from_numpy(g["images"][:2, :1]), torch.from_numpy(g["c2w"][()][None, :1]).expand(2, -1, -1, -1),
+                      torch.from_numpy(g["intrinsics"][()][None, :1]).expand(2, -1, -1, -1))
+        imagined = synth.synthesize(scene, data.viewpoints)
+        assert imagined.shape == (2, 3, 64, 64, 3)
+        true = torch.from_numpy(g["images"][:2]).float() / 255
+        assert psnr(imagined.float() / 255, true) > psnr(torch.full_like(true, 0.5), true) + 3
+    with pytest.warns(UserWarning, match="outside the range the NeRF was trained on"):
+        synth.synthesize(scene, [Viewpoint("far", None, (-0.1, -0.2, 1.0), 3.0, 100.0, 20.0)])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        synth.synthesize(scene, FREE[:1])
+
+
+def test_interrupted_training_resumes(small_data, tmp_path):
+    out = tmp_path / "run"
+    cfg = tiny_config(20)
+    cfg.checkpoint_every = 10
+    train_nerf(str(small_data), str(out), cfg)
+    (out / "nerf.pt").unlink()  # as if killed after the last checkpoint
+    with pytest.raises(UserError, match="pass --resume"):
+        train_nerf(str(small_data), str(out), cfg)
+    other = tiny_config(30)
+    other.checkpoint_every = 10
+    with pytest.raises(UserError, match="another config"):
+        train_nerf(str(small_data), str(out), other, resume=True)
+    logs = []
+    train_nerf(str(small_data), str(out), cfg, resume=True, log=logs.append)
+    assert "resuming at iteration 20" in logs[0]
+
+
+def test_bad_checkpoints(small_data, tmp_path):
+    with pytest.raises(UserError, match="no such NeRF checkpoint"):
+        load_model(tmp_path / "missing.pt")
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(UserError, match="not a readable viewimag NeRF checkpoint"):
+        load_model(tmp_path / "junk.pt")
+    out = tmp_path / "run"
+    train_nerf(str(small_data), str(out), tiny_config(1))
+    blob = torch.load(out / "nerf.pt", weights_only=False)
+    blob["meta"]["config"]["hidden"] = 48
+    torch.save(blob, tmp_path / "other.pt")
+    with pytest.raises(UserError, match="weights do not fit this architecture"):
+        load_model(tmp_path / "other.pt")

@@ -1,0 +1,83 @@
+"""How well the synthesizer imagines: PSNR and SSIM per candidate viewpoint on held-out episodes.
+
+From the single real view of each step, every other viewpoint is imagined and compared with the
+true image. Two trivial baselines sit in the same table: the mean training image of that viewpoint
+and the real input view itself. PSNR is also computed over the *moving* pixels alone (where the
+true image differs from that viewpoint's mean image), since a blurry mean scene scores a high
+overall PSNR while getting the arm and the door wrong.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from viewimag.envs.dataset import MultiViewDataset
+from viewimag.errors import UserError
+from viewimag.synthesis.base import Scene, Synthesizer
+from viewimag.synthesis.metrics import moving_mask, psnr, ssim
+
+
+def evaluate(synth: Synthesizer, data: MultiViewDataset, mean_images: np.ndarray, real_view: str = "front",
+             stride: int = 5, log=print) -> dict:
+    """Scores per viewpoint (every viewpoint of ``data`` but the real one) of ``synth`` and the baselines."""
+    if real_view not in data.viewpoint_names:
+        raise UserError(f"{data.path}: has no '{real_view}' view to imagine from; views: {data.viewpoint_names}")
+    real = data.viewpoint_names.index(real_view)
+    targets = [i for i in range(len(data.viewpoint_names)) if i != real]
+    target_vps = [data.viewpoints[i] for i in targets]
+    preds, trues, inputs = [], [], []
+    for e in range(len(data)):
+        g = data.group(e)
+        images = torch.from_numpy(g["images"][::stride])
+        c2w = torch.from_numpy(g["c2w"][()]).float()[None, real:real + 1].expand(len(images), -1, -1, -1)
+        K = torch.from_numpy(g["intrinsics"][()]).float()[None, real:real + 1].expand(len(images), -1, -1, -1)
+        states, xml = g["states"][::stride], str(g.attrs["model_xml"])
+        for i in range(0, len(images), 8):
+            c = slice(i, i + 8)
+            part = Scene(images[c, real:real + 1], c2w[c], K[c], states[c], [xml] * len(states[c]))
+            preds.append(synth.synthesize(part, target_vps).cpu())
+        trues.append(images[:, targets])
+        inputs.append(images[:, real])
+        log(f"  episode {e + 1}/{len(data)}: {len(images)} steps")
+    pred = torch.cat(preds).float() / 255
+    true = torch.cat(trues).float() / 255
+    real_img = torch.cat(inputs).float() / 255
+    mean = torch.from_numpy(mean_images[targets]).float() / 255
+    rows = {}
+    for j, i in enumerate(targets):
+        p, t = pred[:, j], true[:, j]
+        m = mean[j].expand_as(t)
+        mask = moving_mask(t, m)
+        rows[data.viewpoint_names[i]] = {
+            "psnr": psnr(p, t), "ssim": ssim(p, t), "psnr_moving": psnr(p, t, mask),
+            "mean_psnr": psnr(m, t), "mean_ssim": ssim(m, t), "mean_psnr_moving": psnr(m, t, mask),
+            "input_psnr": psnr(real_img, t), "input_ssim": ssim(real_img, t),
+            "moving_fraction": float(mask.float().mean()),
+        }
+    return {"steps": len(pred), "real_view": real_view, "viewpoints": rows}
+
+
+def table(results: dict) -> str:
+    head = (f"{'viewpoint':<10} {'PSNR':>6} {'SSIM':>5} {'PSNRmov':>7} | {'mean PSNR':>9} {'SSIM':>5} {'PSNRmov':>7} | "
+            f"{'input PSNR':>10} {'SSIM':>5} | {'gain mov':>8}")
+    lines = [head, "-" * len(head)]
+    for name, r in results["viewpoints"].items():
+        gain = r["psnr_moving"] - r["mean_psnr_moving"]
+        lines.append(f"{name:<10} {r['psnr']:6.2f} {r['ssim']:5.3f} {r['psnr_moving']:7.2f} | {r['mean_psnr']:9.2f} "
+                     f"{r['mean_ssim']:5.3f} {r['mean_psnr_moving']:7.2f} | {r['input_psnr']:10.2f} "
+                     f"{r['input_ssim']:5.3f} | {gain:+8.2f}")
+    gains = [r["psnr_moving"] - r["mean_psnr_moving"] for r in results["viewpoints"].values()]
+    lines.append(f"moving-pixel gain over the mean image: min {min(gains):+.2f} dB, mean {np.mean(gains):+.2f} dB "
+                 f"({sum(g >= 3 for g in gains)}/{len(gains)} viewpoints >= +3 dB)")
+    return "\n".join(lines)
+
+
+def write(results: dict, out: str | Path) -> Path:
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(results, indent=2))
+    return out

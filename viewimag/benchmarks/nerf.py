@@ -1,0 +1,89 @@
+"""Synthesis benchmark: our NeRF renderer beside the textbook renderer of the same network.
+
+Prints milliseconds per 64×64 view for one view and for the 22 candidates of one state batched,
+PSNR against the true images of held-out states (from the real view alone), and peak memory.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import torch
+
+from viewimag.envs.dataset import MultiViewDataset
+from viewimag.errors import UserError
+from viewimag.synthesis.base import Scene, SynthesisConfig
+from viewimag.synthesis.metrics import psnr
+from viewimag.synthesis.nerf import NerfSynthesizer, full_image_rays
+
+
+def _peak_reset() -> None:
+    Path("/proc/self/clear_refs").write_text("5")  # Linux: reset the peak resident set size
+
+
+def _peak_mib() -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def main(args: argparse.Namespace) -> None:
+    if not args.checkpoint or not args.data:
+        raise UserError("bench nerf needs --checkpoint (nerf.pt) and --data (a held-out dataset)")
+    synth = NerfSynthesizer(SynthesisConfig("nerf", args.checkpoint))
+    model, size = synth.model, synth.meta.image_size
+    with MultiViewDataset(args.data) as data:
+        names = data.viewpoint_names
+        real = names.index("front") if "front" in names else 0
+        targets = [i for i in range(len(names)) if i != real]
+        states = []
+        for e in range(len(data)):
+            g = data.group(e)
+            for t in (g["images"].shape[0] // 3, 2 * g["images"].shape[0] // 3):
+                states.append((g["images"][t], g["c2w"][()], g["intrinsics"][()]))
+        vps = [data.viewpoints[i] for i in targets]
+    states = states[:4]
+
+    def scene(images, c2w, K):
+        return Scene(torch.from_numpy(images[None, real:real + 1]), torch.from_numpy(c2w[None, real:real + 1]).float(),
+                     torch.from_numpy(K[None, real:real + 1]).float())
+
+    def ours(state, views):
+        return synth.synthesize(scene(*state), views)[0].float() / 255
+
+    @torch.no_grad()
+    def naive(state, views):
+        sc = scene(*state)
+        planes = model.encode(sc.images, sc.c2w, sc.K)
+        c2w, K = synth.target_cameras(views)
+        o, d = full_image_rays(c2w, K, size, size)
+        o, d = o.reshape(1, -1, 3), d.reshape(1, -1, 3)
+        out = torch.cat([model.render_naive(planes, o[:, i:i + 4096], d[:, i:i + 4096])
+                         for i in range(0, o.shape[1], 4096)], 1)
+        return out.view(len(views), size, size, 3).clamp(0, 1)
+
+    rows = []
+    for name, render in (("ours", ours), ("naive 64+128", naive)):
+        render(states[0], vps[:1])  # warm up (and build the candidate set's cached rays)
+        render(states[0], vps)
+        _peak_reset()
+        start = time.perf_counter()
+        for state in states:
+            render(state, vps[:1])
+        one = 1000 * (time.perf_counter() - start) / len(states)
+        start = time.perf_counter()
+        preds = [render(state, vps) for state in states]
+        all22 = 1000 * (time.perf_counter() - start) / len(states)
+        true = torch.stack([torch.from_numpy(s[0][targets]).float() / 255 for s in states])
+        rows.append((name, one, all22, psnr(torch.stack(preds), true), _peak_mib()))
+    (_, o1, o22, opsnr, _), (_, n1, n22, npsnr, _) = rows
+    print(f"\nNeRF synthesis, {size}x{size}, from the real view alone, {len(states)} held-out states")
+    print(f"{'renderer':<14} {'ms (1 view)':>12} {'ms/view (22 batched)':>21} {'s (22 views)':>13} {'PSNR':>7} "
+          f"{'peak RSS MiB':>13}")
+    for name, one, all22, p, mem in rows:
+        print(f"{name:<14} {one:>12.1f} {all22 / len(vps):>21.1f} {all22 / 1000:>13.2f} {p:>7.2f} {mem:>13.0f}")
+    print(f"\nspeed-up: {n1 / o1:.1f}x (1 view), {n22 / o22:.1f}x (22 views) (goal >= 5x); PSNR {opsnr - npsnr:+.2f} dB "
+          f"(goal >= 0); 22 views in {o22 / 1000:.2f} s (goal <= 1 s)")

@@ -1,0 +1,226 @@
+"""Train the view synthesizer (a latent-conditioned NeRF) on a multi-view dataset.
+
+Each sample is one time step: a random number of its views (1..max_input_views; the real view
+alone with probability ``real_only``, as at run time) goes through the encoder, and rays of other
+views of the same step are rendered and compared with the true pixels (photometric loss). Half
+of the rays are drawn where the image differs from that viewpoint's mean image: the arm and the
+door, which a blurry mean scene would get wrong.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from viewimag.envs.cameras import rays_through
+from viewimag.envs.dataset import MultiViewDataset
+from viewimag.envs.tasks import ROOM, task_spec
+from viewimag.errors import UserError
+from viewimag.synthesis.metrics import moving_mask
+from viewimag.synthesis.nerf import NerfCheckpoint, NerfConfig, ViewNeRF, full_image_rays, load_model
+
+
+@dataclass
+class NerfTrainConfig:
+    iterations: int = 6000
+    batch_states: int = 8
+    target_views: int = 4
+    rays_per_view: int = 96
+    max_input_views: int = 3
+    real_view: str = "front"  # the view the agent gets at run time
+    real_only: float = 0.5  # probability that the real view alone is the input
+    moving_rays: float = 0.5  # fraction of rays drawn on moving pixels
+    lr: float = 2e-3
+    lr_final: float = 2e-4
+    room_lr_scale: float = 50.0  # the room grid's learning rate relative to lr (grids learn fast)
+    seed: int = 0
+    log_every: int = 50
+    image_every: int = 500
+    checkpoint_every: int = 250
+    model: NerfConfig = field(default_factory=NerfConfig)
+
+
+PRESETS = {
+    # Trains in under an hour on a 2-core CPU.
+    "cpu": NerfTrainConfig(),
+    # The paper-size model for a GPU: finer tri-planes, a wider MLP, more samples and rays.
+    "paper-gpu": NerfTrainConfig(
+        iterations=100_000, batch_states=32, target_views=8, rays_per_view=256, lr=5e-4, lr_final=5e-5,
+        model=NerfConfig(latent_dim=512, plane_res=64, plane_channels=32, hidden=128, workspace_samples=64,
+                         room_samples=48, room_res=(192, 224, 112)),
+    ),
+}
+
+
+def preset(name: str) -> NerfTrainConfig:
+    if name not in PRESETS:
+        raise UserError(f"unknown preset '{name}'; valid: {', '.join(PRESETS)}")
+    return dataclasses.replace(PRESETS[name], model=dataclasses.replace(PRESETS[name].model))
+
+
+class StepData:
+    """All time steps of a dataset in memory: images (N, V, H, W, 3) uint8, cameras per view."""
+
+    def __init__(self, data: MultiViewDataset):
+        images, c2w, K = [], [], []
+        for i in range(len(data)):
+            g = data.group(i)
+            images.append(g["images"][()])
+            c2w.append(np.broadcast_to(g["c2w"][()], (len(images[-1]), *g["c2w"].shape)))
+            K.append(np.broadcast_to(g["intrinsics"][()], (len(images[-1]), *g["intrinsics"].shape)))
+        self.images = torch.from_numpy(np.concatenate(images))
+        self.c2w = torch.from_numpy(np.concatenate(c2w)).float()
+        self.K = torch.from_numpy(np.concatenate(K)).float()
+        self.names = data.viewpoint_names
+        self.mean = self.images.float().mean(0)  # (V, H, W, 3) per-viewpoint mean image
+
+
+def _sample(data: StepData, cfg: NerfTrainConfig, gen: torch.Generator):
+    """One training batch: input views (with a mask), target rays and their true colours."""
+    N, V, H, W, _ = data.images.shape
+    B, P = cfg.batch_states, cfg.rays_per_view
+    M, T = min(cfg.max_input_views, V), min(cfg.target_views, V)
+    steps = torch.randint(N, (B,), generator=gen)
+    views = torch.argsort(torch.rand(B, V, generator=gen), -1)
+    inputs = views[:, :M].clone()
+    count = torch.randint(1, M + 1, (B,), generator=gen)
+    if cfg.real_view in data.names:
+        real = data.names.index(cfg.real_view)
+        alone = torch.rand(B, generator=gen) < cfg.real_only
+        inputs[alone, 0], count[alone] = real, 1
+    mask = torch.arange(M)[None] < count[:, None]
+    targets = views[:, -T:]
+    true = data.images[steps[:, None], targets].float() / 255.0  # (B, T, H, W, 3)
+    moving = moving_mask(true, data.mean[targets] / 255.0).view(B * T, -1)
+    k_moving = int(P * cfg.moving_rays)
+    uniform = torch.randint(H * W, (B, T, P - k_moving), generator=gen)
+    on_moving = torch.multinomial(moving.float() + 1e-3, k_moving, True, generator=gen)
+    pix = torch.cat([uniform, on_moving.view(B, T, -1)], -1)
+    u, v = (pix % W).float() + 0.5, (pix // W).float() + 0.5
+    o, d = rays_through(data.c2w[steps[:, None], targets], data.K[steps[:, None], targets], u, v)
+    rgb = true.view(B, T, -1, 3).gather(2, pix[..., None].expand(-1, -1, -1, 3))
+    return (data.images[steps[:, None], inputs], data.c2w[steps[:, None], inputs], data.K[steps[:, None], inputs],
+            mask, o.reshape(B, -1, 3), d.reshape(B, -1, 3), rgb.reshape(B, -1, 3))
+
+
+def _save(path: Path, blob: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(blob, tmp)
+    os.replace(tmp, path)
+
+
+def _image_grid(model: ViewNeRF, data: StepData, step: int, real: int, views: list[int]) -> np.ndarray:
+    """Rows: true views, then views imagined from the real view alone. (H·2, W·len(views), 3) uint8."""
+    H, W = data.images.shape[2:4]
+    with torch.no_grad():
+        planes = model.encode(data.images[step, None, None, real], data.c2w[step, None, None, real],
+                              data.K[step, None, None, real])
+        o, d = full_image_rays(data.c2w[step, views], data.K[step, views], H, W)
+        pred = model.render(planes.expand(1, -1, -1, -1, -1), o.reshape(1, -1, 3), d.reshape(1, -1, 3))
+    pred = (pred.view(len(views), H, W, 3).clamp(0, 1) * 255).byte()
+    true = data.images[step, views]
+    return torch.cat([torch.cat(list(true), 1), torch.cat(list(pred), 1)], 0).numpy()
+
+
+def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = False, eval_data: str | None = None,
+               log=print) -> Path:
+    out_dir = Path(out)
+    ckpt_path, final_path = out_dir / "checkpoint.pt", out_dir / "nerf.pt"
+    if final_path.exists():
+        raise UserError(f"{out_dir} holds a finished run ({final_path.name}); choose another --out")
+    if ckpt_path.exists() and not resume:
+        raise UserError(f"{out_dir} holds an interrupted run; pass --resume to continue it, or choose another --out")
+    with MultiViewDataset(data_path) as data:
+        spec = task_spec(data.task)
+        cfg.model.workspace, cfg.model.room = spec.workspace, ROOM
+        steps = StepData(data)
+        first = data.episode(0)
+        meta = NerfCheckpoint(cfg.model, data.image_size[0], data.task, data.viewpoints, first.c2w, first.intrinsics,
+                              (steps.mean + 0.5).byte().numpy(), extra={"data": str(data_path)})
+    held = None
+    if eval_data:
+        with MultiViewDataset(eval_data) as ev:
+            if ev.viewpoint_names != steps.names:
+                raise UserError(f"{eval_data}: its viewpoints differ from {data_path}'s")
+            held = StepData(ev)
+
+    torch.manual_seed(cfg.seed)
+    model = ViewNeRF(cfg.model, meta.image_size)
+    grid = [model.room, model.beyond]
+    rest = [p for p in model.parameters() if all(p is not g for g in grid)]
+    opt = torch.optim.Adam([{"params": rest, "scale": 1.0}, {"params": grid, "scale": cfg.room_lr_scale}], lr=cfg.lr)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    start = 0
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if ckpt_path.exists():
+        blob = torch.load(ckpt_path, weights_only=False)
+        if blob["train_config"] != dataclasses.asdict(cfg):
+            raise UserError(f"{ckpt_path}: was trained with another config; resume with the same settings")
+        model.load_state_dict(blob["model"])
+        opt.load_state_dict(blob["optimizer"])
+        gen.set_state(blob["generator"])
+        torch.set_rng_state(blob["torch_rng"])
+        start = blob["iteration"]
+        log(f"train-nerf: resuming at iteration {start}")
+    (out_dir / "config.json").write_text(json.dumps({"data": str(data_path), **dataclasses.asdict(cfg)}, indent=2))
+
+    from torch.utils.tensorboard import SummaryWriter
+
+    writer = SummaryWriter(out_dir / "tb")
+    metrics = (out_dir / "metrics.jsonl").open("a")
+    real = steps.names.index(cfg.real_view) if cfg.real_view in steps.names else 0
+    show = [i for i in range(len(steps.names)) if i != real][:: max(1, (len(steps.names) - 1) // 4)][:4]
+    t0, loss_sum, n = time.perf_counter(), 0.0, 0
+
+    def checkpoint(it: int) -> None:
+        _save(ckpt_path, {"model": model.state_dict(), "optimizer": opt.state_dict(), "generator": gen.get_state(),
+                          "torch_rng": torch.get_rng_state(), "iteration": it,
+                          "train_config": dataclasses.asdict(cfg), "meta": meta.to_dict()})
+
+    for it in range(start, cfg.iterations):
+        frac = it / max(1, cfg.iterations - 1)
+        lr = cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1 + math.cos(math.pi * frac))
+        for group in opt.param_groups:
+            group["lr"] = lr * group["scale"]
+        imgs, c2w, K, mask, o, d, rgb = _sample(steps, cfg, gen)
+        pred = model.render(model.encode(imgs, c2w, K, mask), o, d, jitter=True)
+        loss = torch.nn.functional.mse_loss(pred, rgb)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        loss_sum, n = loss_sum + loss.item(), n + 1
+        done = it + 1
+        if done % cfg.log_every == 0 or done == cfg.iterations:
+            mse = loss_sum / n
+            rate = (done - start) / (time.perf_counter() - t0)
+            row = {"iteration": done, "loss": mse, "psnr": -10 * math.log10(max(mse, 1e-10)),
+                   "lr": opt.param_groups[0]["lr"], "it_per_s": rate}
+            for key in ("loss", "psnr", "lr"):
+                writer.add_scalar(f"train/{key}", row[key], done)
+            metrics.write(json.dumps(row) + "\n")
+            metrics.flush()
+            log(f"  iteration {done}/{cfg.iterations}: loss {mse:.5f} (PSNR {row['psnr']:.2f} dB), "
+                f"{rate:.2f} it/s, ETA {(cfg.iterations - done) / rate / 60:.1f} min")
+            loss_sum, n = 0.0, 0
+        if done % cfg.image_every == 0 or done == cfg.iterations:
+            source = held if held is not None else steps
+            grid = _image_grid(model, source, len(source.images) // 2, real, show)
+            writer.add_image("views/true_vs_imagined", grid, done, dataformats="HWC")
+        if done % cfg.checkpoint_every == 0:
+            checkpoint(done)
+    checkpoint(cfg.iterations)
+    _save(final_path, {"model": model.state_dict(), "meta": meta.to_dict()})
+    writer.close()
+    metrics.close()
+    load_model(final_path)  # the saved model must load back
+    log(f"train-nerf: wrote {final_path}")
+    return final_path

@@ -1,0 +1,424 @@
+"""A latent-conditioned dynamic-scene NeRF (the paper's Appendix B) and its fast renderer.
+
+Encoder Ω: each input view and its camera (pose and intrinsics) is embedded by a CNN and an MLP;
+the embeddings are averaged over views, so any number of views (one, at run time) gives one
+latent z per time step.
+
+Decoder f(z, x, d) → (c, σ): z is decoded once per time step into three axis-aligned feature
+planes over the workspace box (a tri-plane); a point's features are read from the planes and a
+small MLP with positional encodings of x and d gives colour and density. The static room (floor,
+walls, robot pedestal) is a learned dense grid that does not depend on z.
+
+Rendering evaluates the volume-rendering integral C(r) = Σ T_i (1 − exp(−σ_i δ_i)) c_i with
+stratified samples clipped to the workspace box (where the MLP runs) plus stratified samples of
+the cheap room grid. Decoding z once and reusing it for every ray and every candidate viewpoint
+is what makes imagining all N candidates affordable. ``render_naive`` is the textbook renderer
+of the same network (64 coarse + 128 importance samples along the whole ray, the field evaluated
+at every one of them) that the speed benchmark compares against.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from viewimag.envs.cameras import Viewpoint, free_c2w, intrinsics, rays_through
+from viewimag.errors import UserError
+from viewimag.synthesis.base import Scene, Synthesizer, register
+
+Box = tuple[tuple[float, float, float], tuple[float, float, float]]
+
+
+@dataclass
+class NerfConfig:
+    latent_dim: int = 256
+    encoder_depth: int = 32
+    plane_res: int = 32
+    plane_channels: int = 16
+    hidden: int = 64
+    pos_freqs: int = 4
+    dir_freqs: int = 2
+    workspace_samples: int = 32
+    room_samples: int = 32
+    room_res: tuple[int, int, int] = (96, 112, 56)  # x, y, z cells of the static room grid
+    workspace: Box = ((-0.7, -0.8, 0.75), (0.4, 0.45, 1.7))
+    room: Box = ((-2.1, -3.1, -0.05), (3.1, 3.1, 3.05))
+
+
+def positional_encoding(x: torch.Tensor, freqs: int) -> torch.Tensor:
+    scales = 2.0 ** torch.arange(freqs, device=x.device, dtype=x.dtype) * math.pi
+    xs = (x[..., None] * scales).flatten(-2)
+    return torch.cat([x, torch.sin(xs), torch.cos(xs)], -1)
+
+
+def camera_features(c2w: torch.Tensor, K: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """(…, 16): the camera's rotation and position, and its intrinsics relative to the image size."""
+    k = torch.stack([K[..., 0, 0] / width, K[..., 1, 1] / height, K[..., 0, 2] / width, K[..., 1, 2] / height], -1)
+    return torch.cat([c2w[..., :3, :4].flatten(-2), k], -1)
+
+
+def ray_box(o: torch.Tensor, d: torch.Tensor, box: Box) -> tuple[torch.Tensor, torch.Tensor]:
+    """Entry and exit distances of rays through an axis-aligned box (exit < entry: a miss)."""
+    lo, hi = (torch.tensor(b, dtype=o.dtype, device=o.device) for b in box)
+    inv = 1.0 / torch.where(d.abs() < 1e-9, torch.full_like(d, 1e-9), d)
+    t0, t1 = (lo - o) * inv, (hi - o) * inv
+    near = torch.minimum(t0, t1).amax(-1).clamp(min=0.0)
+    far = torch.maximum(t0, t1).amin(-1)
+    return near, far
+
+
+def stratified(near: torch.Tensor, far: torch.Tensor, n: int, jitter: bool) -> torch.Tensor:
+    u = (torch.arange(n, device=near.device, dtype=near.dtype) + 0.5) / n
+    if jitter:
+        u = u + (torch.rand(*near.shape, n, device=near.device, dtype=near.dtype) - 0.5) / n
+    return near[..., None] + (far - near)[..., None] * u
+
+
+class Encoder(nn.Module):
+    """Ω(o¹..ᵛ, K¹..ᵛ) → z: per-view CNN and camera embeddings, averaged over the views given."""
+
+    def __init__(self, cfg: NerfConfig, image_size: int):
+        super().__init__()
+        d = cfg.encoder_depth
+        self.cnn = nn.Sequential(
+            nn.Conv2d(3, d, 4, 2), nn.ReLU(), nn.Conv2d(d, 2 * d, 4, 2), nn.ReLU(),
+            nn.Conv2d(2 * d, 4 * d, 4, 2), nn.ReLU(), nn.Conv2d(4 * d, 8 * d, 4, 2), nn.ReLU(), nn.Flatten(),
+        )
+        with torch.no_grad():
+            flat = self.cnn(torch.zeros(1, 3, image_size, image_size)).shape[1]
+        self.camera = nn.Sequential(nn.Linear(16, 128), nn.ReLU())
+        self.fuse = nn.Sequential(nn.Linear(flat + 128, 512), nn.ReLU(), nn.Linear(512, cfg.latent_dim))
+
+    def forward(self, images: torch.Tensor, cams: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """images (B, V, 3, H, W) in [0, 1], cams (B, V, 16), mask (B, V) of views present → (B, latent)."""
+        B, V = images.shape[:2]
+        feats = self.cnn(images.flatten(0, 1) - 0.5)
+        e = self.fuse(torch.cat([feats, self.camera(cams.flatten(0, 1))], -1)).view(B, V, -1)
+        w = mask.to(e.dtype)[..., None]
+        return (e * w).sum(1) / w.sum(1).clamp(min=1.0)
+
+
+class PlaneDecoder(nn.Module):
+    """z → three feature planes (xy, xz, yz) over the workspace box."""
+
+    def __init__(self, cfg: NerfConfig):
+        super().__init__()
+        self.channels, self.res = cfg.plane_channels, cfg.plane_res
+        ups = int(math.log2(cfg.plane_res // 4))
+        layers: list[nn.Module] = []
+        ch = 128
+        for i in range(ups):
+            out = 3 * cfg.plane_channels if i == ups - 1 else ch
+            layers += [nn.ConvTranspose2d(ch, out, 4, 2, 1)] + ([nn.ReLU()] if i < ups - 1 else [])
+        self.fc = nn.Linear(cfg.latent_dim, 128 * 16)
+        self.up = nn.Sequential(*layers)
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        x = F.relu(self.fc(z)).view(-1, 128, 4, 4)
+        return self.up(x).view(-1, 3, self.channels, self.res, self.res)
+
+
+class ViewNeRF(nn.Module):
+    def __init__(self, cfg: NerfConfig, image_size: int):
+        super().__init__()
+        self.cfg = cfg
+        self.encoder = Encoder(cfg, image_size)
+        self.planes = PlaneDecoder(cfg)
+        in_dim = 3 * cfg.plane_channels + 3 * (1 + 2 * cfg.pos_freqs)
+        self.trunk = nn.Sequential(nn.Linear(in_dim, cfg.hidden), nn.ReLU(), nn.Linear(cfg.hidden, cfg.hidden),
+                                   nn.ReLU())
+        self.sigma = nn.Linear(cfg.hidden, 1)
+        self.color = nn.Sequential(nn.Linear(cfg.hidden + 3 * (1 + 2 * cfg.dir_freqs), cfg.hidden // 2), nn.ReLU(),
+                                   nn.Linear(cfg.hidden // 2, 3))
+        rx, ry, rz = cfg.room_res
+        self.room = nn.Parameter(torch.cat([torch.full((1, 1, rz, ry, rx), -6.0), torch.zeros(1, 3, rz, ry, rx)], 1))
+        self.beyond = nn.Parameter(torch.zeros(3))  # colour of rays that leave the room (never, in practice)
+        for name in ("workspace", "room"):
+            lo, hi = getattr(cfg, name)
+            self.register_buffer(f"{name}_lo", torch.tensor(lo), persistent=False)
+            self.register_buffer(f"{name}_hi", torch.tensor(hi), persistent=False)
+
+    # -- fields -----------------------------------------------------------------------------
+    def workspace_field(self, planes: torch.Tensor, x: torch.Tensor, d: torch.Tensor):
+        """planes (B, 3, C, R, R), x and d (B, P, 3) → σ (B, P), rgb (B, P, 3); zero outside the box."""
+        u = (x - self.workspace_lo) / (self.workspace_hi - self.workspace_lo) * 2 - 1
+        inside = (u.abs() <= 1).all(-1)
+        pairs = (u[..., [0, 1]], u[..., [0, 2]], u[..., [1, 2]])
+        feats = [F.grid_sample(planes[:, i], p[:, None], align_corners=False)[:, :, 0].transpose(1, 2)
+                 for i, p in enumerate(pairs)]
+        h = self.trunk(torch.cat([*feats, positional_encoding(u, self.cfg.pos_freqs)], -1))
+        sigma = F.softplus(self.sigma(h)[..., 0] - 1.0) * inside
+        rgb = torch.sigmoid(self.color(torch.cat([h, positional_encoding(d, self.cfg.dir_freqs)], -1)))
+        return sigma, rgb
+
+    def room_field(self, x: torch.Tensor):
+        """x (B, P, 3) → σ (B, P), rgb (B, P, 3) of the static room; zero inside the workspace box."""
+        u = (x - self.room_lo) / (self.room_hi - self.room_lo) * 2 - 1
+        B, P = x.shape[:2]
+        g = F.grid_sample(self.room, u.reshape(1, 1, 1, B * P, 3), align_corners=True, padding_mode="border")
+        g = g.view(4, B, P)
+        outside = ((x < self.workspace_lo) | (x > self.workspace_hi)).any(-1)
+        return F.softplus(g[0]) * 10.0 * outside, torch.sigmoid(g[1:]).permute(1, 2, 0)
+
+    # -- encoding ---------------------------------------------------------------------------
+    def encode(self, images: torch.Tensor, c2w: torch.Tensor, K: torch.Tensor, mask: torch.Tensor | None = None):
+        """uint8 or float images (B, V, H, W, 3) with their cameras → tri-planes (B, 3, C, R, R)."""
+        imgs = images.permute(0, 1, 4, 2, 3)
+        imgs = imgs.float() / 255.0 if imgs.dtype == torch.uint8 else imgs
+        H, W = images.shape[2:4]
+        if mask is None:
+            mask = torch.ones(images.shape[:2], dtype=torch.bool, device=images.device)
+        z = self.encoder(imgs, camera_features(c2w.float(), K.float(), H, W), mask)
+        return self.planes(z)
+
+    # -- rendering ---------------------------------------------------------------------------
+    # A ray crosses the room, then (maybe) the workspace box, then the room again. The room's
+    # density is zero inside the box, so the three segments composite in order without sorting:
+    # C = C_pre + T_pre · (C_box + T_box · C_post). The room segments do not depend on the state.
+    @staticmethod
+    def _segment(t: torch.Tensor, sigma: torch.Tensor, rgb: torch.Tensor, end: torch.Tensor):
+        """Colour and transmittance through one segment sampled at t (…, S) and ending at ``end``."""
+        delta = torch.cat([t[..., 1:] - t[..., :-1], end[..., None] - t[..., -1:]], -1).clamp(min=0)
+        alpha = 1.0 - torch.exp(-sigma * delta)
+        trans = torch.cumprod(torch.cat([torch.ones_like(alpha[..., :1]), 1.0 - alpha + 1e-10], -1), -1)
+        return ((alpha * trans[..., :-1])[..., None] * rgb).sum(-2), trans[..., -1]
+
+    def _room(self, o, d, near, far, jitter):
+        t = stratified(near, far, self.cfg.room_samples, jitter)
+        x = o[..., None, :] + d[..., None, :] * t[..., None]
+        B, R = o.shape[:2]
+        sigma, rgb = self.room_field(x.reshape(B, -1, 3))
+        return self._segment(t, sigma.view(B, R, -1), rgb.view(B, R, -1, 3), far)
+
+    def room_segments(self, o: torch.Tensor, d: torch.Tensor, jitter: bool = False) -> dict:
+        """The state-independent parts of rays o, d (B, R, 3); reusable for every state."""
+        w_near, w_far = ray_box(o, d, self.cfg.workspace)
+        r_near, r_far = ray_box(o, d, self.cfg.room)
+        hit = w_far > w_near
+        pre_end = torch.where(hit, w_near, r_far)
+        post_start = torch.where(hit, w_far, r_far)
+        c_pre, t_pre = self._room(o, d, r_near, pre_end, jitter)
+        c_post, t_post = self._room(o, d, post_start, r_far, jitter)
+        c_post = c_post + t_post[..., None] * torch.sigmoid(self.beyond)
+        return {"hit": hit, "near": w_near, "far": torch.where(hit, w_far, w_near), "c_pre": c_pre, "t_pre": t_pre,
+                "c_post": c_post}
+
+    @torch.no_grad()
+    def occupancy(self, planes: torch.Tensor, res: int = 32, threshold: float = 0.5) -> torch.Tensor:
+        """(B, res, res, res) bool: cells of the workspace box where the field may have density.
+
+        The density at cell centres is thresholded and dilated by one cell, so that thin parts
+        between centres are kept; rendering then skips the MLP in empty cells.
+        """
+        B = planes.shape[0]
+        c = (torch.arange(res, dtype=torch.float32, device=planes.device) + 0.5) / res
+        grid = torch.stack(torch.meshgrid(c, c, c, indexing="ij"), -1).view(1, -1, 3)
+        x = self.workspace_lo + grid * (self.workspace_hi - self.workspace_lo)
+        sigma, _ = self.workspace_field(planes, x.expand(B, -1, -1), torch.zeros_like(x).expand(B, -1, -1))
+        occ = (sigma > threshold).view(B, 1, res, res, res).float()
+        return F.max_pool3d(occ, 3, 1, 1)[:, 0] > 0
+
+    def render(self, planes: torch.Tensor, o: torch.Tensor, d: torch.Tensor, jitter: bool = False,
+               occupancy: torch.Tensor | None = None, room: dict | None = None) -> torch.Tensor:
+        """Colours (B, R, 3) of rays o, d (B, R, 3) through the scenes that ``planes`` encode.
+
+        ``room``: this ray batch's :meth:`room_segments`, if cached. ``occupancy``: skip the MLP in
+        empty cells (inference).
+        """
+        room = self.room_segments(o, d, jitter) if room is None else room
+        B, R = o.shape[:2]
+        t = stratified(room["near"], room["far"], self.cfg.workspace_samples, jitter)
+        x = (o[..., None, :] + d[..., None, :] * t[..., None]).reshape(B, -1, 3)
+        dirs = d[..., None, :].expand(B, R, t.shape[-1], 3).reshape(B, -1, 3)
+        if occupancy is None:
+            sigma, rgb = self.workspace_field(planes, x, dirs)
+        else:
+            sigma, rgb = self._sparse_workspace(planes, occupancy, x, dirs)
+        c_box, t_box = self._segment(t, sigma.view(B, R, -1) * room["hit"][..., None], rgb.view(B, R, -1, 3),
+                                     room["far"])
+        return room["c_pre"] + room["t_pre"][..., None] * (c_box + t_box[..., None] * room["c_post"])
+
+    def _sparse_workspace(self, planes, occupancy, x, d):
+        B, P = x.shape[:2]
+        res = occupancy.shape[-1]
+        u = (x - self.workspace_lo) / (self.workspace_hi - self.workspace_lo)
+        cell = (u * res).long().clamp(0, res - 1)
+        keep = occupancy[torch.arange(B, device=x.device)[:, None], cell[..., 0], cell[..., 1], cell[..., 2]]
+        sigma, rgb = x.new_zeros(B, P), x.new_zeros(B, P, 3)
+        for b in range(B):
+            idx = keep[b].nonzero()[:, 0]
+            if len(idx):
+                s, c = self.workspace_field(planes[b:b + 1], x[b, idx][None], d[b, idx][None])
+                sigma[b, idx], rgb[b, idx] = s[0], c[0]
+        return sigma, rgb
+
+    def _full_field(self, planes, x, d):
+        B, R, S = x.shape[:3]
+        s_w, c_w = self.workspace_field(planes, x.reshape(B, -1, 3), d[..., None, :].expand_as(x).reshape(B, -1, 3))
+        s_r, c_r = self.room_field(x.reshape(B, -1, 3))
+        x = x.reshape(B, -1, 3)
+        inside = ((x >= self.workspace_lo) & (x <= self.workspace_hi)).all(-1)  # the fields never overlap
+        sigma = torch.where(inside, s_w, s_r)
+        rgb = torch.where(inside[..., None], c_w, c_r)
+        return sigma.view(B, R, S), rgb.view(B, R, S, 3)
+
+    def render_naive(self, planes, o, d, coarse: int = 64, fine: int = 128) -> torch.Tensor:
+        """The textbook renderer of the same field: 64 stratified + 128 importance samples along the
+        whole ray, the network evaluated at every sample."""
+        near, far = ray_box(o, d, self.cfg.room)
+        t_c = stratified(near, far, coarse, jitter=False)
+        x = o[..., None, :] + d[..., None, :] * t_c[..., None]
+        sigma, rgb = self._full_field(planes, x, d)
+        delta = torch.cat([t_c[..., 1:] - t_c[..., :-1], far[..., None] - t_c[..., -1:]], -1)
+        alpha = 1.0 - torch.exp(-sigma * delta)
+        trans = torch.cumprod(torch.cat([torch.ones_like(alpha[..., :1]), 1 - alpha + 1e-10], -1), -1)
+        weights = alpha * trans[..., :-1]
+        # Inverse-CDF sampling of the coarse weights.
+        pdf = weights + 1e-5
+        cdf = torch.cat([torch.zeros_like(pdf[..., :1]), torch.cumsum(pdf / pdf.sum(-1, keepdim=True), -1)], -1)
+        edges = torch.cat([t_c, far[..., None]], -1)
+        u = ((torch.arange(fine, dtype=o.dtype, device=o.device) + 0.5) / fine).expand(*cdf.shape[:-1], fine)
+        idx = torch.searchsorted(cdf.contiguous(), u.contiguous(), right=True).clamp(1, cdf.shape[-1] - 1)
+        c0, c1 = cdf.gather(-1, idx - 1), cdf.gather(-1, idx)
+        b0, b1 = edges.gather(-1, idx - 1), edges.gather(-1, idx)
+        t_f = b0 + (u - c0) / (c1 - c0).clamp(min=1e-6) * (b1 - b0)
+        t = torch.cat([t_c, t_f], -1).sort(-1).values
+        x = o[..., None, :] + d[..., None, :] * t[..., None]
+        sigma, rgb = self._full_field(planes, x, d)
+        color, trans = self._segment(t, sigma, rgb, far)
+        return color + trans[..., None] * torch.sigmoid(self.beyond)
+
+
+def full_image_rays(c2w: torch.Tensor, K: torch.Tensor, height: int, width: int):
+    """Rays through every pixel of each camera: c2w (N, 4, 4), K (N, 3, 3) → o, d (N, H·W, 3)."""
+    v, u = torch.meshgrid(torch.arange(height, dtype=c2w.dtype) + 0.5, torch.arange(width, dtype=c2w.dtype) + 0.5,
+                          indexing="ij")
+    u, v = u.reshape(1, -1).to(c2w.device), v.reshape(1, -1).to(c2w.device)
+    return rays_through(c2w, K, u.expand(c2w.shape[0], -1), v.expand(c2w.shape[0], -1))
+
+
+@dataclass
+class NerfCheckpoint:
+    """Everything a trained NeRF needs at run time, saved beside its weights."""
+
+    config: NerfConfig
+    image_size: int
+    task: str
+    viewpoints: list[Viewpoint]  # the training viewpoints (named cameras resolved via c2w/K below)
+    c2w: np.ndarray  # (V, 4, 4)
+    K: np.ndarray  # (V, 3, 3)
+    mean_images: np.ndarray  # (V, H, W, 3) uint8, the mean training image per viewpoint
+    extra: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["config"] = asdict(self.config)
+        return d
+
+    @staticmethod
+    def from_dict(d: dict) -> NerfCheckpoint:
+        cfg = NerfConfig(**{k: tuple(map(tuple, v)) if k in ("workspace", "room") else
+                            tuple(v) if isinstance(v, list) else v for k, v in d["config"].items()})
+        vps = [Viewpoint(**{**v, "lookat": tuple(v["lookat"])}) for v in d["viewpoints"]]
+        return NerfCheckpoint(cfg, d["image_size"], d["task"], vps, d["c2w"], d["K"], d["mean_images"],
+                              d.get("extra", {}))
+
+
+def load_model(path: str | Path, device: torch.device | str = "cpu") -> tuple[ViewNeRF, NerfCheckpoint]:
+    path = Path(path)
+    if not path.exists():
+        raise UserError(f"{path}: no such NeRF checkpoint")
+    try:
+        blob = torch.load(path, map_location=device, weights_only=False)
+        meta = NerfCheckpoint.from_dict(blob["meta"])
+    except Exception as e:
+        raise UserError(f"{path}: not a readable viewimag NeRF checkpoint ({type(e).__name__}: {e})") from None
+    model = ViewNeRF(meta.config, meta.image_size).to(device)
+    try:
+        model.load_state_dict(blob["model"])
+    except RuntimeError as e:
+        first = str(e).strip().splitlines()
+        raise UserError(f"{path}: weights do not fit this architecture ({first[0] if first else e})") from None
+    model.eval()
+    return model, meta
+
+
+@register("nerf")
+class NerfSynthesizer(Synthesizer):
+    """Imagines views with a trained :class:`ViewNeRF` (``config.checkpoint``)."""
+
+    def __init__(self, config, device="cpu"):
+        super().__init__(config, device)
+        if not config.checkpoint:
+            raise UserError("the nerf synthesizer needs a checkpoint (synthesis.checkpoint=PATH)")
+        self.model, self.meta = load_model(config.checkpoint, self.device)
+        self._known = {v.name: (c, k) for v, c, k in zip(self.meta.viewpoints, self.meta.c2w, self.meta.K,
+                                                       strict=True)}
+        self.chunk = int(config.options.get("chunk", 16384))  # rays per forward pass
+        self._rays: dict[tuple[Viewpoint, ...], tuple] = {}  # target set → rays and their room segments
+
+    def target_cameras(self, targets: list[Viewpoint]) -> tuple[torch.Tensor, torch.Tensor]:
+        size = self.meta.image_size
+        c2w, K = [], []
+        for vp in targets:
+            if vp.is_free:
+                self._check_range(vp)
+                c2w.append(free_c2w(vp.lookat, vp.distance, vp.azimuth, vp.elevation))
+                K.append(intrinsics(vp.fovy, size, size))
+            elif vp.name in self._known:
+                c2w.append(self._known[vp.name][0])
+                K.append(self._known[vp.name][1])
+            else:
+                raise UserError(f"camera '{vp.camera}' was not among the NeRF's training views; "
+                                "give free viewpoints or named cameras it was trained on")
+        as_t = lambda a: torch.tensor(np.array(a), dtype=torch.float32, device=self.device)  # noqa: E731
+        return as_t(c2w), as_t(K)
+
+    def _check_range(self, vp: Viewpoint) -> None:
+        free = [v for v in self.meta.viewpoints if v.is_free]
+        if not free:
+            return
+        dist = [v.distance for v in free]
+        elev = [v.elevation for v in free]
+        lo, hi = self.meta.config.workspace
+        inside = all(lo[i] <= vp.lookat[i] <= hi[i] for i in range(3))
+        if not (min(dist) * 0.8 <= vp.distance <= max(dist) * 1.25 and min(elev) - 10 <= vp.elevation <= max(elev) + 10
+                and inside):
+            warnings.warn(f"viewpoint '{vp.name}' lies outside the range the NeRF was trained on "
+                          f"(distance {min(dist):.2f}-{max(dist):.2f}, elevation {min(elev):.0f}-{max(elev):.0f}); "
+                          "expect a poor image", stacklevel=3)
+
+    @torch.no_grad()
+    def synthesize(self, scene: Scene, targets: list[Viewpoint]) -> torch.Tensor:
+        size = self.meta.image_size
+        if tuple(scene.images.shape[2:4]) != (size, size):
+            raise ValueError(f"the NeRF was trained on {size}x{size} images, got {tuple(scene.images.shape[2:4])}")
+        planes = self.model.encode(scene.images.to(self.device), scene.c2w.to(self.device), scene.K.to(self.device))
+        o, d, room = self.rays(targets)
+        B, N = planes.shape[0], len(targets)
+        occ = self.model.occupancy(planes)
+        out = []
+        for i in range(0, o.shape[1], self.chunk):
+            c = slice(i, i + self.chunk)
+            segs = {k: v[:, c].expand(B, *v[:, c].shape[1:]) for k, v in room.items()}
+            out.append(self.model.render(planes, o[:, c].expand(B, -1, -1), d[:, c].expand(B, -1, -1),
+                                         occupancy=occ, room=segs))
+        return (torch.cat(out, 1).view(B, N, size, size, 3).clamp(0, 1) * 255 + 0.5).to(torch.uint8)
+
+    def rays(self, targets: list[Viewpoint]):
+        """Rays through every pixel of the targets and their room segments, computed once per target set."""
+        key = tuple(targets)
+        if key not in self._rays:
+            size = self.meta.image_size
+            c2w, K = self.target_cameras(targets)
+            o, d = full_image_rays(c2w, K, size, size)
+            o, d = o.reshape(1, -1, 3), d.reshape(1, -1, 3)
+            self._rays = {key: (o, d, self.model.room_segments(o, d))}  # keep the latest set only
+        return self._rays[key]
