@@ -18,7 +18,15 @@ from viewimag.synthesis.base import SynthesisConfig
 from viewimag.synthesis.metrics import psnr, ssim
 from viewimag.synthesis.nerf import NerfConfig, ViewNeRF, load_model, ray_box
 
-FREE = [Viewpoint("a", None, (-0.15, -0.2, 1.0), 1.5, 120.0, -30.0), Viewpoint("b", None, (-0.1, -0.2, 1.0), 1.4, 230.0, -50.0)]
+FREE = [Viewpoint("a", None, (-0.15, -0.2, 1.0), 1.5, 120.0, -30.0),
+        Viewpoint("b", None, (-0.1, -0.2, 1.0), 1.4, 230.0, -50.0)]
+
+
+def front_scene(g, steps: int, with_state: bool = False) -> Scene:
+    """The first ``steps`` steps of a dataset episode, seen from its first (front) view alone."""
+    cam = [torch.from_numpy(g[k][()][None, :1]).float().expand(steps, -1, -1, -1) for k in ("c2w", "intrinsics")]
+    extra = (g["states"][:steps], [str(g.attrs["model_xml"])] * steps) if with_state else ()
+    return Scene(torch.from_numpy(g["images"][:steps, :1]), *cam, *extra)
 
 
 class Mirror(Synthesizer):
@@ -66,10 +74,7 @@ def test_oracle_reproduces_the_recorded_views(small_data):
     oracle = make_synthesizer(SynthesisConfig("oracle"))
     with MultiViewDataset(small_data) as data:
         g = data.group(1)
-        scene = Scene(torch.from_numpy(g["images"][:3, :1]), torch.from_numpy(g["c2w"][()][None, :1]).expand(3, -1, -1, -1),
-                      torch.from_numpy(g["intrinsics"][()][None, :1]).expand(3, -1, -1, -1), g["states"][:3],
-                      [str(g.attrs["model_xml"])] * 3)
-        out = oracle.synthesize(scene, data.viewpoints[1:])
+        out = oracle.synthesize(front_scene(g, 3, with_state=True), data.viewpoints[1:])
         assert out.dtype == torch.uint8 and out.shape == (3, 2, 64, 64, 3)
         np.testing.assert_array_equal(out.numpy(), g["images"][:3, 1:])
 
@@ -146,8 +151,7 @@ def test_nerf_learns_and_checkpoints(small_data, tmp_path):
     synth = make_synthesizer(SynthesisConfig("nerf", str(out / "nerf.pt")))
     with MultiViewDataset(small_data) as data:
         g = data.group(0)
-        scene = Scene(torch.from_numpy(g["images"][:2, :1]), torch.from_numpy(g["c2w"][()][None, :1]).expand(2, -1, -1, -1),
-                      torch.from_numpy(g["intrinsics"][()][None, :1]).expand(2, -1, -1, -1))
+        scene = front_scene(g, 2)
         imagined = synth.synthesize(scene, data.viewpoints)
         assert imagined.shape == (2, 3, 64, 64, 3)
         true = torch.from_numpy(g["images"][:2]).float() / 255

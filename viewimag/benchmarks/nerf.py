@@ -84,6 +84,8 @@ def main(args: argparse.Namespace) -> None:
     print(f"{'renderer':<14} {'ms (1 view)':>12} {'ms/view (22 batched)':>21} {'s (22 views)':>13} {'PSNR':>7} "
           f"{'peak RSS MiB':>13}")
     for name, one, all22, p, mem in rows:
-        print(f"{name:<14} {one:>12.1f} {all22 / len(vps):>21.1f} {all22 / 1000:>13.2f} {p:>7.2f} {mem:>13.0f}")
-    print(f"\nspeed-up: {n1 / o1:.1f}x (1 view), {n22 / o22:.1f}x (22 views) (goal >= 5x); PSNR {opsnr - npsnr:+.2f} dB "
+        per_view = all22 / len(vps)
+        print(f"{name:<14} {one:>12.1f} {per_view:>21.1f} {all22 / 1000:>13.2f} {p:>7.2f} {mem:>13.0f}")
+    print(f"\nspeed-up: {n1 / o1:.1f}x (1 view), {n22 / o22:.1f}x (22 views) (goal >= 5x); "
+          f"PSNR {opsnr - npsnr:+.2f} dB "
           f"(goal >= 0); 22 views in {o22 / 1000:.2f} s (goal <= 1 s)")

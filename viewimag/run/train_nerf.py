@@ -30,7 +30,7 @@ from viewimag.synthesis.nerf import NerfCheckpoint, NerfConfig, ViewNeRF, full_i
 
 @dataclass
 class NerfTrainConfig:
-    iterations: int = 6000
+    iterations: int = 3500
     batch_states: int = 8
     target_views: int = 4
     rays_per_view: int = 96
