@@ -262,10 +262,3 @@ class ViewEnv:
             self._renderer.close()
             self._renderer = None
         self._env.close()
-
-
-def make_env(config: EnvConfig | None = None, **overrides) -> ViewEnv:
-    config = config or EnvConfig()
-    for key, value in overrides.items():
-        setattr(config, key, value)
-    return ViewEnv(config)
