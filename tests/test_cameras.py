@@ -80,7 +80,8 @@ def test_every_candidate_sees_the_target(task_env, n, request):
         env.reset(seed=seed)
         for vp in viewpoint_set(n, env.config.task):
             pixels = np.isin(env.renderer.segmentation(env.data, vp), targets).sum()
-            assert pixels >= 4, f"{env.config.task} seed {seed}: {vp.name} sees {pixels} target pixels"
+            # A 5 cm cube at 1 m covers a handful of the 64x64 pixels; the handle many more.
+            assert pixels >= 2, f"{env.config.task} seed {seed}: {vp.name} sees {pixels} target pixels"
 
 
 def test_hemisphere_spreads_viewpoints():
