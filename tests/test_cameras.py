@@ -80,7 +80,7 @@ def test_every_candidate_sees_the_target(task_env, n, request):
         env.reset(seed=seed)
         for vp in viewpoint_set(n, env.config.task):
             pixels = np.isin(env.renderer.segmentation(env.data, vp), targets).sum()
-            # A 5 cm cube at 1 m covers a handful of the 64x64 pixels; the handle many more.
+            # A 4 cm cube at 1 m covers a handful of the 64x64 pixels; the handle many more.
             assert pixels >= 2, f"{env.config.task} seed {seed}: {vp.name} sees {pixels} target pixels"
 
 

@@ -111,19 +111,19 @@ def test_volume_rendering_integral_by_hand():
 def test_occupancy_skipping_changes_nothing_but_speed():
     torch.manual_seed(0)
     model = ViewNeRF(NerfConfig(plane_res=16, room_res=(16, 16, 8)), 64).eval()
-    planes = model.encode(torch.randint(0, 255, (1, 1, 64, 64, 3), dtype=torch.uint8), torch.eye(4)[None, None],
+    latent = model.encode(torch.randint(0, 255, (1, 1, 64, 64, 3), dtype=torch.uint8), torch.eye(4)[None, None],
                           torch.tensor(intrinsics(45, 64, 64), dtype=torch.float32)[None, None])
     o = torch.tensor([[1.2, -0.2, 1.4]]).expand(1, 256, 3)
     d = torch.nn.functional.normalize(torch.randn(1, 256, 3) * 0.2 + torch.tensor([-1.0, 0.0, -0.3]), dim=-1)
-    dense = model.render(planes, o, d)
-    everywhere = model.occupancy(planes, threshold=-1.0)
+    dense = model.render(latent, o, d)
+    everywhere = model.occupancy(latent, threshold=-1.0)
     assert everywhere.all()
-    torch.testing.assert_close(model.render(planes, o, d, occupancy=everywhere), dense)
+    torch.testing.assert_close(model.render(latent, o, d, occupancy=everywhere), dense)
     with torch.no_grad():
         model.sigma.bias.fill_(-30.0)  # an empty workspace: nothing is occupied, nothing is lost
-    empty = model.occupancy(planes)
+    empty = model.occupancy(latent)
     assert not empty.any()
-    torch.testing.assert_close(model.render(planes, o, d, occupancy=empty), model.render(planes, o, d))
+    torch.testing.assert_close(model.render(latent, o, d, occupancy=empty), model.render(latent, o, d))
 
 
 def test_metrics_by_hand():

@@ -57,11 +57,11 @@ def main(args: argparse.Namespace) -> None:
     @torch.no_grad()
     def naive(state, views):
         sc = scene(*state)
-        planes = model.encode(sc.images, sc.c2w, sc.K)
+        latent = model.encode(sc.images, sc.c2w, sc.K)
         c2w, K = synth.target_cameras(views)
         o, d = full_image_rays(c2w, K, size, size)
         o, d = o.reshape(1, -1, 3), d.reshape(1, -1, 3)
-        out = torch.cat([model.render_naive(planes, o[:, i:i + 4096], d[:, i:i + 4096])
+        out = torch.cat([model.render_naive(latent, o[:, i:i + 4096], d[:, i:i + 4096])
                          for i in range(0, o.shape[1], 4096)], 1)
         return out.view(len(views), size, size, 3).clamp(0, 1)
 

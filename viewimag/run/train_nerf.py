@@ -121,10 +121,10 @@ def _image_grid(model: ViewNeRF, data: StepData, step: int, real: int, views: li
     """Rows: true views, then views imagined from the real view alone. (H·2, W·len(views), 3) uint8."""
     H, W = data.images.shape[2:4]
     with torch.no_grad():
-        planes = model.encode(data.images[step, None, None, real], data.c2w[step, None, None, real],
+        latent = model.encode(data.images[step, None, None, real], data.c2w[step, None, None, real],
                               data.K[step, None, None, real])
         o, d = full_image_rays(data.c2w[step, views], data.K[step, views], H, W)
-        pred = model.render(planes.expand(1, -1, -1, -1, -1), o.reshape(1, -1, 3), d.reshape(1, -1, 3))
+        pred = model.render(latent, o.reshape(1, -1, 3), d.reshape(1, -1, 3))
     pred = (pred.view(len(views), H, W, 3).clamp(0, 1) * 255).byte()
     true = data.images[step, views]
     return torch.cat([torch.cat(list(true), 1), torch.cat(list(pred), 1)], 0).numpy()

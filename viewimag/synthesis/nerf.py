@@ -5,8 +5,9 @@ the embeddings are averaged over views, so any number of views (one, at run time
 latent z per time step.
 
 Decoder f(z, x, d) → (c, σ): z is decoded once per time step into three axis-aligned feature
-planes over the workspace box (a tri-plane); a point's features are read from the planes and a
-small MLP with positional encodings of x and d gives colour and density. The static room (floor,
+planes over the workspace box (a tri-plane); a point's features are read from the planes, and
+(optionally, ``pixel_channels``) from the input views' feature maps where the point projects,
+and a small MLP with positional encodings of x and d gives colour and density. The static room (floor,
 walls, robot pedestal) is a learned dense grid that does not depend on z.
 
 Rendering evaluates the volume-rendering integral C(r) = Σ T_i (1 − exp(−σ_i δ_i)) c_i with
@@ -23,6 +24,7 @@ import math
 import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -48,6 +50,7 @@ class NerfConfig:
     workspace_samples: int = 32
     room_samples: int = 32
     room_res: tuple[int, int, int] = (96, 112, 56)  # x, y, z cells of the static room grid
+    pixel_channels: int = 16  # pixel-aligned features read from the input views (0: none)
     workspace: Box = ((-0.7, -0.8, 0.75), (0.4, 0.45, 1.7))
     room: Box = ((-2.1, -3.1, -0.05), (3.1, 3.1, 3.05))
 
@@ -79,6 +82,21 @@ def stratified(near: torch.Tensor, far: torch.Tensor, n: int, jitter: bool) -> t
     if jitter:
         u = u + (torch.rand(*near.shape, n, device=near.device, dtype=near.dtype) - 0.5) / n
     return near[..., None] + (far - near)[..., None] * u
+
+
+class Latent(NamedTuple):
+    """One step's encoding: the tri-plane decoded from z, and the input views' pixel features."""
+
+    planes: torch.Tensor  # (B, 3, C, R, R)
+    pixels: torch.Tensor | None  # (B, V, C', h, w) feature maps of the input views
+    w2c: torch.Tensor  # (B, V, 4, 4)
+    K: torch.Tensor  # (B, V, 3, 3)
+    mask: torch.Tensor  # (B, V) views present
+    size: tuple[int, int]  # (H, W) of the input images
+
+    def select(self, b: int) -> Latent:
+        return Latent(self.planes[b:b + 1], None if self.pixels is None else self.pixels[b:b + 1],
+                      self.w2c[b:b + 1], self.K[b:b + 1], self.mask[b:b + 1], self.size)
 
 
 class Encoder(nn.Module):
@@ -131,7 +149,10 @@ class ViewNeRF(nn.Module):
         self.cfg = cfg
         self.encoder = Encoder(cfg, image_size)
         self.planes = PlaneDecoder(cfg)
-        in_dim = 3 * cfg.plane_channels + 3 * (1 + 2 * cfg.pos_freqs)
+        c = cfg.pixel_channels
+        self.pixel_cnn = nn.Sequential(nn.Conv2d(3, c, 3, 1, 1), nn.ReLU(), nn.Conv2d(c, c, 4, 2, 1), nn.ReLU(),
+                                       nn.Conv2d(c, c, 3, 1, 1)) if c else None
+        in_dim = 3 * cfg.plane_channels + c + 3 * (1 + 2 * cfg.pos_freqs)
         self.trunk = nn.Sequential(nn.Linear(in_dim, cfg.hidden), nn.ReLU(), nn.Linear(cfg.hidden, cfg.hidden),
                                    nn.ReLU())
         self.sigma = nn.Linear(cfg.hidden, 1)
@@ -146,13 +167,30 @@ class ViewNeRF(nn.Module):
             self.register_buffer(f"{name}_hi", torch.tensor(hi), persistent=False)
 
     # -- fields -----------------------------------------------------------------------------
-    def workspace_field(self, planes: torch.Tensor, x: torch.Tensor, d: torch.Tensor):
-        """planes (B, 3, C, R, R), x and d (B, P, 3) → σ (B, P), rgb (B, P, 3); zero outside the box."""
+    def pixel_features(self, latent: Latent, x: torch.Tensor) -> torch.Tensor:
+        """(B, P, C'): the input views' features where x projects, averaged over the views that see it."""
+        xc = x[:, None] @ latent.w2c[..., :3, :3].transpose(-1, -2) + latent.w2c[..., None, :3, 3]  # (B, V, P, 3)
+        depth = -xc[..., 2]
+        K, (H, W) = latent.K, latent.size
+        u = K[..., 0, 0, None] * xc[..., 0] / depth.clamp(min=1e-4) + K[..., 0, 2, None]
+        v = K[..., 1, 2, None] - K[..., 1, 1, None] * xc[..., 1] / depth.clamp(min=1e-4)
+        grid = torch.stack([u / W * 2 - 1, v / H * 2 - 1], -1)  # (B, V, P, 2), pixel centres at +0.5
+        seen = (depth > 0) & (grid.abs() <= 1).all(-1) & latent.mask[..., None]
+        B, V = latent.pixels.shape[:2]
+        f = F.grid_sample(latent.pixels.flatten(0, 1), grid.flatten(0, 1)[:, None], align_corners=False)
+        f = f[:, :, 0].view(B, V, -1, x.shape[1]).permute(0, 1, 3, 2)  # (B, V, P, C')
+        w = seen[..., None].to(f.dtype)
+        return (f * w).sum(1) / w.sum(1).clamp(min=1.0)
+
+    def workspace_field(self, latent: Latent, x: torch.Tensor, d: torch.Tensor):
+        """x and d (B, P, 3) → σ (B, P), rgb (B, P, 3) of the scenes ``latent`` encodes; zero outside the box."""
         u = (x - self.workspace_lo) / (self.workspace_hi - self.workspace_lo) * 2 - 1
         inside = (u.abs() <= 1).all(-1)
         pairs = (u[..., [0, 1]], u[..., [0, 2]], u[..., [1, 2]])
-        feats = [F.grid_sample(planes[:, i], p[:, None], align_corners=False)[:, :, 0].transpose(1, 2)
+        feats = [F.grid_sample(latent.planes[:, i], p[:, None], align_corners=False)[:, :, 0].transpose(1, 2)
                  for i, p in enumerate(pairs)]
+        if latent.pixels is not None:
+            feats.append(self.pixel_features(latent, x))
         h = self.trunk(torch.cat([*feats, positional_encoding(u, self.cfg.pos_freqs)], -1))
         sigma = F.softplus(self.sigma(h)[..., 0] - 1.0) * inside
         rgb = torch.sigmoid(self.color(torch.cat([h, positional_encoding(d, self.cfg.dir_freqs)], -1)))
@@ -168,15 +206,21 @@ class ViewNeRF(nn.Module):
         return F.softplus(g[0]) * 10.0 * outside, torch.sigmoid(g[1:]).permute(1, 2, 0)
 
     # -- encoding ---------------------------------------------------------------------------
-    def encode(self, images: torch.Tensor, c2w: torch.Tensor, K: torch.Tensor, mask: torch.Tensor | None = None):
-        """uint8 or float images (B, V, H, W, 3) with their cameras → tri-planes (B, 3, C, R, R)."""
+    def encode(self, images: torch.Tensor, c2w: torch.Tensor, K: torch.Tensor,
+               mask: torch.Tensor | None = None) -> Latent:
+        """uint8 or float images (B, V, H, W, 3) with their cameras → the steps' :class:`Latent`."""
         imgs = images.permute(0, 1, 4, 2, 3)
         imgs = imgs.float() / 255.0 if imgs.dtype == torch.uint8 else imgs
-        H, W = images.shape[2:4]
+        B, V, _, H, W = imgs.shape
         if mask is None:
             mask = torch.ones(images.shape[:2], dtype=torch.bool, device=images.device)
-        z = self.encoder(imgs, camera_features(c2w.float(), K.float(), H, W), mask)
-        return self.planes(z)
+        c2w, K = c2w.float(), K.float()
+        z = self.encoder(imgs, camera_features(c2w, K, H, W), mask)
+        pixels = None
+        if self.pixel_cnn is not None:
+            pixels = self.pixel_cnn(imgs.flatten(0, 1) - 0.5)
+            pixels = pixels.view(B, V, *pixels.shape[1:])
+        return Latent(self.planes(z), pixels, torch.linalg.inv(c2w), K, mask, (H, W))
 
     # -- rendering ---------------------------------------------------------------------------
     # A ray crosses the room, then (maybe) the workspace box, then the room again. The room's
@@ -211,23 +255,23 @@ class ViewNeRF(nn.Module):
                 "c_post": c_post}
 
     @torch.no_grad()
-    def occupancy(self, planes: torch.Tensor, res: int = 32, threshold: float = 0.5) -> torch.Tensor:
+    def occupancy(self, latent: Latent, res: int = 32, threshold: float = 0.5) -> torch.Tensor:
         """(B, res, res, res) bool: cells of the workspace box where the field may have density.
 
         The density at cell centres is thresholded and dilated by one cell, so that thin parts
         between centres are kept; rendering then skips the MLP in empty cells.
         """
-        B = planes.shape[0]
-        c = (torch.arange(res, dtype=torch.float32, device=planes.device) + 0.5) / res
+        B = latent.planes.shape[0]
+        c = (torch.arange(res, dtype=torch.float32, device=latent.planes.device) + 0.5) / res
         grid = torch.stack(torch.meshgrid(c, c, c, indexing="ij"), -1).view(1, -1, 3)
         x = self.workspace_lo + grid * (self.workspace_hi - self.workspace_lo)
-        sigma, _ = self.workspace_field(planes, x.expand(B, -1, -1), torch.zeros_like(x).expand(B, -1, -1))
+        sigma, _ = self.workspace_field(latent, x.expand(B, -1, -1), torch.zeros_like(x).expand(B, -1, -1))
         occ = (sigma > threshold).view(B, 1, res, res, res).float()
         return F.max_pool3d(occ, 3, 1, 1)[:, 0] > 0
 
-    def render(self, planes: torch.Tensor, o: torch.Tensor, d: torch.Tensor, jitter: bool = False,
+    def render(self, latent: Latent, o: torch.Tensor, d: torch.Tensor, jitter: bool = False,
                occupancy: torch.Tensor | None = None, room: dict | None = None) -> torch.Tensor:
-        """Colours (B, R, 3) of rays o, d (B, R, 3) through the scenes that ``planes`` encode.
+        """Colours (B, R, 3) of rays o, d (B, R, 3) through the scenes that ``latent`` encodes.
 
         ``room``: this ray batch's :meth:`room_segments`, if cached. ``occupancy``: skip the MLP in
         empty cells (inference).
@@ -238,14 +282,14 @@ class ViewNeRF(nn.Module):
         x = (o[..., None, :] + d[..., None, :] * t[..., None]).reshape(B, -1, 3)
         dirs = d[..., None, :].expand(B, R, t.shape[-1], 3).reshape(B, -1, 3)
         if occupancy is None:
-            sigma, rgb = self.workspace_field(planes, x, dirs)
+            sigma, rgb = self.workspace_field(latent, x, dirs)
         else:
-            sigma, rgb = self._sparse_workspace(planes, occupancy, x, dirs)
+            sigma, rgb = self._sparse_workspace(latent, occupancy, x, dirs)
         c_box, t_box = self._segment(t, sigma.view(B, R, -1) * room["hit"][..., None], rgb.view(B, R, -1, 3),
                                      room["far"])
         return room["c_pre"] + room["t_pre"][..., None] * (c_box + t_box[..., None] * room["c_post"])
 
-    def _sparse_workspace(self, planes, occupancy, x, d):
+    def _sparse_workspace(self, latent: Latent, occupancy, x, d):
         B, P = x.shape[:2]
         res = occupancy.shape[-1]
         u = (x - self.workspace_lo) / (self.workspace_hi - self.workspace_lo)
@@ -255,13 +299,13 @@ class ViewNeRF(nn.Module):
         for b in range(B):
             idx = keep[b].nonzero()[:, 0]
             if len(idx):
-                s, c = self.workspace_field(planes[b:b + 1], x[b, idx][None], d[b, idx][None])
+                s, c = self.workspace_field(latent.select(b), x[b, idx][None], d[b, idx][None])
                 sigma[b, idx], rgb[b, idx] = s[0], c[0]
         return sigma, rgb
 
-    def _full_field(self, planes, x, d):
+    def _full_field(self, latent: Latent, x, d):
         B, R, S = x.shape[:3]
-        s_w, c_w = self.workspace_field(planes, x.reshape(B, -1, 3), d[..., None, :].expand_as(x).reshape(B, -1, 3))
+        s_w, c_w = self.workspace_field(latent, x.reshape(B, -1, 3), d[..., None, :].expand_as(x).reshape(B, -1, 3))
         s_r, c_r = self.room_field(x.reshape(B, -1, 3))
         x = x.reshape(B, -1, 3)
         inside = ((x >= self.workspace_lo) & (x <= self.workspace_hi)).all(-1)  # the fields never overlap
@@ -269,13 +313,13 @@ class ViewNeRF(nn.Module):
         rgb = torch.where(inside[..., None], c_w, c_r)
         return sigma.view(B, R, S), rgb.view(B, R, S, 3)
 
-    def render_naive(self, planes, o, d, coarse: int = 64, fine: int = 128) -> torch.Tensor:
+    def render_naive(self, latent: Latent, o, d, coarse: int = 64, fine: int = 128) -> torch.Tensor:
         """The textbook renderer of the same field: 64 stratified + 128 importance samples along the
         whole ray, the network evaluated at every sample."""
         near, far = ray_box(o, d, self.cfg.room)
         t_c = stratified(near, far, coarse, jitter=False)
         x = o[..., None, :] + d[..., None, :] * t_c[..., None]
-        sigma, rgb = self._full_field(planes, x, d)
+        sigma, rgb = self._full_field(latent, x, d)
         delta = torch.cat([t_c[..., 1:] - t_c[..., :-1], far[..., None] - t_c[..., -1:]], -1)
         alpha = 1.0 - torch.exp(-sigma * delta)
         trans = torch.cumprod(torch.cat([torch.ones_like(alpha[..., :1]), 1 - alpha + 1e-10], -1), -1)
@@ -291,7 +335,7 @@ class ViewNeRF(nn.Module):
         t_f = b0 + (u - c0) / (c1 - c0).clamp(min=1e-6) * (b1 - b0)
         t = torch.cat([t_c, t_f], -1).sort(-1).values
         x = o[..., None, :] + d[..., None, :] * t[..., None]
-        sigma, rgb = self._full_field(planes, x, d)
+        sigma, rgb = self._full_field(latent, x, d)
         color, trans = self._segment(t, sigma, rgb, far)
         return color + trans[..., None] * torch.sigmoid(self.beyond)
 
@@ -400,15 +444,15 @@ class NerfSynthesizer(Synthesizer):
         size = self.meta.image_size
         if tuple(scene.images.shape[2:4]) != (size, size):
             raise ValueError(f"the NeRF was trained on {size}x{size} images, got {tuple(scene.images.shape[2:4])}")
-        planes = self.model.encode(scene.images.to(self.device), scene.c2w.to(self.device), scene.K.to(self.device))
+        latent = self.model.encode(scene.images.to(self.device), scene.c2w.to(self.device), scene.K.to(self.device))
         o, d, room = self.rays(targets)
-        B, N = planes.shape[0], len(targets)
-        occ = self.model.occupancy(planes)
+        B, N = latent.planes.shape[0], len(targets)
+        occ = self.model.occupancy(latent)
         out = []
         for i in range(0, o.shape[1], self.chunk):
             c = slice(i, i + self.chunk)
             segs = {k: v[:, c].expand(B, *v[:, c].shape[1:]) for k, v in room.items()}
-            out.append(self.model.render(planes, o[:, c].expand(B, -1, -1), d[:, c].expand(B, -1, -1),
+            out.append(self.model.render(latent, o[:, c].expand(B, -1, -1), d[:, c].expand(B, -1, -1),
                                          occupancy=occ, room=segs))
         return (torch.cat(out, 1).view(B, N, size, size, 3).clamp(0, 1) * 255 + 0.5).to(torch.uint8)
 
