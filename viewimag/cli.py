@@ -139,11 +139,41 @@ def cmd_nerf_figure(args: argparse.Namespace) -> None:
     print(true_vs_imagined_figure(rows, [names[i] for i in picks], args.out, title))
 
 
+def cmd_train(args: argparse.Namespace) -> None:
+    from viewimag.config import apply_overrides
+    from viewimag.run.train import preset, train
+
+    cfg = apply_overrides(preset(args.preset), args.overrides)
+    run = args.run or f"runs/{args.preset}-seed{cfg.seed}"
+    try:
+        out = train(run, cfg, log=lambda line: print(line, flush=True))
+    except KeyboardInterrupt:
+        print(f"viewimag train: interrupted; the same command resumes {run} from its last episode", file=sys.stderr)
+        sys.exit(130)
+    print(f"viewimag train: done; curve {out}/returns.png, logs {out}/metrics.jsonl and {out}/tb")
+
+
+def cmd_eval(args: argparse.Namespace) -> None:
+    import json
+    from pathlib import Path
+
+    from viewimag.run.train import evaluate
+
+    if args.episodes <= 0:
+        raise UserError(f"--episodes {args.episodes}: must be positive")
+    result = evaluate(args.run, args.episodes, log=lambda line: print(line, flush=True))
+    out = Path(args.out or Path(args.run) / "eval.json")
+    out.write_text(json.dumps(result, indent=2))
+    print(f"return {result['return_mean']:.1f} ± {result['return_std']:.1f}, success {result['success_rate']:.0%} "
+          f"over {args.episodes} episodes at env step {result['env_steps']:,}; {out}")
+
+
 def cmd_bench(args: argparse.Namespace) -> None:
+    from viewimag.benchmarks import agent as bench_agent
     from viewimag.benchmarks import env as bench_env
     from viewimag.benchmarks import nerf as bench_nerf
 
-    {"env": bench_env.main, "nerf": bench_nerf.main}[args.what](args)
+    {"env": bench_env.main, "nerf": bench_nerf.main, "agent": bench_agent.main}[args.what](args)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -192,9 +222,23 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--views", help="four viewpoint names (default: spread over the set)")
         p.set_defaults(func=func)
 
+    p = sub.add_parser("train", help="train a DreamerV1 agent (the single- and multi-view baselines)")
+    p.add_argument("--preset", required=True, help="e.g. lift-single-front-cpu, door-multi-front-side")
+    p.add_argument("--run", help="run directory (default: runs/<preset>-seed<seed>); an existing one resumes")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="e.g. seed=1 steps=50000 agent.precision=bf16")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("eval", help="test return and success of a training run's checkpoint")
+    p.add_argument("--run", required=True, help="run directory of viewimag train")
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--out", help="results .json (default: <run>/eval.json)")
+    p.set_defaults(func=cmd_eval)
+
     p = sub.add_parser("bench", help="benchmarks that print a table against a baseline run alongside")
-    p.add_argument("what", choices=["env", "nerf"])
-    p.add_argument("--steps", type=int, default=100, help="env: environment steps per measurement")
+    p.add_argument("what", choices=["env", "nerf", "agent"])
+    p.add_argument("--steps", type=int, default=100, help="env, agent: environment steps per measurement")
+    p.add_argument("--updates", type=int, default=5, help="agent: CPU-size updates timed per precision")
+    p.add_argument("--paper-updates", type=int, default=2, help="agent: paper-size updates timed per precision")
     p.add_argument("--episodes", type=int, default=4, help="env: episodes per parallel-collection measurement")
     p.add_argument("--checkpoint", help="nerf: nerf.pt of a train-nerf run")
     p.add_argument("--data", help="nerf: held-out dataset to measure PSNR on")
@@ -202,8 +246,15 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+LONG_RUNNING = ("train", "train-nerf", "bench", "eval")
+
+
 def main(argv: list[str] | None = None) -> None:
     args = build_parser().parse_args(argv)
+    if argv is None and args.command in LONG_RUNNING:
+        from viewimag.run.process import reexec_with_jemalloc
+
+        reexec_with_jemalloc(sys.argv[1:])
     try:
         args.func(args)
     except UserError as e:

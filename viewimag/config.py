@@ -88,3 +88,31 @@ def apply_overrides(obj, overrides: list[str]):
             target = getattr(target, part)
         setattr(target, path[-1], _coerce(known[key], text, key))
     return obj
+
+
+def flat(obj, prefix: str = "") -> dict:
+    """``{"agent.model.lr": 0.0006, ...}`` of a config dataclass or of its ``asdict`` form."""
+    items = dataclasses.asdict(obj) if dataclasses.is_dataclass(obj) else obj
+    out = {}
+    for key, value in items.items():
+        if isinstance(value, dict):
+            out |= flat(value, f"{prefix}{key}.")
+        else:
+            out[prefix + key] = list(value) if isinstance(value, tuple) else value
+    return out
+
+
+def from_dict(cls, values: dict):
+    """Rebuild a (nested) config dataclass from its ``asdict`` form, e.g. a saved ``config.yaml``."""
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in values:
+            continue
+        kind, value = hints[f.name], values[f.name]
+        if dataclasses.is_dataclass(kind):
+            value = from_dict(kind, value)
+        elif typing.get_origin(kind) is tuple:
+            value = tuple(tuple(v) if isinstance(v, list) else v for v in value)
+        kwargs[f.name] = value
+    return cls(**kwargs)

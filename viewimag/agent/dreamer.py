@@ -1,0 +1,119 @@
+"""The DreamerV1 agent: the world model and the actor-critic, their optimizers, one training
+update, and acting from observations (real or imagined views) with an RSSM state carried along."""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from torch import nn
+
+from viewimag.agent.actor_critic import ActorCritic, BehaviorConfig
+from viewimag.agent.rssm import State
+from viewimag.agent.world_model import WorldModel, WorldModelConfig
+from viewimag.errors import UserError
+
+
+@dataclass
+class AgentConfig:
+    model: WorldModelConfig = field(default_factory=WorldModelConfig)
+    behavior: BehaviorConfig = field(default_factory=BehaviorConfig)
+    expl_noise: float = 0.3  # std of the Gaussian noise added to actions while collecting
+    precision: str = "fp32"  # fp32 or bf16 (autocast; CPUs with AMX and CUDA GPUs gain from it)
+    adam_eps: float = 1e-7
+    device: str = "auto"  # auto (CUDA when present), cpu, cuda, cuda:1 ...
+
+    def validate(self) -> None:
+        if self.precision not in ("fp32", "bf16"):
+            raise UserError(f"agent.precision={self.precision}: expected fp32 or bf16")
+        resolve_device(self.device)
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except RuntimeError as e:
+        raise UserError(f"agent.device={name}: {e}") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise UserError(f"agent.device={name}: CUDA is not available on this machine")
+    return device
+
+
+class Carry(NamedTuple):
+    """What acting carries from one step to the next: the RSSM posterior and the last action."""
+
+    state: State
+    action: torch.Tensor
+
+
+class Dreamer(nn.Module):
+    def __init__(self, views: int, action_dim: int, cfg: AgentConfig):
+        super().__init__()
+        cfg.validate()
+        self.cfg, self.action_dim = cfg, action_dim
+        self.device = resolve_device(cfg.device)
+        self.wm = WorldModel(views, action_dim, cfg.model)
+        self.ac = ActorCritic(self.wm.rssm.feat_dim, action_dim, cfg.behavior, cfg.adam_eps)
+        self.model_opt = torch.optim.Adam(self.wm.parameters(), cfg.model.lr, eps=cfg.adam_eps)
+        self.to(self.device)
+
+    def autocast(self):
+        if self.cfg.precision == "bf16":
+            return torch.autocast(self.device.type, dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    def to_device(self, batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+        return {k: torch.as_tensor(v, device=self.device) for k, v in batch.items()}
+
+    def update(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+        """One world-model step and one actor-critic step on a batch of sequences."""
+        t0 = time.perf_counter()
+        with self.autocast():
+            loss, post, metrics = self.wm.loss(batch)
+        self.model_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        metrics["model/grad_norm"] = nn.utils.clip_grad_norm_(self.wm.parameters(), self.cfg.model.grad_clip).item()
+        self.model_opt.step()
+        t1 = time.perf_counter()
+        start = post.map(lambda x: x.detach().reshape(-1, x.shape[-1]))
+        metrics |= self.ac.update(start, self.wm.rssm, self.wm.predict_reward, (self.wm,), self.autocast)
+        t2 = time.perf_counter()
+        metrics |= {"time/model_s": t1 - t0, "time/behavior_s": t2 - t1}
+        return metrics
+
+    def initial(self, batch: int = 1) -> Carry:
+        return Carry(self.wm.rssm.initial(batch, self.device), torch.zeros(batch, self.action_dim, device=self.device))
+
+    @torch.no_grad()
+    def act(self, images: torch.Tensor, c2w: torch.Tensor, carry: Carry, explore: bool) -> tuple[torch.Tensor, Carry]:
+        """Actions (N, A) in [-1, 1] for observations (N, V, H, W, 3) uint8 seen from c2w (N, V, 4, 4)."""
+        with self.autocast():
+            embed = self.wm.embed(images.to(self.device), c2w.to(self.device).float())
+            state, _ = self.wm.rssm.obs_step(carry.state, carry.action, embed)
+            dist = self.ac.actor(self.wm.rssm.feature(state))
+        if explore:
+            action = dist.rsample()
+            action = (action + self.cfg.expl_noise * torch.randn_like(action)).clamp(-1, 1)
+        else:
+            action = dist.mode()
+        return action, Carry(state, action)
+
+    @torch.no_grad()
+    def open_loop(self, batch: dict[str, torch.Tensor], context: int = 5) -> tuple[torch.Tensor, torch.Tensor]:
+        """True and predicted images (B, T, V, H, W, 3) uint8: filtered for ``context`` steps, then
+        imagined open loop from the recorded actions."""
+        with self.autocast():
+            embed = self.wm.embed(batch["images"][:, :context], batch["c2w"][:, :context])
+            post, _ = self.wm.rssm.observe(embed, batch["action"][:, :context])
+            last = post.map(lambda x: x[:, -1])
+            prior = self.wm.rssm.imagine(batch["action"][:, context:], last)
+            feat = torch.cat([self.wm.rssm.feature(post), self.wm.rssm.feature(prior)], 1)
+            pred = self.wm.decode(feat, batch["c2w"])
+        pred = ((pred + 0.5).clamp(0, 1) * 255).round().to(torch.uint8).permute(0, 1, 2, 4, 5, 3)
+        return batch["images"], pred

@@ -1,0 +1,83 @@
+"""The networks of DreamerV1 (Hafner et al. 2020), with a viewpoint input on every image.
+
+Each view is encoded by one shared CNN; its camera pose (the top 3x4 of its camera-to-world
+matrix) is projected to the CNN's feature size and added, so the model knows where a view was
+taken from; the per-view embeddings are concatenated (one slot per view of the configuration).
+The decoder is shared too: it reconstructs a view from the latent feature and that view's pose.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+POSE_DIM = 12  # c2w[:3, :4], flattened
+
+
+def pose_features(c2w: torch.Tensor) -> torch.Tensor:
+    """(..., 4, 4) camera-to-world matrices -> (..., 12) encoder/decoder inputs."""
+    return c2w[..., :3, :4].flatten(-2)
+
+
+def mlp(inp: int, out: int, layers: int, units: int) -> nn.Sequential:
+    """``layers`` hidden layers of ``units`` ELUs, then a linear output."""
+    mods: list[nn.Module] = []
+    for _ in range(layers):
+        mods += [nn.Linear(inp, units), nn.ELU()]
+        inp = units
+    return nn.Sequential(*mods, nn.Linear(inp, out))
+
+
+def preprocess(images: torch.Tensor) -> torch.Tensor:
+    """uint8 (..., H, W, 3) -> float (..., 3, H, W) in [-0.5, 0.5]."""
+    return images.permute(*range(images.ndim - 3), -1, -3, -2).float() / 255.0 - 0.5
+
+
+class MultiViewEncoder(nn.Module):
+    """(..., V, H, W, 3) uint8 images and (..., V, 12) poses -> (..., V * 32 * depth) embedding."""
+
+    def __init__(self, views: int, depth: int = 32):
+        super().__init__()
+        self.views, self.view_dim = views, 32 * depth
+        self.cnn = nn.Sequential(
+            nn.Conv2d(3, depth, 4, 2), nn.ReLU(),
+            nn.Conv2d(depth, 2 * depth, 4, 2), nn.ReLU(),
+            nn.Conv2d(2 * depth, 4 * depth, 4, 2), nn.ReLU(),
+            nn.Conv2d(4 * depth, 8 * depth, 4, 2), nn.ReLU(),
+        )
+        self.pose = nn.Linear(POSE_DIM, self.view_dim)
+
+    @property
+    def out_dim(self) -> int:
+        return self.views * self.view_dim
+
+    def forward(self, images: torch.Tensor, poses: torch.Tensor) -> torch.Tensor:
+        lead = images.shape[:-4]
+        if images.shape[-4] != self.views:
+            raise ValueError(f"the encoder was built for {self.views} views per step, got {images.shape[-4]}")
+        x = self.cnn(preprocess(images).reshape(-1, 3, *images.shape[-3:-1]))
+        x = x.reshape(*lead, self.views, self.view_dim) + self.pose(poses)
+        return x.reshape(*lead, self.out_dim)
+
+
+class ViewDecoder(nn.Module):
+    """Latent feature (..., F) and a view's pose (..., V, 12) -> mean image (..., V, 3, 64, 64)."""
+
+    def __init__(self, feat_dim: int, depth: int = 32):
+        super().__init__()
+        self.depth = depth
+        self.inp = nn.Linear(feat_dim + POSE_DIM, 32 * depth)
+        self.deconv = nn.Sequential(
+            nn.ConvTranspose2d(32 * depth, 4 * depth, 5, 2), nn.ReLU(),
+            nn.ConvTranspose2d(4 * depth, 2 * depth, 5, 2), nn.ReLU(),
+            nn.ConvTranspose2d(2 * depth, depth, 6, 2), nn.ReLU(),
+            nn.ConvTranspose2d(depth, 3, 6, 2),
+        )
+
+    def forward(self, feat: torch.Tensor, poses: torch.Tensor) -> torch.Tensor:
+        V = poses.shape[-2]
+        feat = feat.unsqueeze(-2).expand(*feat.shape[:-1], V, feat.shape[-1])
+        x = self.inp(torch.cat([feat, poses.to(feat.dtype)], -1))
+        lead = x.shape[:-1]
+        x = self.deconv(x.reshape(-1, 32 * self.depth, 1, 1))
+        return x.reshape(*lead, *x.shape[1:])

@@ -1,0 +1,100 @@
+"""The recurrent state-space model of DreamerV1: a deterministic GRU path and a Gaussian
+stochastic state, a prior p(s_t | h_t) for imagination and a posterior q(s_t | h_t, e_t) given
+the embedding of the observation."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+
+class State(NamedTuple):
+    mean: torch.Tensor
+    std: torch.Tensor
+    stoch: torch.Tensor
+    deter: torch.Tensor
+
+    def map(self, fn) -> State:
+        return State(*(fn(x) for x in self))
+
+    @staticmethod
+    def stack(states: list[State], dim: int) -> State:
+        return State(*(torch.stack(xs, dim) for xs in zip(*states, strict=True)))
+
+
+def feature(state: State) -> torch.Tensor:
+    return torch.cat([state.stoch, state.deter], -1)
+
+
+def gaussian_kl(post: State, prior: State) -> torch.Tensor:
+    """KL(post || prior) of diagonal Gaussians, summed over the stochastic dimensions."""
+    var_ratio = (post.std / prior.std) ** 2
+    mean_term = ((post.mean - prior.mean) / prior.std) ** 2
+    return 0.5 * (var_ratio + mean_term - 1.0 - torch.log(var_ratio)).sum(-1)
+
+
+def kl_loss(post: State, prior: State, free_nats: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """DreamerV1's KL term: the mean KL, clipped below at ``free_nats`` (no gradient there)."""
+    kl = gaussian_kl(post, prior).mean()
+    return torch.clamp(kl, min=free_nats), kl
+
+
+class RSSM(nn.Module):
+    def __init__(self, embed_dim: int, action_dim: int, deter: int = 200, stoch: int = 30, hidden: int = 200,
+                 min_std: float = 0.1):
+        super().__init__()
+        self.deter_dim, self.stoch_dim, self.min_std = deter, stoch, min_std
+        self.img_in = nn.Linear(stoch + action_dim, hidden)
+        self.gru = nn.GRUCell(hidden, deter)
+        self.img_out = nn.Sequential(nn.Linear(deter, hidden), nn.ELU(), nn.Linear(hidden, 2 * stoch))
+        self.obs_out = nn.Sequential(nn.Linear(deter + embed_dim, hidden), nn.ELU(), nn.Linear(hidden, 2 * stoch))
+
+    @property
+    def feat_dim(self) -> int:
+        return self.deter_dim + self.stoch_dim
+
+    def feature(self, state: State) -> torch.Tensor:
+        return feature(state)
+
+    def initial(self, batch: int, device: torch.device | str) -> State:
+        z = torch.zeros(batch, self.stoch_dim, device=device)
+        return State(z, torch.ones_like(z), z, torch.zeros(batch, self.deter_dim, device=device))
+
+    def _gaussian(self, x: torch.Tensor, deter: torch.Tensor) -> State:
+        mean, std = x.float().chunk(2, -1)
+        std = F.softplus(std) + self.min_std
+        return State(mean, std, mean + std * torch.randn_like(std), deter.float())
+
+    def img_step(self, state: State, action: torch.Tensor) -> State:
+        """The prior of the next step given the current state and action."""
+        x = F.elu(self.img_in(torch.cat([state.stoch, action], -1)))
+        deter = self.gru(x.float(), state.deter.float())
+        return self._gaussian(self.img_out(deter), deter)
+
+    def obs_step(self, state: State, action: torch.Tensor, embed: torch.Tensor) -> tuple[State, State]:
+        """(posterior, prior) of the next step once its observation's embedding is known."""
+        prior = self.img_step(state, action)
+        post = self._gaussian(self.obs_out(torch.cat([prior.deter, embed], -1)), prior.deter)
+        return post, prior
+
+    def observe(self, embed: torch.Tensor, action: torch.Tensor, state: State | None = None) -> tuple[State, State]:
+        """Filter a batch of sequences: embed (B, T, E), action (B, T, A) (the action *before* each step)."""
+        if state is None:
+            state = self.initial(embed.shape[0], embed.device)
+        posts, priors = [], []
+        for t in range(embed.shape[1]):
+            state, prior = self.obs_step(state, action[:, t], embed[:, t])
+            posts.append(state)
+            priors.append(prior)
+        return State.stack(posts, 1), State.stack(priors, 1)
+
+    def imagine(self, actions: torch.Tensor, state: State) -> State:
+        """Open-loop priors for actions (B, T, A) from ``state``."""
+        priors = []
+        for t in range(actions.shape[1]):
+            state = self.img_step(state, actions[:, t])
+            priors.append(state)
+        return State.stack(priors, 1)

@@ -1,0 +1,62 @@
+"""The world model: multi-view encoder, RSSM, view decoder and reward model, trained on replayed
+sequences by maximising the ELBO (image and reward log-likelihood, KL with free nats)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from viewimag.agent.networks import MultiViewEncoder, ViewDecoder, mlp, pose_features, preprocess
+from viewimag.agent.rssm import RSSM, State, feature, kl_loss
+
+
+@dataclass
+class WorldModelConfig:
+    cnn_depth: int = 32
+    deter: int = 200
+    stoch: int = 30
+    hidden: int = 200
+    reward_layers: int = 2
+    reward_units: int = 400
+    min_std: float = 0.1
+    free_nats: float = 3.0
+    kl_scale: float = 1.0
+    lr: float = 6e-4
+    grad_clip: float = 100.0
+
+
+class WorldModel(nn.Module):
+    def __init__(self, views: int, action_dim: int, cfg: WorldModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.encoder = MultiViewEncoder(views, cfg.cnn_depth)
+        self.rssm = RSSM(self.encoder.out_dim, action_dim, cfg.deter, cfg.stoch, cfg.hidden, cfg.min_std)
+        self.decoder = ViewDecoder(self.rssm.feat_dim, cfg.cnn_depth)
+        self.reward = mlp(self.rssm.feat_dim, 1, cfg.reward_layers, cfg.reward_units)
+
+    def embed(self, images: torch.Tensor, c2w: torch.Tensor) -> torch.Tensor:
+        return self.encoder(images, pose_features(c2w))
+
+    def predict_reward(self, feat: torch.Tensor) -> torch.Tensor:
+        return self.reward(feat).squeeze(-1).float()
+
+    def decode(self, feat: torch.Tensor, c2w: torch.Tensor) -> torch.Tensor:
+        """Mean images (..., V, 3, H, W) in [-0.5, 0.5] for the views with poses c2w (..., V, 4, 4)."""
+        return self.decoder(feat, pose_features(c2w)).float()
+
+    def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, State, dict[str, float]]:
+        """ELBO loss of a batch of sequences: images (B, T, V, H, W, 3), c2w (B, T, V, 4, 4),
+        action (B, T, A) (the action that led to each step), reward (B, T)."""
+        embed = self.embed(batch["images"], batch["c2w"])
+        post, prior = self.rssm.observe(embed, batch["action"])
+        feat = feature(post)
+        # Unit-variance Gaussian log-likelihoods, up to constants: sums of squared errors.
+        image_loss = 0.5 * ((self.decode(feat, batch["c2w"]) - preprocess(batch["images"])) ** 2).sum((-4, -3, -2, -1))
+        reward_loss = 0.5 * (self.predict_reward(feat) - batch["reward"]) ** 2
+        kl_term, kl = kl_loss(post, prior, self.cfg.free_nats)
+        loss = self.cfg.kl_scale * kl_term + image_loss.mean() + reward_loss.mean()
+        metrics = {"model/loss": loss.item(), "model/image_loss": image_loss.mean().item(),
+                   "model/reward_loss": reward_loss.mean().item(), "model/kl": kl.item()}
+        return loss, post, metrics

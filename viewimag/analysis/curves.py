@@ -1,0 +1,47 @@
+"""Learning curves of one run, from its ``metrics.jsonl``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from viewimag.analysis.views import pyplot, save
+
+
+def return_curve(metrics: list[dict], out: str | Path, title: str = "") -> Path:
+    """Train and test return against environment steps, with the random policy's mean return
+    (the prefill episodes) as a reference line."""
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    train = [(m["step"], m["train/return"]) for m in metrics if "train/return" in m and not m.get("train/prefill")]
+    random = [m["train/return"] for m in metrics if m.get("train/prefill")]
+    test = [(m["step"], m["test/return"], m.get("test/return_std", 0.0)) for m in metrics if "test/return" in m]
+    if train:
+        s, r = np.array(train).T
+        ax.plot(s, r, ".", color="tab:blue", alpha=0.35, label="train episodes (exploring)")
+    if test:
+        s, r, sd = np.array(test).T
+        ax.plot(s, r, "o-", color="tab:red", label="test (deterministic actor)")
+        ax.fill_between(s, r - sd, r + sd, color="tab:red", alpha=0.15)
+    if random:
+        ax.axhline(float(np.mean(random)), color="gray", ls="--", label=f"random policy ({len(random)} episodes)")
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("episode return")
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return save(fig, out)
+
+
+def filmstrip(true: np.ndarray, pred: np.ndarray, stride: int = 3) -> np.ndarray:
+    """Rows of true, predicted and |error| frames for sequences (B, T, V, H, W, 3) uint8; the views
+    of a step are stacked vertically. One (H', W', 3) uint8 picture."""
+    rows = []
+    for b in range(true.shape[0]):
+        t, p = true[b, ::stride], pred[b, ::stride]
+        err = np.abs(t.astype(np.int16) - p.astype(np.int16)).astype(np.uint8)
+        for x in (t, p, err):  # (T, V, H, W, 3) -> (V*H, T*W, 3)
+            rows.append(np.concatenate(np.concatenate(list(x), 2), 0))
+    return np.concatenate(rows, 0)

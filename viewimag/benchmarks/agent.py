@@ -1,0 +1,85 @@
+"""Agent benchmark: seconds per DreamerV1 training update (world model, behaviour, both) at the
+paper's size and the CPU presets' size, in fp32 and bf16, and environment steps per second while
+acting against the environment alone, all in one process."""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from viewimag.agent.dreamer import Dreamer
+from viewimag.envs.tasks import ViewEnv
+from viewimag.run.train import preset
+
+
+def random_batch(batch: int, length: int, views: int, action_dim: int, size: int = 64) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(0)
+    c2w = torch.eye(4).expand(batch, length, views, 4, 4).clone()
+    return {"images": torch.randint(0, 256, (batch, length, views, size, size, 3), dtype=torch.uint8, generator=g),
+            "c2w": c2w, "action": torch.rand(batch, length, action_dim, generator=g) * 2 - 1,
+            "reward": torch.rand(batch, length, generator=g)}
+
+
+def time_updates(preset_name: str, precision: str, updates: int) -> dict[str, float]:
+    cfg = preset(preset_name)
+    cfg.agent.precision = precision
+    torch.manual_seed(0)
+    agent = Dreamer(1, 7, cfg.agent)
+    batch = agent.to_device(random_batch(cfg.batch_size, cfg.batch_length, 1, 7))
+    agent.update(batch)  # warm-up: allocator, kernels
+    model = behavior = 0.0
+    for _ in range(updates):
+        m = agent.update(batch)
+        model, behavior = model + m["time/model_s"], behavior + m["time/behavior_s"]
+    return {"model": model / updates, "behavior": behavior / updates, "total": (model + behavior) / updates,
+            "batch": f"{cfg.batch_size}x{cfg.batch_length}"}
+
+
+def acting_rate(steps: int) -> tuple[float, float]:
+    """(env steps/s with the CPU-preset actor choosing the actions, with random actions)."""
+    cfg = preset("lift-single-front-cpu")
+    env = ViewEnv(cfg.env)
+    agent = Dreamer(1, env.action_dim, cfg.agent)
+    c2w = torch.from_numpy(env.cameras()[0][None]).float()
+    rng = np.random.default_rng(0)
+    rates = {"agent": [], "random": []}
+    try:
+        for block in range(4):  # alternate blocks so that load on the machine hits both alike
+            for mode in ("agent", "random") if block % 2 == 0 else ("random", "agent"):
+                obs, _ = env.reset(seed=block)
+                carry = agent.initial()
+                t0 = time.perf_counter()
+                for _ in range(steps):
+                    if mode == "agent":
+                        a, carry = agent.act(torch.from_numpy(obs["images"][None]), c2w, carry, explore=True)
+                        action = a[0].float().cpu().numpy()
+                    else:
+                        action = rng.uniform(-1, 1, env.action_dim)
+                    obs, *_ = env.step(action)
+                rates[mode].append(steps * cfg.env.action_repeat / (time.perf_counter() - t0))
+    finally:
+        env.close()
+    return float(np.median(rates["agent"])), float(np.median(rates["random"]))
+
+
+def main(args: argparse.Namespace) -> None:
+    rows = []
+    for name, updates in (("lift-single-front", args.paper_updates), ("lift-single-front-cpu", args.updates)):
+        for precision in ("fp32", "bf16"):
+            r = time_updates(name, precision, updates)
+            rows.append((name, precision, r))
+            print(f"  measured {name} {precision}: {r['total']:.3f} s/update", flush=True)
+    print(f"\nDreamerV1 update, seconds (mean of {args.paper_updates} paper-size / {args.updates} CPU-size updates "
+          f"after a warm-up; device {torch.device('cuda' if torch.cuda.is_available() else 'cpu')})")
+    print("| size | batch | precision | world model | behaviour | total | vs fp32 |\n|---|---|---|---|---|---|---|")
+    for name, precision, r in rows:
+        base = next(x for n, p, x in rows if n == name and p == "fp32")["total"]
+        size = "paper" if not name.endswith("-cpu") else "cpu"
+        print(f"| {size} | {r['batch']} | {precision} | {r['model']:.3f} | {r['behavior']:.3f} | {r['total']:.3f} "
+              f"| {base / r['total']:.2f}x |")
+    agent_rate, random_rate = acting_rate(args.steps)
+    print(f"\nActing (Lift, front 64x64, CPU-size actor, exploring): {agent_rate:.1f} env steps/s; random actions "
+          f"{random_rate:.1f} env steps/s; the actor costs {random_rate / agent_rate - 1:+.0%} time")

@@ -1,0 +1,50 @@
+"""A run's logs: ``metrics.jsonl`` (one JSON object per line, with the environment step) and
+TensorBoard scalars and images, both cut back to a checkpoint's position when a run resumes."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+
+class RunLogger:
+    def __init__(self, run_dir: Path, resume_bytes: int = 0, resume_step: int = 0):
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.path = run_dir / "metrics.jsonl"
+        if self.path.exists():
+            with open(self.path, "r+b") as f:  # drop what was logged after the checkpoint
+                f.truncate(resume_bytes)
+        self._file = open(self.path, "a")
+        self._tb = SummaryWriter(str(run_dir / "tb"), purge_step=resume_step or None)
+
+    @property
+    def offset(self) -> int:
+        self._file.flush()
+        return os.path.getsize(self.path)
+
+    def scalars(self, step: int, values: dict[str, float]) -> None:
+        self._file.write(json.dumps({"step": step, **values}) + "\n")
+        self._file.flush()
+        for key, value in values.items():
+            self._tb.add_scalar(key, value, step)
+
+    def image(self, step: int, tag: str, image: np.ndarray) -> None:
+        """An (H, W, 3) uint8 picture."""
+        self._tb.add_image(tag, image, step, dataformats="HWC")
+
+    def read(self) -> list[dict]:
+        self._file.flush()
+        return read_metrics(self.path)
+
+    def close(self) -> None:
+        self._file.close()
+        self._tb.close()
+
+
+def read_metrics(path: str | Path) -> list[dict]:
+    with open(path) as f:
+        return [json.loads(line) for line in f if line.strip()]

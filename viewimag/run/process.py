@@ -1,0 +1,37 @@
+"""How long runs start: with jemalloc preloaded (decay off) when the system has it.
+
+A DreamerV1 update allocates and frees large tensors every step; under glibc malloc that costs
+seconds of page faults per update on a CPU, jemalloc keeps the pages (measured: 1.5x faster).
+Set VIEWIMAG_JEMALLOC=0 to run under the default allocator.
+"""
+
+from __future__ import annotations
+
+import ctypes.util
+import os
+import sys
+from pathlib import Path
+
+JEMALLOC_CONF = "dirty_decay_ms:-1,muzzy_decay_ms:-1"
+_CANDIDATES = ("/usr/lib/x86_64-linux-gnu/libjemalloc.so.2", "/usr/lib/aarch64-linux-gnu/libjemalloc.so.2",
+               "/usr/lib64/libjemalloc.so.2", "/usr/local/lib/libjemalloc.so.2")
+
+
+def jemalloc_path() -> str | None:
+    for path in _CANDIDATES:
+        if Path(path).exists():
+            return path
+    return ctypes.util.find_library("jemalloc")
+
+
+def reexec_with_jemalloc(argv: list[str]) -> None:
+    """Replace this process by ``python -m viewimag.cli argv`` with jemalloc preloaded, if possible."""
+    if os.environ.get("VIEWIMAG_JEMALLOC", "1") == "0" or "jemalloc" in os.environ.get("LD_PRELOAD", ""):
+        return
+    lib = jemalloc_path()
+    if lib is None:
+        return
+    preload = " ".join(filter(None, [lib, os.environ.get("LD_PRELOAD", "")]))
+    env = dict(os.environ, LD_PRELOAD=preload, MALLOC_CONF=os.environ.get("MALLOC_CONF", JEMALLOC_CONF))
+    sys.stdout.flush()
+    os.execve(sys.executable, [sys.executable, "-m", "viewimag.cli", *argv], env)
