@@ -37,6 +37,7 @@ ROOM = ((-2.1, -3.1, -0.05), (3.1, 3.1, 3.05))
 
 CONTROLLERS = ("OSC_POSE", "OSC_POSITION", "JOINT_VELOCITY", "JOINT_POSITION", "IK_POSE")
 NAMED_SETS = (3, 22)
+MODEL_SEED = 0  # robosuite's generator while it builds the model
 
 
 @dataclass
@@ -151,6 +152,9 @@ class ViewEnv:
             horizon=config.horizon,
             ignore_done=True,  # truncation is ours
             hard_reset=config.hard_reset,
+            # robosuite draws model properties (Lift's cube size) from this generator while it builds
+            # the model: a fixed seed gives every process the same scene; reset(seed) reseeds it.
+            seed=MODEL_SEED,
         )
         self._renderer: ViewRenderer | None = None
         self._steps = 0

@@ -1,0 +1,173 @@
+"""DreamerV1's pieces against references computed another way, and small problems with known answers."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from viewimag.agent.actor_critic import ActorCritic, BehaviorConfig, TanhGaussian, lambda_return
+from viewimag.agent.networks import MultiViewEncoder, ViewDecoder, pose_features
+from viewimag.agent.rssm import State, gaussian_kl, kl_loss
+from viewimag.agent.world_model import WorldModel, WorldModelConfig
+from viewimag.run.replay import EpisodeReplay
+
+
+def test_lambda_return_by_hand():
+    reward, value = torch.tensor([1.0, 2.0]), torch.tensor([0.5, 0.6])
+    bootstrap, gamma, lam = torch.tensor(0.7), 0.9, 0.8
+    # R_1 = 2 + .9 (.2 * .7 + .8 * .7) = 2.63; R_0 = 1 + .9 (.2 * .6 + .8 * 2.63) = 3.0016
+    assert torch.allclose(lambda_return(reward, value, bootstrap, gamma, lam), torch.tensor([3.0016, 2.63]))
+
+
+def test_lambda_return_limits():
+    r, v, b = torch.rand(6, 3), torch.rand(6, 3), torch.rand(3)
+    mc = lambda_return(r, v, b, 0.9, 1.0)  # λ = 1: discounted sum of rewards plus discounted bootstrap
+    expected = sum(0.9**k * r[k] for k in range(6)) + 0.9**6 * b
+    assert torch.allclose(mc[0], expected)
+    td = lambda_return(r, v, b, 0.9, 0.0)  # λ = 0: one-step targets
+    assert torch.allclose(td, r + 0.9 * torch.cat([v[1:], b[None]]))
+
+
+def _state(mean, std):
+    return State(mean, std, mean, torch.zeros(mean.shape[0], 1))
+
+
+def test_gaussian_kl_matches_torch_distributions():
+    g = torch.Generator().manual_seed(0)
+    p = _state(torch.randn(5, 4, generator=g), torch.rand(5, 4, generator=g) + 0.1)
+    q = _state(torch.randn(5, 4, generator=g), torch.rand(5, 4, generator=g) + 0.1)
+    Normal = torch.distributions.Normal
+    expected = torch.distributions.kl_divergence(Normal(p.mean, p.std), Normal(q.mean, q.std)).sum(-1)
+    assert torch.allclose(gaussian_kl(p, q), expected, atol=1e-5)
+
+
+def test_free_nats_clip_value_and_gradient():
+    mean = torch.zeros(8, 3, requires_grad=True)
+    prior = _state(torch.zeros(8, 3), torch.ones(8, 3))
+    near = _state(mean + 0.1, torch.ones(8, 3))  # KL = 3 * 0.005 = 0.015 < 3 free nats
+    loss, kl = kl_loss(near, prior, free_nats=3.0)
+    assert loss.item() == 3.0 and kl.item() == pytest.approx(0.015, rel=1e-4)
+    loss.backward()
+    assert mean.grad.abs().max() == 0  # below the free nats, no pressure on the posterior
+    mean.grad = None
+    far = _state(mean + 2.0, torch.ones(8, 3))  # KL = 3 * 2 = 6 > 3
+    loss, kl = kl_loss(far, prior, free_nats=3.0)
+    assert loss.item() == pytest.approx(6.0)
+    loss.backward()
+    assert torch.allclose(mean.grad, torch.full((8, 3), 2.0 / 8))  # d mean(0.5 Σ m²) / dm = m / 8
+
+
+def test_tanh_gaussian_log_prob_is_the_derivative_of_its_cdf():
+    mean, std = torch.tensor([0.3, -1.2], dtype=torch.float64), torch.tensor([0.7, 1.5], dtype=torch.float64)
+    dist = TanhGaussian(mean, std)
+    a, h = torch.tensor([0.5, -0.9], dtype=torch.float64), 1e-6
+
+    def cdf(x):  # P(tanh(u) <= x) = Φ((atanh x − μ) / σ), per dimension
+        return 0.5 * (1 + torch.erf((torch.atanh(x) - mean) / (std * math.sqrt(2))))
+
+    density = (cdf(a + h) - cdf(a - h)) / (2 * h)
+    assert dist.log_prob(a).item() == pytest.approx(torch.log(density).sum().item(), abs=1e-5)
+
+
+def test_encoder_knows_the_viewpoint_and_decoder_reconstructs_each_view():
+    torch.manual_seed(0)
+    enc = MultiViewEncoder(views=2, depth=4)
+    images = torch.randint(0, 256, (3, 2, 64, 64, 3), dtype=torch.uint8)
+    c2w = torch.eye(4).expand(3, 2, 4, 4).clone()
+    moved = c2w.clone()
+    moved[:, 1, :3, 3] = torch.tensor([1.0, 0.0, 0.5])
+    e0, e1 = enc(images, pose_features(c2w)), enc(images, pose_features(moved))
+    assert e0.shape == (3, 2 * 32 * 4)
+    assert torch.equal(e0[:, :128], e1[:, :128]) and not torch.allclose(e0[:, 128:], e1[:, 128:])
+    with pytest.raises(ValueError, match="2 views"):
+        enc(images[:, :1], pose_features(c2w[:, :1]))
+    dec = ViewDecoder(feat_dim=10, depth=4)
+    out = dec(torch.randn(3, 10), pose_features(moved))
+    assert out.shape == (3, 2, 3, 64, 64) and not torch.allclose(out[:, 0], out[:, 1])
+
+
+def _moving_square_sequences(n=4, T=10):
+    """A bright square that moves by the action each step; the reward is its x position."""
+    g = np.random.default_rng(0)
+    images = np.zeros((n, T, 1, 64, 64, 3), np.uint8)
+    action = np.zeros((n, T, 2), np.float32)
+    reward = np.zeros((n, T), np.float32)
+    for b in range(n):
+        pos = g.uniform(16, 48, 2)
+        for t in range(T):
+            if t:
+                action[b, t] = g.uniform(-1, 1, 2)
+                pos = np.clip(pos + 4 * action[b, t], 8, 56)
+            x, y = pos.astype(int)
+            images[b, t, 0, y - 6:y + 6, x - 6:x + 6] = (255, 200, 50)
+            reward[b, t] = (x - 32) / 8
+    c2w = np.broadcast_to(np.eye(4, dtype=np.float32), (n, T, 1, 4, 4)).copy()
+    return {k: torch.from_numpy(v) for k, v in
+            {"images": images, "c2w": c2w, "action": action, "reward": reward}.items()}
+
+
+def test_world_model_overfits_a_fixed_set_of_sequences():
+    torch.manual_seed(0)
+    cfg = WorldModelConfig(cnn_depth=8, deter=64, stoch=8, hidden=64, reward_units=64, free_nats=1.0)
+    wm = WorldModel(views=1, action_dim=2, cfg=cfg)
+    opt = torch.optim.Adam(wm.parameters(), 2e-3)
+    batch = _moving_square_sequences()
+    history = []
+    for _ in range(200):
+        loss, _, m = wm.loss(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        history.append(m)
+    first, last = history[0], history[-1]
+    assert last["model/image_loss"] < 0.1 * first["model/image_loss"], (first, last)
+    assert last["model/reward_loss"] < 0.1 * first["model/reward_loss"], (first, last)
+
+
+class LineWorld:
+    """s' = s + a / 2 on a line, reward −s²: the optimal action is clip(−2s, −1, 1)."""
+
+    def img_step(self, state, action):
+        return state + 0.5 * action
+
+    def feature(self, state):
+        return state
+
+
+def _rollout_return(policy, s, steps=15, gamma=0.99):
+    total = torch.zeros_like(s[:, 0])
+    for k in range(steps):
+        s = s + 0.5 * policy(s)
+        total += gamma**k * -(s[:, 0] ** 2)
+    return total
+
+
+def test_behavior_learner_solves_a_latent_problem_with_known_optimum():
+    torch.manual_seed(0)
+    cfg = BehaviorConfig(horizon=15, layers=2, units=64, actor_lr=1e-3, value_lr=1e-3)
+    ac = ActorCritic(1, 1, cfg)
+    world = LineWorld()
+    for _ in range(250):
+        start = torch.empty(128, 1).uniform_(-2, 2)
+        ac.update(start, world, lambda f: -(f[..., 0] ** 2))
+    s = torch.linspace(-2, 2, 41)[:, None]
+    with torch.no_grad():
+        learned = _rollout_return(lambda x: ac.actor(x).mode(), s).mean()
+        optimal = _rollout_return(lambda x: (-2 * x).clamp(-1, 1), s).mean()
+        idle = _rollout_return(torch.zeros_like, s).mean()
+    # returns are negative costs: the learned policy removes ≥ 95 % of the gap from doing nothing
+    assert (learned - idle) > 0.95 * (optimal - idle), (learned, optimal, idle)
+
+
+def test_replay_samples_contiguous_steps_and_restores_only_known_episodes(tmp_path):
+    replay = EpisodeReplay(tmp_path)
+    for n in (5, 30, 40):
+        replay.add({"t": np.arange(n), "reward": np.zeros(n, np.float32)})
+    (tmp_path / ".episode-000003.npz.tmp").write_bytes(b"partial")
+    batch = replay.sample(64, 20, np.random.default_rng(0))
+    assert batch["t"].shape == (64, 20) and (np.diff(batch["t"], axis=1) == 1).all()
+    assert batch["t"][:, -1].max() <= 39
+    again = EpisodeReplay(tmp_path)
+    again.restore(replay.names[:2])
+    assert len(again) == 2 and sorted(p.name for p in tmp_path.iterdir()) == replay.names[:2]

@@ -1,0 +1,115 @@
+"""The training loop end to end on Lift, at a tiny size: it trains, tests, checkpoints, and a run
+killed with SIGKILL resumes to exactly the same result as one never interrupted."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+
+from tests.test_cli import viewimag
+
+TINY = ["env.horizon=40", "prefill=80", "train_every=40", "train_steps=2", "batch_size=4", "batch_length=10",
+        "test_every=80", "test_episodes=1", "agent.precision=fp32", "agent.device=cpu",
+        "agent.model.cnn_depth=4", "agent.model.deter=16", "agent.model.stoch=4", "agent.model.hidden=16",
+        "agent.model.reward_units=16", "agent.behavior.units=16", "agent.behavior.layers=2",
+        "agent.behavior.horizon=5"]
+STEPS = 280  # 7 episodes of 20 agent steps (40 control steps)
+
+
+def _train_args(run, *extra):
+    return ["train", "--preset", "lift-single-front-cpu", "--run", str(run), f"steps={STEPS}", *TINY, *extra]
+
+
+def _metrics(run):
+    lines = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    return [{k: v for k, v in m.items() if not k.startswith("time/")} for m in lines]
+
+
+@pytest.fixture(scope="module")
+def straight_run(tmp_path_factory):
+    run = tmp_path_factory.mktemp("train") / "straight"
+    r = viewimag(*_train_args(run), timeout=600)
+    assert r.returncode == 0, r.stderr
+    return run
+
+
+def test_run_trains_tests_and_writes_its_artifacts(straight_run):
+    run = straight_run
+    for name in ("config.yaml", "checkpoint.pt", "metrics.jsonl", "returns.png"):
+        assert (run / name).is_file(), name
+    assert len(list((run / "episodes").glob("episode-*.npz"))) == 7
+    assert sorted(p.name for p in (run / "videos").iterdir()) == ["test-00000080.gif", "test-00000160.gif",
+                                                                  "test-00000240.gif"]
+    assert list((run / "tb").glob("events.out.tfevents.*"))
+    metrics = _metrics(run)
+    assert sum("test/return" in m for m in metrics) == 3
+    trained = [m for m in metrics if "model/loss" in m]
+    # pretraining after the prefill, then 2 updates per 40 env steps
+    assert [m["train/updates"] for m in trained] == [2, 4, 6, 8, 10, 12]
+    state = torch.load(run / "checkpoint.pt", weights_only=False)
+    assert state["counters"]["env_steps"] == STEPS and state["counters"]["updates"] == 12
+
+
+def test_sigkill_then_same_command_resumes_to_the_same_result(straight_run, tmp_path):
+    run = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "viewimag.cli", *_train_args(run)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    deadline = time.time() + 300
+    while time.time() < deadline:  # kill it once it has trained and checkpointed, mid-run
+        ckpt = run / "checkpoint.pt"
+        if ckpt.exists() and len(list((run / "episodes").glob("*.npz"))) >= 4:
+            break
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    r = viewimag(*_train_args(run), timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert "resumed" in r.stdout
+    assert _metrics(run) == _metrics(straight_run)
+    a = torch.load(run / "checkpoint.pt", weights_only=False)["agent"]
+    b = torch.load(straight_run / "checkpoint.pt", weights_only=False)["agent"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_eval_reports_return_and_success(straight_run, tmp_path):
+    out = tmp_path / "eval.json"
+    r = viewimag("eval", "--run", str(straight_run), "--episodes", "2", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    result = json.loads(out.read_text())
+    assert len(result["returns"]) == 2 and result["env_steps"] == STEPS
+    assert result["return_mean"] == pytest.approx(sum(result["returns"]) / 2)
+
+
+@pytest.mark.parametrize("extra,says", [
+    (["agent.model.depth=3"], "unknown config key 'agent.model.depth'"),
+    (["batch_size=many"], "batch_size=many: expected a value of type int"),
+    (["agent.precision=fp8"], "agent.precision=fp8: expected fp32 or bf16"),
+    (["batch_length=100"], "batch_length=100 is longer than an episode (21 steps)"),
+])
+def test_bad_train_input(tmp_path, extra, says):
+    r = viewimag(*_train_args(tmp_path / "run", *extra))
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and says in r.stderr, r.stderr
+    assert not (tmp_path / "run").exists()
+
+
+def test_unknown_preset(tmp_path):
+    r = viewimag("train", "--preset", "lift-quad-view", "--run", str(tmp_path / "run"))
+    assert r.returncode == 2 and "unknown preset 'lift-quad-view'; valid: lift-single-front" in r.stderr
+
+
+def test_resume_with_another_config_or_a_corrupt_checkpoint_is_refused(straight_run, tmp_path):
+    import shutil
+
+    run = tmp_path / "copy"
+    shutil.copytree(straight_run, run)
+    r = viewimag(*_train_args(run, "agent.model.lr=0.001", "seed=3"))
+    assert r.returncode == 2 and "agent.model.lr (run: 0.0006, now: 0.001)" in r.stderr and "seed (run: 0" in r.stderr
+    (run / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    r = viewimag(*_train_args(run, f"steps={STEPS + 40}"))
+    assert r.returncode == 2 and f"{run / 'checkpoint.pt'}: corrupt or unreadable checkpoint" in r.stderr
+    assert len(list((run / "episodes").glob("*.npz"))) == 7  # nothing was reset
