@@ -14,6 +14,7 @@ from torch import nn
 
 from viewimag.agent.actor_critic import ActorCritic, BehaviorConfig
 from viewimag.agent.rssm import State
+from viewimag.agent.viewpoint import ViewpointConfig, ViewpointPolicy
 from viewimag.agent.world_model import WorldModel, WorldModelConfig
 from viewimag.errors import UserError
 
@@ -22,6 +23,7 @@ from viewimag.errors import UserError
 class AgentConfig:
     model: WorldModelConfig = field(default_factory=WorldModelConfig)
     behavior: BehaviorConfig = field(default_factory=BehaviorConfig)
+    viewpoint: ViewpointConfig = field(default_factory=ViewpointConfig)
     expl_noise: float = 0.3  # std of the Gaussian noise added to actions while collecting
     precision: str = "fp32"  # fp32 or bf16 (autocast; CPUs with AMX and CUDA GPUs gain from it)
     adam_eps: float = 1e-7
@@ -30,6 +32,7 @@ class AgentConfig:
     def validate(self) -> None:
         if self.precision not in ("fp32", "bf16"):
             raise UserError(f"agent.precision={self.precision}: expected fp32 or bf16")
+        self.viewpoint.validate()
         resolve_device(self.device)
 
 
@@ -53,7 +56,8 @@ class Carry(NamedTuple):
 
 
 class Dreamer(nn.Module):
-    def __init__(self, views: int, action_dim: int, cfg: AgentConfig):
+    def __init__(self, views: int, action_dim: int, cfg: AgentConfig, candidates: int = 0):
+        """``views`` per step the encoder takes; ``candidates``: N of the viewpoint policy (vi-learn)."""
         super().__init__()
         cfg.validate()
         self.cfg, self.action_dim = cfg, action_dim
@@ -61,7 +65,17 @@ class Dreamer(nn.Module):
         self.wm = WorldModel(views, action_dim, cfg.model)
         self.ac = ActorCritic(self.wm.rssm.feat_dim, action_dim, cfg.behavior, cfg.adam_eps)
         self.model_opt = torch.optim.Adam(self.wm.parameters(), cfg.model.lr, eps=cfg.adam_eps)
+        self.viewpoint = None
+        if cfg.viewpoint.mode == "learn":
+            state_dim = self.wm.rssm.feat_dim + self.wm.encoder.view_dim
+            self.viewpoint = ViewpointPolicy(state_dim, candidates, cfg.viewpoint)
         self.to(self.device)
+
+    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        opts = {"model": self.model_opt, "actor": self.ac.actor_opt, "value": self.ac.value_opt}
+        if self.viewpoint is not None:
+            opts["viewpoint"] = self.viewpoint.opt
+        return opts
 
     def autocast(self):
         if self.cfg.precision == "bf16":
@@ -71,8 +85,9 @@ class Dreamer(nn.Module):
     def to_device(self, batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
         return {k: torch.as_tensor(v, device=self.device) for k, v in batch.items()}
 
-    def update(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
-        """One world-model step and one actor-critic step on a batch of sequences."""
+    def update(self, batch: dict[str, torch.Tensor]) -> tuple[dict[str, float], State]:
+        """One world-model step and one actor-critic step on a batch of sequences; the metrics and
+        the (detached) posterior states of the batch."""
         t0 = time.perf_counter()
         with self.autocast():
             loss, post, metrics = self.wm.loss(batch)
@@ -81,21 +96,36 @@ class Dreamer(nn.Module):
         metrics["model/grad_norm"] = nn.utils.clip_grad_norm_(self.wm.parameters(), self.cfg.model.grad_clip).item()
         self.model_opt.step()
         t1 = time.perf_counter()
-        start = post.map(lambda x: x.detach().reshape(-1, x.shape[-1]))
+        post = post.map(lambda x: x.detach())
+        start = post.map(lambda x: x.reshape(-1, x.shape[-1]))
         metrics |= self.ac.update(start, self.wm.rssm, self.wm.predict_reward, (self.wm,), self.autocast)
         t2 = time.perf_counter()
         metrics |= {"time/model_s": t1 - t0, "time/behavior_s": t2 - t1}
-        return metrics
+        return metrics, post
 
     def initial(self, batch: int = 1) -> Carry:
         return Carry(self.wm.rssm.initial(batch, self.device), torch.zeros(batch, self.action_dim, device=self.device))
 
     @torch.no_grad()
-    def act(self, images: torch.Tensor, c2w: torch.Tensor, carry: Carry, explore: bool) -> tuple[torch.Tensor, Carry]:
-        """Actions (N, A) in [-1, 1] for observations (N, V, H, W, 3) uint8 seen from c2w (N, V, 4, 4)."""
+    def act(self, images: torch.Tensor, c2w: torch.Tensor, carry: Carry, explore: bool,
+            prior: State | None = None) -> tuple[torch.Tensor, Carry]:
+        """Actions (N, A) in [-1, 1] for observations (N, V, H, W, 3) uint8 seen from c2w (N, V, 4, 4);
+        ``prior``: this step's prior when it was computed already (by the viewpoint choice)."""
         with self.autocast():
             embed = self.wm.embed(images.to(self.device), c2w.to(self.device).float())
-            state, _ = self.wm.rssm.obs_step(carry.state, carry.action, embed)
+            return self.act_posterior(self.prior(carry) if prior is None else prior, embed, explore)
+
+    @torch.no_grad()
+    def prior(self, carry: Carry) -> State:
+        """The state of the next step before its observation is seen."""
+        with self.autocast():
+            return self.wm.rssm.img_step(carry.state, carry.action)
+
+    @torch.no_grad()
+    def act_posterior(self, prior: State, embed: torch.Tensor, explore: bool) -> tuple[torch.Tensor, Carry]:
+        """Actions once the (fused) embedding of the step's observation is known."""
+        with self.autocast():
+            state = self.wm.rssm.posterior(prior, embed)
             dist = self.ac.actor(self.wm.rssm.feature(state))
         if explore:
             action = dist.rsample()

@@ -51,13 +51,22 @@ class MultiViewEncoder(nn.Module):
     def out_dim(self) -> int:
         return self.views * self.view_dim
 
+    def embed_views(self, images: torch.Tensor, poses: torch.Tensor) -> torch.Tensor:
+        """Per-view embeddings (..., view_dim) of images (..., H, W, 3) seen from poses (..., 12)."""
+        lead = images.shape[:-3]
+        x = self.cnn(preprocess(images).reshape(-1, 3, *images.shape[-3:-1]))
+        return x.reshape(*lead, self.view_dim) + self.pose(poses.to(x.dtype))
+
+    def fuse(self, per_view: torch.Tensor) -> torch.Tensor:
+        """(..., V, view_dim) -> (..., V * view_dim)."""
+        if per_view.shape[-2] != self.views:
+            raise ValueError(f"the encoder was built for {self.views} views per step, got {per_view.shape[-2]}")
+        return per_view.flatten(-2)
+
     def forward(self, images: torch.Tensor, poses: torch.Tensor) -> torch.Tensor:
-        lead = images.shape[:-4]
         if images.shape[-4] != self.views:
             raise ValueError(f"the encoder was built for {self.views} views per step, got {images.shape[-4]}")
-        x = self.cnn(preprocess(images).reshape(-1, 3, *images.shape[-3:-1]))
-        x = x.reshape(*lead, self.views, self.view_dim) + self.pose(poses)
-        return x.reshape(*lead, self.out_dim)
+        return self.fuse(self.embed_views(images, poses))
 
 
 class ViewDecoder(nn.Module):

@@ -77,8 +77,11 @@ class RSSM(nn.Module):
     def obs_step(self, state: State, action: torch.Tensor, embed: torch.Tensor) -> tuple[State, State]:
         """(posterior, prior) of the next step once its observation's embedding is known."""
         prior = self.img_step(state, action)
-        post = self._gaussian(self.obs_out(torch.cat([prior.deter, embed], -1)), prior.deter)
-        return post, prior
+        return self.posterior(prior, embed), prior
+
+    def posterior(self, prior: State, embed: torch.Tensor) -> State:
+        """The posterior of a step from its prior and its observation's embedding."""
+        return self._gaussian(self.obs_out(torch.cat([prior.deter, embed], -1)), prior.deter)
 
     def observe(self, embed: torch.Tensor, action: torch.Tensor, state: State | None = None) -> tuple[State, State]:
         """Filter a batch of sequences: embed (B, T, E), action (B, T, A) (the action *before* each step)."""

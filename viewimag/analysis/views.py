@@ -68,3 +68,17 @@ def true_vs_imagined_figure(rows: list[tuple[str, np.ndarray, np.ndarray]], name
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     return save(fig, out)
+
+
+def label_frames(frames: np.ndarray, labels: list[str], scale: int = 2) -> np.ndarray:
+    """Frames (T, H, W, 3) uint8 enlarged ``scale`` times with a caption strip under each."""
+    from PIL import Image, ImageDraw
+
+    out = []
+    for frame, label in zip(frames, labels, strict=True):
+        img = Image.fromarray(frame).resize((frame.shape[1] * scale, frame.shape[0] * scale), Image.NEAREST)
+        canvas = Image.new("RGB", (img.width, img.height + 14), "white")
+        canvas.paste(img, (0, 0))
+        ImageDraw.Draw(canvas).text((3, img.height + 1), label, fill="black")
+        out.append(np.asarray(canvas))
+    return np.stack(out)

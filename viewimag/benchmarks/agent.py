@@ -32,7 +32,7 @@ def time_updates(preset_name: str, precision: str, updates: int) -> dict[str, fl
     agent.update(batch)  # warm-up: allocator, kernels
     model = behavior = 0.0
     for _ in range(updates):
-        m = agent.update(batch)
+        m, _ = agent.update(batch)
         model, behavior = model + m["time/model_s"], behavior + m["time/behavior_s"]
     return {"model": model / updates, "behavior": behavior / updates, "total": (model + behavior) / updates,
             "batch": f"{cfg.batch_size}x{cfg.batch_length}"}

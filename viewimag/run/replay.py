@@ -4,7 +4,8 @@ uniformly sampled sequences of fixed length.
 
 Each step t of an episode stores its observation (``images`` (V, H, W, 3) uint8, ``c2w`` (V, 4, 4))
 with the action that led to it and the reward received on the way (zeros at t = 0), DreamerV1's
-convention; other per-step keys (the viewpoint chosen ...) are stored and sampled alike.
+convention; other per-step keys (the viewpoint chosen ...) are stored and sampled alike. Keys that
+start with ``pool_`` belong to the episode as a whole (value learning's pool) and are not sliced.
 """
 
 from __future__ import annotations
@@ -15,6 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from viewimag.errors import UserError
+
+POOL = "pool_"
 
 
 class EpisodeReplay:
@@ -32,7 +35,7 @@ class EpisodeReplay:
         return sum(len(e["reward"]) for e in self.episodes)
 
     def add(self, episode: dict[str, np.ndarray]) -> str:
-        lengths = {k: len(v) for k, v in episode.items()}
+        lengths = {k: len(v) for k, v in episode.items() if not k.startswith(POOL)}
         if len(set(lengths.values())) != 1:
             raise ValueError(f"episode arrays of different lengths: {lengths}")
         name = f"episode-{len(self.names):06d}.npz"
@@ -60,15 +63,19 @@ class EpisodeReplay:
             self.names.append(name)
 
     def sample(self, batch: int, length: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
-        """``batch`` sequences of ``length`` steps: a uniform episode (of those long enough), a uniform start."""
-        usable = [e for e in self.episodes if len(e["reward"]) >= length]
+        """``batch`` sequences of ``length`` steps: a uniform episode (of those long enough), a uniform
+        start. ``_episode`` and ``_start`` say where each sequence came from."""
+        usable = [i for i, e in enumerate(self.episodes) if len(e["reward"]) >= length]
         if not usable:
             raise UserError(f"no episode in the replay buffer has {length} steps (batch_length too long?)")
-        picks = rng.integers(len(usable), size=batch)
-        out: dict[str, list[np.ndarray]] = {k: [] for k in usable[0]}
+        picks = np.asarray(usable)[rng.integers(len(usable), size=batch)]
+        keys = [k for k in self.episodes[picks[0]] if not k.startswith(POOL)]
+        out: dict[str, list[np.ndarray]] = {k: [] for k in keys}
+        starts = []
         for i in picks:
-            e = usable[i]
-            t = rng.integers(len(e["reward"]) - length + 1)
-            for k, v in e.items():
-                out[k].append(v[t:t + length])
-        return {k: np.stack(v) for k, v in out.items()}
+            e = self.episodes[i]
+            t = int(rng.integers(len(e["reward"]) - length + 1))
+            starts.append(t)
+            for k in keys:
+                out[k].append(e[k][t:t + length])
+        return {k: np.stack(v) for k, v in out.items()} | {"_episode": picks, "_start": np.asarray(starts)}

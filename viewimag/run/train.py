@@ -24,12 +24,15 @@ import yaml
 
 from viewimag.agent.dreamer import AgentConfig, Dreamer
 from viewimag.analysis.curves import filmstrip, return_curve
-from viewimag.config import flat, from_dict
-from viewimag.envs.tasks import EnvConfig, ViewEnv
+from viewimag.analysis.views import label_frames
+from viewimag.config import apply_overrides, flat, from_dict
+from viewimag.envs.tasks import EnvConfig, ViewEnv, resolve_views
 from viewimag.errors import UserError
 from viewimag.run.collect import episode_seed
+from viewimag.run.imagine import Imaginer
 from viewimag.run.logger import RunLogger
 from viewimag.run.replay import EpisodeReplay
+from viewimag.synthesis.base import SynthesisConfig
 
 TEST_SEED_OFFSET = 2**31  # test episode k has seed episode_seed(seed, TEST_SEED_OFFSET + k)
 RESUMABLE_CHANGES = ("steps", "test_episodes", "agent.device")  # may differ when a run resumes
@@ -48,6 +51,7 @@ class TrainConfig:
     test_every: int = 10_000
     test_episodes: int = 3
     seed: int = 0
+    synthesis: SynthesisConfig = field(default_factory=SynthesisConfig)  # view-imagination's synthesizer
 
     def validate(self) -> None:
         self.env.validate()
@@ -61,6 +65,17 @@ class TrainConfig:
         if self.batch_length > self.env.horizon // self.env.action_repeat + 1:
             raise UserError(f"batch_length={self.batch_length} is longer than an episode "
                             f"({self.env.horizon // self.env.action_repeat + 1} steps)")
+        if self.imagines:
+            if len(resolve_views(self.env.views, self.env.task)) != 1:
+                raise UserError(f"env.views={self.env.views}: view-imagination takes one real view (e.g. front)")
+            resolve_views(self.agent.viewpoint.candidates, self.env.task)
+            if self.synthesis.name == "nerf" and not self.synthesis.checkpoint:
+                raise UserError("view-imagination with the NeRF needs synthesis.checkpoint=PATH (a nerf.pt trained "
+                                f"on {self.env.task} with the candidate viewpoints), or synthesis.name=oracle")
+
+    @property
+    def imagines(self) -> bool:
+        return self.agent.viewpoint.mode != "none"
 
 
 # -- presets ------------------------------------------------------------------------------------
@@ -77,17 +92,25 @@ CPU_CHANGES = {
 }
 
 
-def _preset(task: str, views: str, cpu: bool) -> TrainConfig:
-    cfg = TrainConfig(env=EnvConfig(task=task, views=views))
-    if cpu:
-        from viewimag.config import apply_overrides
+# View-imagination: the real front view plus one imagined view; what the name says of the viewpoint.
+VI_VARIANTS = {f"vi-{mode}-{n}": (mode, str(n)) for mode in ("learn", "random") for n in (22, 3)}
+CPU_VI_CHANGES = {"agent.viewpoint.value_states": 16}  # states per value-learning step 32 -> 16
 
-        apply_overrides(cfg, [f"{k}={v}" for k, v in CPU_CHANGES.items()])
+
+def _preset(task: str, name: str, cpu: bool) -> TrainConfig:
+    if name in VI_VARIANTS:
+        cfg = TrainConfig(env=EnvConfig(task=task, views="front"))
+        cfg.agent.viewpoint.mode, cfg.agent.viewpoint.candidates = VI_VARIANTS[name]
+    else:
+        cfg = TrainConfig(env=EnvConfig(task=task, views=BASELINE_VIEWS[name]))
+    if cpu:
+        changes = CPU_CHANGES | (CPU_VI_CHANGES if name in VI_VARIANTS else {})
+        apply_overrides(cfg, [f"{k}={v}" for k, v in changes.items()])
     return cfg
 
 
-PRESETS = {f"{task.lower()}-{name}{'-cpu' if cpu else ''}": (task, views, cpu)
-           for task in ("Lift", "Door") for name, views in BASELINE_VIEWS.items() for cpu in (False, True)}
+PRESETS = {f"{task.lower()}-{name}{'-cpu' if cpu else ''}": (task, name, cpu)
+           for task in ("Lift", "Door") for name in (*BASELINE_VIEWS, *VI_VARIANTS) for cpu in (False, True)}
 
 
 def preset(name: str) -> TrainConfig:
@@ -97,46 +120,86 @@ def preset(name: str) -> TrainConfig:
 
 
 # -- episodes -----------------------------------------------------------------------------------
-def run_episode(env: ViewEnv, agent: Dreamer, seed: int, mode: str,
-                rng: np.random.Generator) -> dict[str, np.ndarray]:
-    """One episode with the ``random`` policy, the ``explore``-ing actor or the ``greedy`` one."""
-    obs, info = env.reset(seed=seed)
-    carry = agent.initial()
-    zero = np.zeros(env.action_dim, np.float32)
-    steps = defaultdict(list)
+def run_episode(env: ViewEnv, agent: Dreamer, seed: int, mode: str, rng: np.random.Generator,
+                imaginer: Imaginer | None = None, pool: bool = False) -> dict[str, np.ndarray]:
+    """One episode with the ``random`` policy, the ``explore``-ing actor or the ``greedy`` one.
 
-    def record(obs, action, reward, success):
-        steps["images"].append(obs["images"])
-        steps["c2w"].append(env.cameras()[0].astype(np.float32))
+    With an ``imaginer`` (view-imagination) every observation is the real view plus the view
+    imagined at the chosen viewpoint, and the choice is recorded; ``pool`` adds the value-learning
+    pool (all candidates imagined at every ``pool_stride``-th step)."""
+    obs, info = env.reset(seed=seed)
+    carry, prior = agent.initial(), None
+    real_K = env.cameras()[1].astype(np.float32)
+    xml = env.episode_xml() if imaginer is not None else ""
+    steps: dict[str, list] = defaultdict(list)
+
+    def observe(obs, action, reward, success):
+        nonlocal prior
+        images, c2w = obs["images"], env.cameras()[0].astype(np.float32)
+        prior = None if mode == "random" else agent.prior(carry)
+        if imaginer is not None:
+            sample = imaginer.cfg.sample_train if mode == "explore" else imaginer.cfg.sample_test
+            v, probs = imaginer.choose(prior, images[0], c2w[0], sample, rng)
+            state = env.state()
+            imagined = imaginer.imagine(images[:1], c2w[:1], real_K[:1], state[None], xml, [v])[0]
+            images = np.concatenate([images, imagined])
+            c2w = np.concatenate([c2w, imaginer.c2w[v][None].numpy()])
+            steps["viewpoint"].append(v)
+            steps["viewpoint_probs"].append(probs.astype(np.float32))
+            steps["sim_state"].append(state)
+        steps["images"].append(images)
+        steps["c2w"].append(c2w)
         steps["action"].append(action)
         steps["reward"].append(np.float32(reward))
         steps["success"].append(success)
 
-    record(obs, zero, 0.0, info["success"])
+    observe(obs, np.zeros(env.action_dim, np.float32), 0.0, info["success"])
     done = False
     while not done:
         if mode == "random":
             action = rng.uniform(-1, 1, env.action_dim).astype(np.float32)
         else:
-            a, carry = agent.act(torch.from_numpy(steps["images"][-1][None]),
-                                 torch.from_numpy(steps["c2w"][-1][None]), carry, explore=mode == "explore")
+            a, carry = agent.act(torch.from_numpy(steps["images"][-1][None]), torch.from_numpy(steps["c2w"][-1][None]),
+                                 carry, explore=mode == "explore", prior=prior)
             action = a[0].float().cpu().numpy()
         obs, reward, terminated, truncated, info = env.step(action)
-        record(obs, action, reward, info["success"])
+        observe(obs, action, reward, info["success"])
         done = terminated or truncated
-    return {k: np.stack(v) for k, v in steps.items()}
+    episode = {k: np.stack(v) for k, v in steps.items()}
+    if pool and imaginer is not None:
+        episode |= imaginer.pool(episode, real_K[0], xml)
+    return episode
 
 
 def summary(episode: dict[str, np.ndarray]) -> tuple[float, bool]:
     return float(episode["reward"].sum()), bool(episode["success"].any())
 
 
+def viewpoint_stats(episode: dict[str, np.ndarray], imaginer: Imaginer | None) -> dict[str, float]:
+    """How often each candidate was chosen within the episode, and the entropy of those choices."""
+    if imaginer is None:
+        return {}
+    frac = np.bincount(episode["viewpoint"], minlength=imaginer.n) / len(episode["viewpoint"])
+    entropy = float(-(frac[frac > 0] * np.log(frac[frac > 0])).sum())
+    return {"viewpoint/episode_entropy": entropy} | {
+        f"viewpoint/chosen/{vp.name}": float(f) for vp, f in zip(imaginer.candidates, frac, strict=True)}
+
+
+def episode_frames(episode: dict[str, np.ndarray], imaginer: Imaginer | None) -> np.ndarray:
+    """Video frames (T, H', W', 3): the views side by side, and for view-imagination the chosen
+    viewpoint's name under the imagined view."""
+    frames = np.concatenate(list(episode["images"].transpose(1, 0, 2, 3, 4)), 2)
+    if imaginer is None:
+        return frames
+    return label_frames(frames, [f"real | imagined: {imaginer.candidates[v].name}" for v in episode["viewpoint"]])
+
+
 def save_gif(frames: np.ndarray, path: Path, fps: int = 10) -> Path:
-    """Frames (T, V, H, W, 3) uint8, the views side by side."""
+    """Frames (T, H, W, 3) uint8."""
     import imageio.v2 as imageio
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    imageio.mimsave(path, list(np.concatenate(list(frames.transpose(1, 0, 2, 3, 4)), 2)), duration=1000 / fps, loop=0)
+    imageio.mimsave(path, list(frames), duration=1000 / fps, loop=0)
     return path
 
 
@@ -186,12 +249,19 @@ def load_run(run: str | Path) -> tuple[TrainConfig, dict]:
     return cfg, load_checkpoint(run / "checkpoint.pt")
 
 
+def build_agent(cfg: TrainConfig, env: ViewEnv) -> tuple[Dreamer, Imaginer | None]:
+    """The agent for a config, and its imaginer for view-imagination runs."""
+    views = len(env.viewpoints) + (1 if cfg.imagines else 0)
+    candidates = resolve_views(cfg.agent.viewpoint.candidates, cfg.env.task) if cfg.imagines else []
+    agent = Dreamer(views, env.action_dim, cfg.agent, len(candidates))
+    return agent, Imaginer(env, agent, candidates, cfg.synthesis) if cfg.imagines else None
+
+
 def restore_agent(agent: Dreamer, state: dict, path: Path) -> None:
     try:
         agent.load_state_dict(state["agent"])
-        agent.model_opt.load_state_dict(state["optim"]["model"])
-        agent.ac.actor_opt.load_state_dict(state["optim"]["actor"])
-        agent.ac.value_opt.load_state_dict(state["optim"]["value"])
+        for name, opt in agent.optimizers().items():
+            opt.load_state_dict(state["optim"][name])
     except (KeyError, RuntimeError, ValueError) as e:
         raise UserError(f"{path}: does not fit this agent's architecture ({str(e).splitlines()[0]})") from None
 
@@ -211,7 +281,7 @@ class Run:
         torch.manual_seed(cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
         self.env = ViewEnv(cfg.env)
-        self.agent = Dreamer(len(self.env.viewpoints), self.env.action_dim, cfg.agent)
+        self.agent, self.imaginer = build_agent(cfg, self.env)
         self.replay = EpisodeReplay(self.dir / "episodes")
         self.counters = Counters()
         if state is not None:
@@ -231,8 +301,7 @@ class Run:
             "kind": "viewimag-dreamer",
             "config": dataclasses.asdict(self.cfg),
             "agent": self.agent.state_dict(),
-            "optim": {"model": self.agent.model_opt.state_dict(), "actor": self.agent.ac.actor_opt.state_dict(),
-                      "value": self.agent.ac.value_opt.state_dict()},
+            "optim": {name: opt.state_dict() for name, opt in self.agent.optimizers().items()},
             "counters": dataclasses.asdict(self.counters),
             "rng": {"numpy": self.rng.bit_generator.state, "torch": torch.get_rng_state()},
             "episodes": list(self.replay.names),
@@ -242,14 +311,22 @@ class Run:
         torch.save(state, tmp)
         tmp.replace(self.ckpt)
 
-    def sample(self) -> dict[str, torch.Tensor]:
-        batch = self.replay.sample(self.cfg.batch_size, self.cfg.batch_length, self.rng)
-        return self.agent.to_device({k: batch[k] for k in ("images", "c2w", "action", "reward")})
+    def update(self) -> dict[str, float]:
+        """One training update: world model, actor-critic and, for vi-learn, value learning."""
+        sample = self.replay.sample(self.cfg.batch_size, self.cfg.batch_length, self.rng)
+        batch = self.agent.to_device({k: sample[k] for k in ("images", "c2w", "action", "reward")})
+        metrics, post = self.agent.update(batch)
+        if self.agent.viewpoint is not None:
+            t0 = time.perf_counter()
+            pool = self.imaginer.pool_of_batch(sample, self.replay.episodes, self.cfg.batch_length)
+            metrics |= self.imaginer.value_learning(batch, post, pool, self.rng) or {}
+            metrics["time/value_s"] = time.perf_counter() - t0
+        return metrics
 
     def train_phase(self, updates: int) -> None:
         sums: dict[str, float] = defaultdict(float)
         for _ in range(updates):
-            for k, v in self.agent.update(self.sample()).items():
+            for k, v in self.update().items():
                 sums[k] += v
         self.counters.updates += updates
         self.logger.scalars(self.counters.env_steps, {k: v / updates for k, v in sums.items()}
@@ -260,12 +337,12 @@ class Run:
         returns, successes = [], []
         for k in range(self.cfg.test_episodes):
             seed = episode_seed(self.cfg.seed, TEST_SEED_OFFSET + c.tests * self.cfg.test_episodes + k)
-            episode = run_episode(self.env, self.agent, seed, "greedy", self.rng)
+            episode = run_episode(self.env, self.agent, seed, "greedy", self.rng, self.imaginer)
             ret, success = summary(episode)
             returns.append(ret)
             successes.append(success)
             if k == 0:
-                save_gif(episode["images"], self.dir / "videos" / f"test-{c.env_steps:08d}.gif")
+                save_gif(episode_frames(episode, self.imaginer), self.dir / "videos" / f"test-{c.env_steps:08d}.gif")
         c.tests += 1
         self.logger.scalars(c.env_steps, {"test/return": float(np.mean(returns)),
                                           "test/return_std": float(np.std(returns)),
@@ -283,13 +360,15 @@ class Run:
         start_time, start_steps = time.time(), c.env_steps
         while c.env_steps < cfg.steps:
             mode = "random" if c.env_steps < cfg.prefill else "explore"
-            episode = run_episode(self.env, self.agent, episode_seed(cfg.seed, c.episodes), mode, self.rng)
+            episode = run_episode(self.env, self.agent, episode_seed(cfg.seed, c.episodes), mode, self.rng,
+                                  self.imaginer, pool=self.agent.viewpoint is not None)
             self.replay.add(episode)
             c.episodes += 1
             c.env_steps += (len(episode["reward"]) - 1) * cfg.env.action_repeat
             ret, success = summary(episode)
             self.logger.scalars(c.env_steps, {"train/return": ret, "train/success": float(success),
-                                              "train/prefill": float(mode == "random")})
+                                              "train/prefill": float(mode == "random")}
+                                | viewpoint_stats(episode, self.imaginer))
             if c.env_steps >= cfg.prefill:
                 if c.trained_until < 0:  # pretraining on the prefill data, as DreamerV1
                     self.train_phase(cfg.train_steps)
@@ -330,13 +409,13 @@ def evaluate(run_dir: str | Path, episodes: int, log=print) -> dict:
     cfg, state = load_run(run_dir)
     env = ViewEnv(cfg.env)
     try:
-        agent = Dreamer(len(env.viewpoints), env.action_dim, cfg.agent)
+        agent, imaginer = build_agent(cfg, env)
         restore_agent(agent, state, Path(run_dir) / "checkpoint.pt")
         rng = np.random.default_rng(cfg.seed)
         returns, successes = [], []
         for k in range(episodes):
             ret, success = summary(run_episode(env, agent, episode_seed(cfg.seed, 2 * TEST_SEED_OFFSET + k),
-                                               "greedy", rng))
+                                               "greedy", rng, imaginer))
             returns.append(ret)
             successes.append(success)
             log(f"[eval] episode {k + 1}/{episodes}: return {ret:.1f}, success {success}")

@@ -58,6 +58,11 @@ class Synthesizer(ABC):
     def synthesize(self, scene: Scene, targets: list[Viewpoint]) -> torch.Tensor:
         """Images (B, N, H, W, 3) uint8 on ``self.device``, one per step and target viewpoint."""
 
+    def check(self, task: str, targets: list[Viewpoint]) -> None:
+        """Raise a UserError if this synthesizer cannot imagine ``targets`` in ``task`` (learned ones:
+        another task or viewpoints it was not trained on). Called once before a run starts."""
+        return None
+
 
 SYNTHESIZERS: dict[str, type[Synthesizer]] = {}
 

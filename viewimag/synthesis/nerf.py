@@ -408,6 +408,16 @@ class NerfSynthesizer(Synthesizer):
         self.chunk = int(config.options.get("chunk", 16384))  # rays per forward pass
         self._rays: dict[tuple[Viewpoint, ...], tuple] = {}  # target set → rays and their room segments
 
+    def check(self, task: str, targets: list[Viewpoint]) -> None:
+        path = self.config.checkpoint
+        if self.meta.task != task:
+            raise UserError(f"{path}: the NeRF was trained on {self.meta.task}, not {task}")
+        trained = {v.name for v in self.meta.viewpoints}
+        missing = [v.name for v in targets if v.name not in trained]
+        if missing:
+            raise UserError(f"{path}: the NeRF was not trained on the candidate viewpoints {', '.join(missing[:5])}"
+                            f"{' ...' if len(missing) > 5 else ''} (it knows {len(trained)} views)")
+
     def target_cameras(self, targets: list[Viewpoint]) -> tuple[torch.Tensor, torch.Tensor]:
         size = self.meta.image_size
         c2w, K = [], []

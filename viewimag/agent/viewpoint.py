@@ -1,0 +1,84 @@
+"""The viewpoint policy π_ω(v | s_t) and value learning (the paper's Algorithm 1 and Appendix C).
+
+s_t, the viewpoint policy's input, is the agent's state *before* the imagined view is known: the
+RSSM prior of step t (from the previous posterior and action) together with the embedding of the
+real view o_t, both detached. The policy is a categorical distribution over the N candidates.
+
+Value learning: for a state s_t from the replay batch, every candidate v_i is imagined from o_t,
+the posterior s_t(o_t, õ_t(v_i)) is formed from the shared prior and the pair's embedding, the
+critic V_ψ scores it (with the posterior mean as the stochastic state, so that the scores are not
+noisy), and π_ω is trained by cross-entropy toward v* = argmax_i V_ψ.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from viewimag.agent.networks import mlp
+from viewimag.agent.rssm import State
+from viewimag.errors import UserError
+
+MODES = ("none", "random", "learn")  # baselines, vi-random-N, vi-learn-N
+
+
+@dataclass
+class ViewpointConfig:
+    mode: str = "none"
+    candidates: str = "3"  # the candidate set V: a named set (3, 22), a list, or a file
+    layers: int = 2
+    units: int = 200
+    lr: float = 3e-4
+    value_steps: int = 1  # value-learning steps per training update
+    value_states: int = 32  # states per value-learning step (drawn from the replay batch's pool states)
+    pool_stride: int = 10  # every k-th step of a collected episode has all N candidates imagined
+    sample_train: bool = True  # sample v ~ π while collecting (else its most likely viewpoint)
+    sample_test: bool = False  # at test: the most likely viewpoint unless set
+
+    def validate(self) -> None:
+        if self.mode not in MODES:
+            raise UserError(f"agent.viewpoint.mode={self.mode}: expected one of {', '.join(MODES)}")
+        for key in ("value_steps", "value_states", "pool_stride", "layers", "units"):
+            if getattr(self, key) <= 0:
+                raise UserError(f"agent.viewpoint.{key}={getattr(self, key)}: must be positive")
+
+
+class ViewpointPolicy(nn.Module):
+    def __init__(self, state_dim: int, candidates: int, cfg: ViewpointConfig):
+        super().__init__()
+        self.net = mlp(state_dim, candidates, cfg.layers, cfg.units)
+        self.opt = torch.optim.Adam(self.net.parameters(), cfg.lr)
+
+    def forward(self, s: torch.Tensor) -> torch.Tensor:
+        """Logits (..., N) of π(v | s)."""
+        return self.net(s).float()
+
+
+def policy_input(prior: State, real_embed: torch.Tensor) -> torch.Tensor:
+    """s_t: the prior's feature and the real view's embedding (detached: π does not train them)."""
+    return torch.cat([prior.stoch, prior.deter, real_embed.float()], -1).detach()
+
+
+def candidate_values(agent, prior: State, real_embed: torch.Tensor, cand_embed: torch.Tensor) -> torch.Tensor:
+    """V_ψ(s_t(o_t, õ_t(v_i))) (S, N) for S states: prior (S, ·), real_embed (S, D), cand_embed (S, N, D)."""
+    S, N = cand_embed.shape[:2]
+    embed = torch.cat([real_embed[:, None].expand(S, N, -1), cand_embed], -1)
+    post = agent.wm.rssm.posterior(prior.map(lambda x: x[:, None].expand(S, N, -1)), embed)
+    return agent.ac.state_value(torch.cat([post.mean, post.deter], -1))
+
+
+def value_learning_step(policy: ViewpointPolicy, s: torch.Tensor, values: torch.Tensor) -> dict[str, float]:
+    """One cross-entropy step of π toward the one-hot argmax of the candidates' values (S, N)."""
+    target = values.argmax(-1)
+    logits = policy(s)
+    loss = F.cross_entropy(logits, target)
+    policy.opt.zero_grad(set_to_none=True)
+    loss.backward()
+    policy.opt.step()
+    probs = logits.detach().softmax(-1)
+    entropy = -(probs * probs.clamp_min(1e-12).log()).sum(-1).mean()
+    return {"viewpoint/value_loss": loss.item(), "viewpoint/policy_entropy": entropy.item(),
+            "viewpoint/agreement": (logits.argmax(-1) == target).float().mean().item()}
