@@ -22,6 +22,7 @@ test-all: setup
 
 bench: setup
 	$(VENV)/viewimag bench env
+	$(VENV)/viewimag bench agent
 
 lint: setup
 	$(VENV)/ruff check viewimag tests

@@ -55,25 +55,29 @@ def test_run_trains_tests_and_writes_its_artifacts(straight_run):
     assert state["counters"]["env_steps"] == STEPS and state["counters"]["updates"] == 12
 
 
-def test_sigkill_then_same_command_resumes_to_the_same_result(straight_run, tmp_path):
-    run = tmp_path / "killed"
-    cmd = [sys.executable, "-m", "viewimag.cli", *_train_args(run)]
+def kill_then_resume(args, run, reference):
+    """Start ``viewimag args``, SIGKILL it mid-run, repeat the command: it must end as ``reference``."""
+    cmd = [sys.executable, "-m", "viewimag.cli", *args]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
     deadline = time.time() + 300
     while time.time() < deadline:  # kill it once it has trained and checkpointed, mid-run
-        ckpt = run / "checkpoint.pt"
-        if ckpt.exists() and len(list((run / "episodes").glob("*.npz"))) >= 4:
+        if (run / "checkpoint.pt").exists() and len(list((run / "episodes").glob("*.npz"))) >= 4:
             break
         time.sleep(0.05)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
-    r = viewimag(*_train_args(run), timeout=600)
+    r = viewimag(*args, timeout=600)
     assert r.returncode == 0, r.stderr
     assert "resumed" in r.stdout
-    assert _metrics(run) == _metrics(straight_run)
-    a = torch.load(run / "checkpoint.pt", weights_only=False)["agent"]
-    b = torch.load(straight_run / "checkpoint.pt", weights_only=False)["agent"]
-    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert _metrics(run) == _metrics(reference)
+    a = torch.load(run / "checkpoint.pt", weights_only=False)
+    b = torch.load(reference / "checkpoint.pt", weights_only=False)
+    assert all(torch.equal(a["agent"][k], b["agent"][k]) for k in a["agent"])
+    assert a["optim"].keys() == b["optim"].keys()
+
+
+def test_sigkill_then_same_command_resumes_to_the_same_result(straight_run, tmp_path):
+    kill_then_resume(_train_args(tmp_path / "killed"), tmp_path / "killed", straight_run)
 
 
 def test_eval_reports_return_and_success(straight_run, tmp_path):

@@ -64,7 +64,7 @@ class Imaginer:
         the previous posterior)."""
         t = np.arange(1, len(episode["reward"]), self.cfg.pool_stride)
         real = episode["images"][t, 0]
-        K = np.broadcast_to(real_K, (len(t), 3, 3))
+        K = np.repeat(real_K[None], len(t), 0)
         images = self.imagine(real, episode["c2w"][t, 0], K, episode["sim_state"][t], xml, list(range(self.n)))
         return {"pool_t": t, "pool_images": images}
 

@@ -1,0 +1,68 @@
+"""vi-learn-3 on Lift end to end, at a tiny size, with the oracle and with a small NeRF: it trains,
+tests, checkpoints, and a run killed with SIGKILL resumes (viewpoint policy and optimizer included)."""
+
+import json
+
+import pytest
+import torch
+
+from tests.test_cli import viewimag
+from tests.test_train import TINY, kill_then_resume
+
+VI_TINY = [*TINY, "agent.viewpoint.pool_stride=3", "agent.viewpoint.value_states=8", "agent.viewpoint.units=16"]
+STEPS = 240
+
+
+def _args(run, *extra):
+    return ["train", "--preset", "lift-vi-learn-3-cpu", "--run", str(run), f"steps={STEPS}", *VI_TINY, *extra]
+
+
+@pytest.fixture(scope="module")
+def tiny_nerf(tmp_path_factory):
+    d = tmp_path_factory.mktemp("nerf")
+    r = viewimag("collect", "--task", "Lift", "--views", "front,3", "--horizon", "20", "--episodes", "1",
+                 "--workers", "1", "--out", str(d / "lift.h5"))
+    assert r.returncode == 0, r.stderr
+    r = viewimag("train-nerf", "--data", str(d / "lift.h5"), "--out", str(d / "run"), "iterations=6",
+                 "batch_states=2", "rays_per_view=16", "model.latent_dim=32", "model.encoder_depth=8",
+                 "model.plane_res=8", "model.hidden=16", "model.workspace_samples=8", "model.room_samples=8",
+                 "model.room_res=[16,16,8]", "model.pixel_channels=4", timeout=600)
+    assert r.returncode == 0, r.stderr
+    return d / "run" / "nerf.pt"
+
+
+def test_vi_learn_with_the_oracle_resumes_bit_exactly_after_sigkill(tmp_path):
+    straight = tmp_path / "straight"
+    r = viewimag(*_args(straight, "synthesis.name=oracle"), timeout=600)
+    assert r.returncode == 0, r.stderr
+    metrics = [json.loads(line) for line in (straight / "metrics.jsonl").read_text().splitlines()]
+    assert any("viewpoint/value_loss" in m for m in metrics)
+    assert any("viewpoint/chosen/v3_00" in m for m in metrics)
+    state = torch.load(straight / "checkpoint.pt", weights_only=False)
+    assert "viewpoint" in state["optim"] and any(k.startswith("viewpoint.") for k in state["agent"])
+    killed = tmp_path / "killed"
+    kill_then_resume(_args(killed, "synthesis.name=oracle"), killed, straight)
+
+
+def test_vi_learn_with_a_small_nerf_trains_and_resumes(tiny_nerf, tmp_path):
+    run = tmp_path / "nerf"
+    r = viewimag(*_args(run, f"synthesis.checkpoint={tiny_nerf}", "steps=160"), timeout=600)
+    assert r.returncode == 0, r.stderr
+    r = viewimag(*_args(run, f"synthesis.checkpoint={tiny_nerf}"), timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert "resumed" in r.stdout and "at env step 160" in r.stdout
+    assert torch.load(run / "checkpoint.pt", weights_only=False)["counters"]["env_steps"] == STEPS
+
+
+def test_vi_needs_a_matching_nerf(tiny_nerf, tmp_path):
+    r = viewimag(*_args(tmp_path / "a"))
+    assert r.returncode == 2 and "needs synthesis.checkpoint=PATH" in r.stderr
+    r = viewimag("train", "--preset", "lift-vi-learn-22-cpu", "--run", str(tmp_path / "b"),
+                 f"synthesis.checkpoint={tiny_nerf}", *VI_TINY)
+    assert r.returncode == 2 and "not trained on the candidate viewpoints v22_00" in r.stderr, r.stderr
+    r = viewimag("train", "--preset", "door-vi-learn-3-cpu", "--run", str(tmp_path / "c"),
+                 f"synthesis.checkpoint={tiny_nerf}", *VI_TINY)
+    assert r.returncode == 2 and "trained on Lift, not Door" in r.stderr, r.stderr
+    r = viewimag("train", "--preset", "lift-vi-learn-3-cpu", "--run", str(tmp_path / "d"), "env.views=front,side",
+                 "synthesis.name=oracle", *VI_TINY)
+    assert r.returncode == 2 and "view-imagination takes one real view" in r.stderr

@@ -1,0 +1,161 @@
+"""The viewpoint policy and value learning: targets against brute force, a planted critic, uniform
+vi-random, and imagined views reaching the actor and the replay buffer unchanged."""
+
+import numpy as np
+import pytest
+import torch
+
+from viewimag.agent.dreamer import AgentConfig, Dreamer
+from viewimag.agent.networks import pose_features
+from viewimag.agent.rssm import State
+from viewimag.agent.viewpoint import (
+    ViewpointConfig,
+    ViewpointPolicy,
+    candidate_values,
+    policy_input,
+    value_learning_step,
+)
+from viewimag.agent.world_model import WorldModelConfig
+from viewimag.envs.tasks import resolve_views
+from viewimag.run.imagine import Imaginer
+from viewimag.run.train import run_episode
+from viewimag.synthesis.base import SynthesisConfig, Synthesizer, register
+
+
+def _agent(mode="learn", candidates=5):
+    cfg = AgentConfig(model=WorldModelConfig(cnn_depth=4, deter=16, stoch=4, hidden=16, reward_units=16),
+                      viewpoint=ViewpointConfig(mode=mode, units=32), device="cpu")
+    cfg.behavior.units, cfg.behavior.layers = 16, 2
+    torch.manual_seed(0)
+    return Dreamer(2, 7, cfg, candidates)
+
+
+def test_value_target_is_the_brute_force_argmax_of_the_critic():
+    agent = _agent()
+    S, N = 6, 5
+    g = torch.Generator().manual_seed(1)
+    prev = agent.wm.rssm.initial(S, "cpu").map(lambda x: x + torch.randn(x.shape, generator=g))
+    with torch.no_grad():
+        prior = agent.wm.rssm.img_step(prev, torch.rand(S, 7, generator=g) * 2 - 1)
+        real = torch.randint(0, 256, (S, 64, 64, 3), dtype=torch.uint8, generator=g)
+        cands = torch.randint(0, 256, (S, N, 64, 64, 3), dtype=torch.uint8, generator=g)
+        real_c2w, cand_c2w = torch.eye(4).expand(S, 4, 4), torch.randn(N, 4, 4, generator=g)
+        enc = agent.wm.encoder
+        values = candidate_values(agent, prior, enc.embed_views(real, pose_features(real_c2w)),
+                                  enc.embed_views(cands, pose_features(cand_c2w)[None].expand(S, N, -1)))
+        brute = torch.zeros(S, N)
+        for i in range(N):  # the full two-view encoder on (o_t, õ_t(v_i)), one candidate at a time
+            images = torch.stack([real, cands[:, i]], 1)
+            c2w = torch.stack([real_c2w, cand_c2w[i].expand(S, 4, 4)], 1)
+            post = agent.wm.rssm.posterior(prior, agent.wm.embed(images, c2w))
+            brute[:, i] = agent.ac.state_value(torch.cat([post.mean, post.deter], -1))
+    assert torch.allclose(values, brute, atol=1e-5)
+    assert torch.equal(values.argmax(-1), brute.argmax(-1))
+
+
+def test_policy_learns_the_viewpoint_a_planted_critic_prefers():
+    torch.manual_seed(0)
+    N, D = 6, 12
+    W = torch.randn(D, N)
+
+    def planted(s):  # the preferred viewpoint depends on the state
+        return s @ W
+
+    policy = ViewpointPolicy(D, N, ViewpointConfig(units=64, lr=3e-3))
+    losses = []
+    for _ in range(600):
+        s = torch.randn(64, D)
+        losses.append(value_learning_step(policy, s, planted(s))["viewpoint/value_loss"])
+    held_out = torch.randn(2000, D)
+    accuracy = (policy(held_out).argmax(-1) == planted(held_out).argmax(-1)).float().mean().item()
+    assert accuracy > 0.95, accuracy
+    assert np.mean(losses[-50:]) < 0.2 * np.mean(losses[:10])
+
+
+def test_policy_input_is_the_state_before_the_imagined_view():
+    prior = State(torch.randn(3, 4), torch.ones(3, 4), torch.randn(3, 4, requires_grad=True), torch.randn(3, 16))
+    real = torch.randn(3, 8, requires_grad=True)
+    s = policy_input(prior, real)
+    assert torch.equal(s, torch.cat([prior.stoch, prior.deter, real], -1)) and not s.requires_grad
+
+
+@register("test-colour")
+class ColourSynthesizer(Synthesizer):
+    """Imagines a flat image whose colour encodes the target viewpoint and the real view's mean."""
+
+    def synthesize(self, scene, targets):
+        B, N = scene.images.shape[0], len(targets)
+        out = torch.zeros(B, N, *scene.images.shape[2:], dtype=torch.uint8)
+        for j, vp in enumerate(targets):
+            out[:, j, ..., 0] = 10 * int(vp.name[-2:]) + 5
+            out[:, j, ..., 1] = scene.images[:, 0].float().mean((1, 2, 3)).to(torch.uint8)[:, None, None]
+        return out
+
+
+def _imaginer(env, mode, n="22"):
+    agent = _agent(mode, len(resolve_views(n, "Lift")))
+    return agent, Imaginer(env, agent, resolve_views(n, "Lift"), SynthesisConfig("test-colour"))
+
+
+def test_vi_random_chooses_uniformly(lift_env):
+    from scipy.stats import chisquare
+
+    agent, imaginer = _imaginer(lift_env, "random")
+    rng = np.random.default_rng(0)
+    real, c2w = np.zeros((64, 64, 3), np.uint8), np.eye(4, dtype=np.float32)
+    draws = [imaginer.choose(agent.prior(agent.initial()), real, c2w, True, rng)[0] for _ in range(4400)]
+    counts = np.bincount(draws, minlength=22)
+    assert chisquare(counts).pvalue > 0.01, counts
+    assert counts.min() > 0
+
+
+def test_imagined_views_reach_the_actor_and_the_replay_unchanged(lift_env, monkeypatch):
+    agent, imaginer = _imaginer(lift_env, "learn", "3")
+    seen = []
+    act = agent.act
+
+    def spy(images, c2w, carry, explore, prior=None):
+        seen.append((images.clone(), c2w.clone()))
+        return act(images, c2w, carry, explore, prior)
+
+    monkeypatch.setattr(agent, "act", spy)
+    lift_env.config.horizon, horizon = 20, lift_env.config.horizon
+    try:
+        episode = run_episode(lift_env, agent, 0, "explore", np.random.default_rng(0), imaginer, pool=True)
+    finally:
+        lift_env.config.horizon = horizon
+    T = len(episode["reward"])
+    assert episode["images"].shape == (T, 2, 64, 64, 3) and episode["viewpoint"].shape == (T,)
+    v = episode["viewpoint"]
+    # the imagined slot is exactly what the synthesizer made for the recorded viewpoint
+    assert (episode["images"][:, 1, ..., 0] == (10 * v + 5)[:, None, None]).all()
+    means = episode["images"][:, 0].reshape(T, -1).mean(1).astype(np.uint8)
+    assert (episode["images"][:, 1, ..., 1] == means[:, None, None]).all()
+    assert np.allclose(episode["c2w"][:, 1], imaginer.c2w[v].numpy())
+    # and the actor saw the same observations, step by step
+    assert len(seen) == T - 1
+    for t, (images, c2w) in enumerate(seen):
+        assert torch.equal(images[0], torch.from_numpy(episode["images"][t]))
+        assert torch.equal(c2w[0], torch.from_numpy(episode["c2w"][t]))
+    # the pool imagines every candidate at every pool_stride-th step
+    assert list(episode["pool_t"]) == list(range(1, T, imaginer.cfg.pool_stride))
+    assert (episode["pool_images"][:, :, 0, 0, 0] == np.array([5, 15, 25])).all()
+
+
+def test_value_learning_uses_pool_states_inside_the_batch(lift_env):
+    agent, imaginer = _imaginer(lift_env, "learn", "3")
+    episodes = [{"reward": np.zeros(30), "pool_t": np.array([1, 11, 21]),
+                 "pool_images": np.arange(3)[:, None, None, None, None] * np.ones((3, 3, 64, 64, 3), np.uint8)}]
+    sample = {"_episode": np.array([0, 0]), "_start": np.array([0, 10])}
+    pool = imaginer.pool_of_batch(sample, episodes, length=10)
+    # sequence 0 covers steps 0..9 (pool step 1 at position 1); sequence 1 covers 10..19 (11 at 1)
+    assert pool["b"].tolist() == [0, 1] and pool["t"].tolist() == [1, 1]
+    assert pool["images"][:, 0, 0, 0, 0].tolist() == [0, 1]
+
+
+def test_a_nerf_for_another_task_or_candidate_set_is_refused(tmp_path, lift_env):
+    from viewimag.errors import UserError
+
+    agent = _agent("learn", 3)
+    with pytest.raises(UserError, match="no such NeRF checkpoint"):
+        Imaginer(lift_env, agent, resolve_views("3", "Lift"), SynthesisConfig("nerf", str(tmp_path / "x.pt")))
