@@ -168,12 +168,44 @@ def cmd_eval(args: argparse.Namespace) -> None:
           f"over {args.episodes} episodes at env step {result['env_steps']:,}; {out}")
 
 
+def cmd_viewpoints(args: argparse.Namespace) -> None:
+    from pathlib import Path
+
+    import numpy as np
+
+    from viewimag.analysis.viewpoints import viewpoint_figure
+    from viewimag.envs.tasks import ViewEnv
+    from viewimag.run.imagine import inspect_viewpoints
+    from viewimag.run.train import TEST_SEED_OFFSET, build_agent, episode_seed, load_run, restore_agent, run_episode
+
+    cfg, state = load_run(args.run)
+    if not cfg.imagines:
+        raise UserError(f"{args.run}: not a view-imagination run (agent.viewpoint.mode=none)")
+    if args.states <= 0:
+        raise UserError(f"--states {args.states}: must be positive")
+    env = ViewEnv(cfg.env)
+    try:
+        agent, imaginer = build_agent(cfg, env)
+        restore_agent(agent, state, Path(args.run) / "checkpoint.pt")
+        seed = episode_seed(cfg.seed, 3 * TEST_SEED_OFFSET + args.seed)
+        episode = run_episode(env, agent, seed, "greedy", np.random.default_rng(args.seed), imaginer)
+        T = len(episode["reward"])
+        steps = [int(t) for t in np.linspace(1, T - 1, args.states).round()]
+        rows = inspect_viewpoints(agent, imaginer, episode, env.cameras()[1][0], env.episode_xml(), steps)
+    finally:
+        env.close()
+    out = args.out or Path(args.run) / "viewpoints.png"
+    title = f"{args.run}: critic value of every candidate viewpoint (env step {state['counters']['env_steps']:,})"
+    print(viewpoint_figure(rows, [v.name for v in imaginer.candidates], out, title))
+
+
 def cmd_bench(args: argparse.Namespace) -> None:
     from viewimag.benchmarks import agent as bench_agent
     from viewimag.benchmarks import env as bench_env
     from viewimag.benchmarks import nerf as bench_nerf
+    from viewimag.benchmarks import vi as bench_vi
 
-    {"env": bench_env.main, "nerf": bench_nerf.main, "agent": bench_agent.main}[args.what](args)
+    {"env": bench_env.main, "nerf": bench_nerf.main, "agent": bench_agent.main, "vi": bench_vi.main}[args.what](args)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -234,13 +266,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="results .json (default: <run>/eval.json)")
     p.set_defaults(func=cmd_eval)
 
+    p = sub.add_parser("viewpoints", help="critic value of every candidate viewpoint for states of an episode")
+    p.add_argument("--run", required=True, help="run directory of a vi-learn / vi-random training run")
+    p.add_argument("--states", type=int, default=4, help="states of the episode shown")
+    p.add_argument("--seed", type=int, default=0, help="which test episode")
+    p.add_argument("--out", help=".png or .pdf (default: <run>/viewpoints.png)")
+    p.set_defaults(func=cmd_viewpoints)
+
     p = sub.add_parser("bench", help="benchmarks that print a table against a baseline run alongside")
-    p.add_argument("what", choices=["env", "nerf", "agent"])
+    p.add_argument("what", choices=["env", "nerf", "agent", "vi"])
     p.add_argument("--steps", type=int, default=100, help="env, agent: environment steps per measurement")
-    p.add_argument("--updates", type=int, default=5, help="agent: CPU-size updates timed per precision")
+    p.add_argument("--updates", type=int, default=5, help="agent, vi: CPU-size updates timed per setting")
     p.add_argument("--paper-updates", type=int, default=2, help="agent: paper-size updates timed per precision")
     p.add_argument("--episodes", type=int, default=4, help="env: episodes per parallel-collection measurement")
-    p.add_argument("--checkpoint", help="nerf: nerf.pt of a train-nerf run")
+    p.add_argument("--checkpoint", help="nerf, vi: nerf.pt of a train-nerf run")
     p.add_argument("--data", help="nerf: held-out dataset to measure PSNR on")
     p.set_defaults(func=cmd_bench)
     return parser

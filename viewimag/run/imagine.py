@@ -112,3 +112,28 @@ class Imaginer:
         return {"b": torch.tensor(rows, dtype=torch.long, device=device),
                 "t": torch.tensor(steps, dtype=torch.long, device=device),
                 "images": torch.from_numpy(np.stack(images)).to(device) if images else torch.zeros(0)}
+
+
+def inspect_viewpoints(agent: Dreamer, imaginer: Imaginer, episode: dict[str, np.ndarray], real_K: np.ndarray,
+                       xml: str, steps: list[int]) -> list[dict]:
+    """For steps of a recorded episode: the imagined view of every candidate, the critic's value of
+    each, and the viewpoint policy's probabilities (states re-filtered by the world model)."""
+    with torch.no_grad(), agent.autocast():
+        batch = agent.to_device({k: episode[k][None] for k in ("images", "c2w", "action")})
+        post, _ = agent.wm.rssm.observe(agent.wm.embed(batch["images"], batch["c2w"]), batch["action"])
+        rows = []
+        for t in steps:
+            prior = agent.wm.rssm.img_step(post.map(lambda x, t=t: x[:, t - 1]), batch["action"][:, t])
+            real = episode["images"][t, 0]
+            imagined = imaginer.imagine(real[None], episode["c2w"][t, :1], real_K[None], episode["sim_state"][t:t + 1],
+                                        xml, list(range(imaginer.n)))[0]
+            e_real = agent.wm.encoder.embed_views(batch["images"][:, t, 0], pose_features(batch["c2w"][:, t, 0]))
+            poses = pose_features(imaginer.c2w.to(agent.device))[None]
+            e_cand = agent.wm.encoder.embed_views(torch.from_numpy(imagined[None]).to(agent.device), poses)
+            values = candidate_values(agent, prior, e_real, e_cand)[0].float().cpu().numpy()
+            if agent.viewpoint is not None:
+                probs = agent.viewpoint(policy_input(prior, e_real)).softmax(-1)[0].float().cpu().numpy()
+            else:
+                probs = np.full(imaginer.n, 1 / imaginer.n)
+            rows.append({"t": t, "real": real, "imagined": imagined, "values": values, "probs": probs})
+    return rows
