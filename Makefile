@@ -10,9 +10,27 @@ setup: .venv/.setup-done
 .venv/.setup-done: scripts/setup.sh pyproject.toml constraints.txt
 	bash scripts/setup.sh
 
-demo: setup
-	$(VENV)/viewimag collect --task Lift --views 22 --episodes 2 --horizon 40 --out $(DEMO)/lift.h5 --resume
-	$(VENV)/viewimag views --data $(DEMO)/lift.h5 --episode 0 --step 10 --out $(DEMO)/lift_views.png
+# The main job at a small built-in default on Lift (about 10 minutes on two cores): collect a
+# multi-view dataset, train a small NeRF, train vi-learn-3 briefly, write the pictures to demo/.
+DEMO_ENV := --task Lift --views front,3 --horizon 100
+demo: setup $(DEMO)/vi/returns.png
+	$(VENV)/viewimag nerf-figure --checkpoint $(DEMO)/nerf/nerf.pt --data $(DEMO)/lift_eval.h5 --out $(DEMO)/real_vs_imagined.png
+	$(VENV)/viewimag viewpoints --run $(DEMO)/vi --out $(DEMO)/viewpoints.png
+	cp $(DEMO)/vi/returns.png $(DEMO)/returns.png
+	@echo "demo: pictures in $(DEMO)/: real_vs_imagined.png viewpoints.png returns.png; run in $(DEMO)/vi"
+
+$(DEMO)/lift.h5: | setup
+	$(VENV)/viewimag collect $(DEMO_ENV) --episodes 6 --out $@ --resume
+
+$(DEMO)/lift_eval.h5: | setup
+	$(VENV)/viewimag collect $(DEMO_ENV) --episodes 2 --seed 1000 --out $@ --resume
+
+$(DEMO)/nerf/nerf.pt: $(DEMO)/lift.h5 $(DEMO)/lift_eval.h5
+	$(VENV)/viewimag train-nerf --data $< --eval-data $(DEMO)/lift_eval.h5 --out $(DEMO)/nerf --resume iterations=300
+
+$(DEMO)/vi/returns.png: $(DEMO)/nerf/nerf.pt
+	$(VENV)/viewimag train --preset lift-vi-learn-3-cpu --run $(DEMO)/vi synthesis.checkpoint=$< \
+		steps=3000 prefill=1000 env.horizon=100 train_every=500 train_steps=25 test_every=1000 test_episodes=2
 
 test: setup lint
 	$(VENV)/python -m pytest -q

@@ -35,13 +35,14 @@ class ViewpointConfig:
     value_steps: int = 1  # value-learning steps per training update
     value_states: int = 32  # states per value-learning step (drawn from the replay batch's pool states)
     pool_stride: int = 10  # every k-th step of a collected episode has all N candidates imagined
+    pool_episodes: int = 200  # value learning draws from the pools of this many latest episodes (memory)
     sample_train: bool = True  # sample v ~ π while collecting (else its most likely viewpoint)
     sample_test: bool = False  # at test: the most likely viewpoint unless set
 
     def validate(self) -> None:
         if self.mode not in MODES:
             raise UserError(f"agent.viewpoint.mode={self.mode}: expected one of {', '.join(MODES)}")
-        for key in ("value_steps", "value_states", "pool_stride", "layers", "units"):
+        for key in ("value_steps", "value_states", "pool_stride", "pool_episodes", "layers", "units"):
             if getattr(self, key) <= 0:
                 raise UserError(f"agent.viewpoint.{key}={getattr(self, key)}: must be positive")
 

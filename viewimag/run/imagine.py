@@ -56,7 +56,8 @@ class Imaginer:
         M = len(real)
         scene = Scene(torch.from_numpy(real[:, None]), torch.from_numpy(real_c2w[:, None]).float(),
                       torch.from_numpy(real_K[:, None]).float(), states, [xml] * M)
-        with torch.no_grad():
+        # synthesizers choose their own precision: the agent's autocast must not reach them
+        with torch.no_grad(), torch.autocast(self.agent.device.type, enabled=False):
             return self.synth.synthesize(scene, [self.candidates[i] for i in targets]).cpu().numpy()
 
     def pool(self, episode: dict[str, np.ndarray], real_K: np.ndarray, xml: str) -> dict[str, np.ndarray]:

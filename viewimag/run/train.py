@@ -290,6 +290,7 @@ class Run:
             self.rng.bit_generator.state = state["rng"]["numpy"]
             torch.set_rng_state(state["rng"]["torch"])
             self.replay.restore(state["episodes"])
+            self.trim_pools()
             log(f"[train] resumed {self.dir} at env step {self.counters.env_steps:,} "
                 f"({len(self.replay)} episodes, {self.counters.updates:,} updates)")
         else:
@@ -310,6 +311,11 @@ class Run:
         tmp = self.ckpt.with_suffix(".tmp")
         torch.save(state, tmp)
         tmp.replace(self.ckpt)
+
+    def trim_pools(self) -> None:
+        """Keep the value-learning pools of the latest ``pool_episodes`` episodes in memory (files keep all)."""
+        for episode in self.replay.episodes[:-self.cfg.agent.viewpoint.pool_episodes]:
+            episode.pop("pool_images", None)
 
     def update(self) -> dict[str, float]:
         """One training update: world model, actor-critic and, for vi-learn, value learning."""
@@ -363,6 +369,7 @@ class Run:
             episode = run_episode(self.env, self.agent, episode_seed(cfg.seed, c.episodes), mode, self.rng,
                                   self.imaginer, pool=self.agent.viewpoint is not None)
             self.replay.add(episode)
+            self.trim_pools()
             c.episodes += 1
             c.env_steps += (len(episode["reward"]) - 1) * cfg.env.action_repeat
             ret, success = summary(episode)
