@@ -1,6 +1,7 @@
 """The training loop end to end on Lift, at a tiny size: it trains, tests, checkpoints, and a run
 killed with SIGKILL resumes to exactly the same result as one never interrupted."""
 
+import dataclasses
 import json
 import os
 import signal
@@ -55,8 +56,9 @@ def test_run_trains_tests_and_writes_its_artifacts(straight_run):
     assert state["counters"]["env_steps"] == STEPS and state["counters"]["updates"] == 12
 
 
-def kill_then_resume(args, run, reference):
-    """Start ``viewimag args``, SIGKILL it mid-run, repeat the command: it must end as ``reference``."""
+def kill_then_resume(args, run, reference=None):
+    """Start ``viewimag args``, SIGKILL it mid-run, repeat the command: it must finish, and end as
+    ``reference`` when one is given."""
     cmd = [sys.executable, "-m", "viewimag.cli", *args]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
     deadline = time.time() + 300
@@ -69,8 +71,11 @@ def kill_then_resume(args, run, reference):
     r = viewimag(*args, timeout=600)
     assert r.returncode == 0, r.stderr
     assert "resumed" in r.stdout
-    assert _metrics(run) == _metrics(reference)
     a = torch.load(run / "checkpoint.pt", weights_only=False)
+    assert f"steps={a['counters']['env_steps']}" in args
+    if reference is None:
+        return
+    assert _metrics(run) == _metrics(reference)
     b = torch.load(reference / "checkpoint.pt", weights_only=False)
     assert all(torch.equal(a["agent"][k], b["agent"][k]) for k in a["agent"])
     assert a["optim"].keys() == b["optim"].keys()
@@ -117,3 +122,19 @@ def test_resume_with_another_config_or_a_corrupt_checkpoint_is_refused(straight_
     r = viewimag(*_train_args(run, f"steps={STEPS + 40}"))
     assert r.returncode == 2 and f"{run / 'checkpoint.pt'}: corrupt or unreadable checkpoint" in r.stderr
     assert len(list((run / "episodes").glob("*.npz"))) == 7  # nothing was reset
+
+
+def test_a_run_resumes_when_its_config_lacks_keys_added_since_at_their_defaults(tmp_path):
+    import yaml
+
+    from viewimag.errors import UserError
+    from viewimag.run.train import check_resumable, preset
+
+    cfg = preset("lift-single-front-cpu")
+    saved = dataclasses.asdict(cfg)
+    del saved["agent"]["viewpoint"], saved["synthesis"]  # a run started before these existed
+    (tmp_path / "config.yaml").write_text(yaml.safe_dump(saved))
+    check_resumable(tmp_path, cfg)
+    cfg.agent.viewpoint.mode = "random"
+    with pytest.raises(UserError, match="agent.viewpoint.mode"):
+        check_resumable(tmp_path, cfg)

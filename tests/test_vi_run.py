@@ -44,14 +44,11 @@ def test_vi_learn_with_the_oracle_resumes_bit_exactly_after_sigkill(tmp_path):
     kill_then_resume(_args(killed, "synthesis.name=oracle"), killed, straight)
 
 
-def test_vi_learn_with_a_small_nerf_trains_and_resumes(tiny_nerf, tmp_path):
+def test_vi_learn_with_a_small_nerf_trains_and_resumes_after_sigkill(tiny_nerf, tmp_path):
     run = tmp_path / "nerf"
-    r = viewimag(*_args(run, f"synthesis.checkpoint={tiny_nerf}", "steps=160"), timeout=600)
-    assert r.returncode == 0, r.stderr
-    r = viewimag(*_args(run, f"synthesis.checkpoint={tiny_nerf}"), timeout=600)
-    assert r.returncode == 0, r.stderr
-    assert "resumed" in r.stdout and "at env step 160" in r.stdout
-    assert torch.load(run / "checkpoint.pt", weights_only=False)["counters"]["env_steps"] == STEPS
+    kill_then_resume(_args(run, f"synthesis.checkpoint={tiny_nerf}"), run)
+    metrics = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert any("viewpoint/value_loss" in m for m in metrics) and any("test/return" in m for m in metrics)
 
 
 def test_vi_needs_a_matching_nerf(tiny_nerf, tmp_path):

@@ -1,7 +1,9 @@
-"""How long runs start: with jemalloc preloaded (decay off) when the system has it.
+"""How long runs start: with jemalloc preloaded when the system has it.
 
 A DreamerV1 update allocates and frees large tensors every step; under glibc malloc that costs
-seconds of page faults per update on a CPU, jemalloc keeps the pages (measured: 1.5x faster).
+seconds of page faults per update on a CPU, jemalloc keeps freed pages for reuse. Decay is slowed
+to 30 s rather than turned off: with decay off, a training run's memory grew by ~17 MB per update
+(24 GB, killed by the OOM killer, after 35 minutes) while 30 s keeps it flat.
 Set VIEWIMAG_JEMALLOC=0 to run under the default allocator.
 """
 
@@ -12,7 +14,7 @@ import os
 import sys
 from pathlib import Path
 
-JEMALLOC_CONF = "dirty_decay_ms:-1,muzzy_decay_ms:-1"
+JEMALLOC_CONF = "dirty_decay_ms:30000,muzzy_decay_ms:30000"
 _CANDIDATES = ("/usr/lib/x86_64-linux-gnu/libjemalloc.so.2", "/usr/lib/aarch64-linux-gnu/libjemalloc.so.2",
                "/usr/lib64/libjemalloc.so.2", "/usr/local/lib/libjemalloc.so.2")
 

@@ -222,8 +222,10 @@ def check_resumable(run: Path, cfg: TrainConfig) -> None:
         saved = flat(yaml.safe_load(path.read_text()))
     except yaml.YAMLError as e:
         raise UserError(f"{path}: unreadable ({e})") from None
-    now = flat(cfg)
-    changed = [k for k in sorted(set(saved) | set(now)) if saved.get(k) != now.get(k) and k not in RESUMABLE_CHANGES]
+    now, defaults = flat(cfg), flat(TrainConfig())
+    # keys a run's config lacks were added later: they resume at their default value
+    saved = {k: saved.get(k, defaults.get(k)) for k in set(saved) | set(now)}
+    changed = [k for k in sorted(saved) if saved[k] != now.get(k) and k not in RESUMABLE_CHANGES]
     if changed:
         diffs = ", ".join(f"{k} (run: {saved.get(k)!r}, now: {now.get(k)!r})" for k in changed[:6])
         raise UserError(f"{run} holds a run with another config: {diffs}; resume it with its own config "
