@@ -141,8 +141,10 @@ def cmd_nerf_figure(args: argparse.Namespace) -> None:
 
 def cmd_train(args: argparse.Namespace) -> None:
     from viewimag.config import apply_overrides
+    from viewimag.run.process import apply_thread_limit
     from viewimag.run.train import preset, train
 
+    apply_thread_limit()
     cfg = apply_overrides(preset(args.preset), args.overrides)
     run = args.run or f"runs/{args.preset}-seed{cfg.seed}"
     try:
@@ -197,6 +199,28 @@ def cmd_viewpoints(args: argparse.Namespace) -> None:
     out = args.out or Path(args.run) / "viewpoints.png"
     title = f"{args.run}: critic value of every candidate viewpoint (env step {state['counters']['env_steps']:,})"
     print(viewpoint_figure(rows, [v.name for v in imaginer.candidates], out, title))
+
+
+def cmd_sweep(args: argparse.Namespace) -> None:
+    from pathlib import Path
+
+    from viewimag.run import sweep as sw
+
+    if args.seeds <= 0 or args.workers <= 0 or args.threads <= 0:
+        raise UserError("--seeds, --workers and --threads must be positive")
+    grid = sw.load_grid(args.grid, args.overrides)
+    out = Path(args.out or f"runs/{grid.name}")
+    if args.backend == "ray":
+        if not args.address:
+            raise UserError("--backend ray needs --address of a running Ray cluster (host:port or 'auto')")
+        backend = sw.RayBackend(args.address, args.cpus_per_trial or args.threads, args.gpus_per_trial, args.threads)
+    else:
+        backend = sw.LocalBackend(args.workers, args.threads)
+    sw.check_out_dir(out, grid, args.seeds)
+    state = sw.sweep(grid, args.seeds, out, backend, log=lambda line: print(line, flush=True), poll=args.poll)
+    if state["failed"]:
+        print(f"viewimag sweep: {len(state['failed'])} run(s) failed; the same command retries them", file=sys.stderr)
+        sys.exit(1)
 
 
 def cmd_bench(args: argparse.Namespace) -> None:
@@ -272,6 +296,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="which test episode")
     p.add_argument("--out", help=".png or .pdf (default: <run>/viewpoints.png)")
     p.set_defaults(func=cmd_viewpoints)
+
+    p = sub.add_parser("sweep", help="every (preset x seed) run of a grid, locally or on a Ray cluster")
+    p.add_argument("--grid", required=True, help="fig1-left, fig1-middle, fig1-right (+ -cpu) or a .yaml grid")
+    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--out", help="sweep directory (default: runs/<grid>)")
+    p.add_argument("--backend", choices=["local", "ray"], default="local")
+    p.add_argument("--workers", type=int, default=2, help="local: runs at a time (workers x threads <= cores)")
+    p.add_argument("--threads", type=int, default=1, help="CPU threads per run")
+    p.add_argument("--address", help="ray: address of an existing cluster (host:port, or auto)")
+    p.add_argument("--cpus-per-trial", type=float, help="ray: CPUs reserved per run (default: --threads)")
+    p.add_argument("--gpus-per-trial", type=float, default=0.0, help="ray: GPUs per run, fractions allowed")
+    p.add_argument("--poll", type=float, default=30.0, help="seconds between progress lines")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="for every run, e.g. synthesis.checkpoint=PATH")
+    p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("bench", help="benchmarks that print a table against a baseline run alongside")
     p.add_argument("what", choices=["env", "nerf", "agent", "vi"])

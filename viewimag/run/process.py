@@ -37,3 +37,12 @@ def reexec_with_jemalloc(argv: list[str]) -> None:
     env = dict(os.environ, LD_PRELOAD=preload, MALLOC_CONF=os.environ.get("MALLOC_CONF", JEMALLOC_CONF))
     sys.stdout.flush()
     os.execve(sys.executable, [sys.executable, "-m", "viewimag.cli", *argv], env)
+
+
+def apply_thread_limit() -> None:
+    """Honour VIEWIMAG_THREADS (set by sweeps so that parallel runs do not oversubscribe the cores)."""
+    threads = os.environ.get("VIEWIMAG_THREADS")
+    if threads:
+        import torch
+
+        torch.set_num_threads(int(threads))

@@ -13,6 +13,7 @@ loses at most the episode in progress.
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -34,6 +35,7 @@ from viewimag.run.logger import RunLogger
 from viewimag.run.replay import EpisodeReplay
 from viewimag.synthesis.base import SynthesisConfig
 
+DONE = "done.json"  # written when a run reaches its ``steps``
 TEST_SEED_OFFSET = 2**31  # test episode k has seed episode_seed(seed, TEST_SEED_OFFSET + k)
 RESUMABLE_CHANGES = ("steps", "test_episodes", "agent.device")  # may differ when a run resumes
 
@@ -408,6 +410,7 @@ def train(run_dir: str | Path, cfg: TrainConfig, log=print) -> Path:
     try:
         out = run.train()
         return_curve(run.logger.read(), run.dir / "returns.png", title=str(run.dir))
+        (run.dir / DONE).write_text(json.dumps({"steps": cfg.steps, "env_steps": run.counters.env_steps}))
         return out
     finally:
         run.close()

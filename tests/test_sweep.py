@@ -1,0 +1,87 @@
+"""Sweeps: a grid runs every (preset x seed) on local processes and on a local Ray instance, skips
+finished runs, survives a failing one, and refuses bad input before anything starts."""
+
+import json
+import socket
+import subprocess
+import sys
+
+import pytest
+import yaml
+
+from tests.test_cli import viewimag
+from tests.test_train import TINY
+
+SWEEP_TINY = [*TINY, "steps=80", "test_every=80"]  # 2 random episodes, pretraining, one test
+
+
+def _grid(tmp_path, presets=("lift-single-front-cpu", "lift-single-side-cpu")):
+    path = tmp_path / "grid.yaml"
+    path.write_text(yaml.safe_dump({"name": "tiny", "presets": list(presets), "overrides": SWEEP_TINY}))
+    return path
+
+
+def test_local_sweep_runs_skips_finished_and_survives_a_failed_run(tmp_path):
+    grid, out = _grid(tmp_path), tmp_path / "sweep"
+    (out / "lift-single-side-cpu" / "seed0").mkdir(parents=True)
+    (out / "sweep.json").write_text(json.dumps({"grid": "tiny", "presets": ["lift-single-front-cpu",
+                                                                            "lift-single-side-cpu"]}))
+    (out / "lift-single-side-cpu" / "seed0" / "checkpoint.pt").write_bytes(b"corrupt")  # this run fails
+    r = viewimag("sweep", "--grid", str(grid), "--seeds", "1", "--out", str(out), "--workers", "2", "--poll", "1",
+                 timeout=600)
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "FAILED lift-single-side-cpu seed 0" in r.stdout and "corrupt or unreadable checkpoint" in r.stdout
+    assert "1 done, 0 running, 0 queued, 1 failed" in r.stdout
+    assert json.loads((out / "lift-single-front-cpu" / "seed0" / "done.json").read_text())["env_steps"] == 80
+    (out / "lift-single-side-cpu" / "seed0" / "checkpoint.pt").unlink()
+    r = viewimag("sweep", "--grid", str(grid), "--seeds", "1", "--out", str(out), "--poll", "1", timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "1 runs to do, 1 already done" in r.stdout and "2 done, 0 running, 0 queued, 0 failed" in r.stdout
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def ray_head():
+    pytest.importorskip("ray")
+    port = _free_port()
+    ray = [sys.executable, "-m", "ray.scripts.scripts"]
+    subprocess.run([*ray, "start", "--head", "--port", str(port), "--num-cpus", "1", "--include-dashboard", "false",
+                    "--disable-usage-stats"], check=True, capture_output=True, timeout=180)
+    yield f"127.0.0.1:{port}"
+    subprocess.run([*ray, "stop", "--force"], capture_output=True, timeout=180)
+
+
+def test_ray_sweep_on_a_local_instance(tmp_path, ray_head):
+    grid, out = _grid(tmp_path, ("lift-single-front-cpu",)), tmp_path / "sweep"
+    r = viewimag("sweep", "--grid", str(grid), "--seeds", "1", "--out", str(out), "--backend", "ray",
+                 "--address", ray_head, "--poll", "1", timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert (out / "lift-single-front-cpu" / "seed0" / "done.json").exists()
+    assert "1 done, 0 running, 0 queued, 0 failed" in r.stdout
+
+
+@pytest.mark.parametrize("args,says", [
+    (["--grid", "fig9"], "unknown grid 'fig9'; valid: fig1-left"),
+    (["--grid", "fig1-left-cpu", "agent.model.depth=2"], "unknown config key 'agent.model.depth'"),
+    (["--grid", "fig1-left-cpu", "--backend", "ray"], "--backend ray needs --address"),
+    (["--grid", "fig1-left-cpu", "--backend", "ray", "--address", f"127.0.0.1:{_free_port()}"],
+     "no Ray cluster answers at 127.0.0.1:"),
+    (["--grid", "fig1-left-cpu", "--workers", "8", "--threads", "2"], "would oversubscribe"),
+])
+def test_bad_sweep_input(tmp_path, args, says):
+    r = viewimag("sweep", "--out", str(tmp_path / "s"), *args, timeout=120)
+    assert r.returncode == 2 and says in r.stderr, r.stderr
+    assert not (tmp_path / "s").exists()
+
+
+def test_a_sweep_directory_of_another_grid_is_refused(tmp_path):
+    out = tmp_path / "s"
+    out.mkdir()
+    (out / "sweep.json").write_text(json.dumps({"grid": "fig1-left-cpu", "presets": []}))
+    r = viewimag("sweep", "--grid", "fig1-middle-cpu", "--out", str(out), "synthesis.name=oracle")
+    assert r.returncode == 2 and "holds the sweep of grid 'fig1-left-cpu', not 'fig1-middle-cpu'" in r.stderr

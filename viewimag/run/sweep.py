@@ -1,0 +1,191 @@
+"""Sweeps: every (preset × seed) run of a grid, each in its own run directory, on local processes
+or on a Ray cluster. Runs are the ordinary ``viewimag train`` command, so a finished run is
+skipped (its ``done.json``), an interrupted one resumes, and a failed one never stops the rest.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from viewimag.config import apply_overrides
+from viewimag.errors import UserError
+from viewimag.run.train import DONE, preset
+
+# The paper's Figure 1 panels; "-cpu" grids use the CPU presets of the same runs.
+GRIDS: dict[str, list[str]] = {
+    "fig1-left": ["lift-single-front", "lift-single-side", "lift-single-bird"],
+    "fig1-middle": ["door-single-front", "door-multi-front-side", "door-vi-learn-22", "door-vi-learn-3"],
+    "fig1-right": ["door-vi-learn-22", "door-vi-learn-3", "door-vi-random-22", "door-vi-random-3"],
+}
+GRIDS |= {f"{name}-cpu": [f"{p}-cpu" for p in presets] for name, presets in list(GRIDS.items())}
+
+
+@dataclass
+class Grid:
+    name: str
+    presets: list[str]
+    overrides: list[str] = field(default_factory=list)  # key=value for every run of the grid
+
+
+def load_grid(spec: str, overrides: list[str]) -> Grid:
+    """A named grid, or a YAML file ``{name: ..., presets: [...], overrides: [...]}``."""
+    if spec in GRIDS:
+        grid = Grid(spec, list(GRIDS[spec]))
+    elif spec.endswith((".yaml", ".yml")) and Path(spec).is_file():
+        try:
+            data = yaml.safe_load(Path(spec).read_text())
+            overrides = [str(o) for o in data.get("overrides", [])]
+            grid = Grid(str(data["name"]), [str(p) for p in data["presets"]], overrides)
+        except (yaml.YAMLError, KeyError, TypeError) as e:
+            raise UserError(f"{spec}: not a grid file with name, presets and overrides ({e})") from None
+    else:
+        raise UserError(f"unknown grid '{spec}'; valid: {', '.join(GRIDS)} or a .yaml file")
+    grid.overrides += overrides
+    for name in grid.presets:  # every run's config must resolve before anything starts
+        cfg = apply_overrides(preset(name), grid.overrides)
+        cfg.validate()
+    return grid
+
+
+@dataclass
+class Trial:
+    preset: str
+    seed: int
+    run: Path
+
+    @property
+    def log(self) -> Path:
+        return self.run.parent / f"{self.run.name}.log"
+
+    def command(self, overrides: list[str]) -> list[str]:
+        return [sys.executable, "-m", "viewimag.cli", "train", "--preset", self.preset, "--run", str(self.run),
+                f"seed={self.seed}", *overrides]
+
+    def done(self, steps: int) -> bool:
+        path = self.run / DONE
+        return path.exists() and json.loads(path.read_text()).get("steps") == steps
+
+
+def trials(grid: Grid, seeds: int, out: Path) -> list[Trial]:
+    return [Trial(p, s, out / p / f"seed{s}") for p in grid.presets for s in range(seeds)]
+
+
+def check_out_dir(out: Path, grid: Grid, seeds: int) -> None:
+    """``out`` holds this grid's sweep or nothing: never mix runs of two grids."""
+    manifest = out / "sweep.json"
+    if manifest.exists():
+        saved = json.loads(manifest.read_text())
+        if saved.get("grid") != grid.name or saved.get("presets") != grid.presets:
+            raise UserError(f"{out} holds the sweep of grid '{saved.get('grid')}', not '{grid.name}'; "
+                            "choose another --out")
+    elif out.exists() and any(out.iterdir()):
+        raise UserError(f"{out} is not empty and holds no sweep; choose another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    manifest.write_text(json.dumps({"grid": grid.name, "presets": grid.presets, "overrides": grid.overrides,
+                                    "seeds": seeds}, indent=2))
+
+
+def tail(path: Path, lines: int = 5) -> str:
+    try:
+        return "\n".join(path.read_text(errors="replace").strip().splitlines()[-lines:])
+    except OSError:
+        return "(no log)"
+
+
+def run_trial(command: list[str], log: str, threads: int) -> int:
+    """One run as a subprocess with ``threads`` CPU threads; its output goes to ``log``."""
+    env = dict(os.environ, OMP_NUM_THREADS=str(threads), VIEWIMAG_THREADS=str(threads))
+    with open(log, "a") as f:
+        return subprocess.run(command, stdout=f, stderr=subprocess.STDOUT, env=env).returncode
+
+
+class LocalBackend:
+    """Runs on this machine's cores: ``workers`` runs at a time, ``threads`` each, never more than the cores."""
+
+    def __init__(self, workers: int, threads: int):
+        cores = os.cpu_count() or 1
+        if workers * threads > cores:
+            raise UserError(f"{workers} workers x {threads} threads would oversubscribe the {cores} cores")
+        self.pool = ThreadPoolExecutor(workers)
+        self.threads = threads
+
+    def submit(self, command: list[str], log: str) -> Future:
+        return self.pool.submit(run_trial, command, log, self.threads)
+
+    def close(self) -> None:
+        self.pool.shutdown()
+
+
+def _check_answers(address: str, timeout: float = 3.0) -> None:
+    import socket
+
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    try:
+        socket.create_connection((host or "127.0.0.1", int(port)), timeout=timeout).close()
+    except (OSError, ValueError) as e:
+        raise UserError(f"no Ray cluster answers at {address} ({e})") from None
+
+
+class RayBackend:
+    """Runs on an existing Ray cluster (``address``), one task per run with its resources."""
+
+    def __init__(self, address: str, cpus: float, gpus: float, threads: int):
+        try:
+            import ray
+        except ImportError:
+            raise UserError("the ray backend needs Ray: pip install 'ray>=2.9'") from None
+        if address != "auto":
+            _check_answers(address)
+        try:
+            ray.init(address=address, ignore_reinit_error=True, log_to_driver=False)
+        except (ConnectionError, RuntimeError, ValueError) as e:
+            raise UserError(f"no Ray cluster answers at {address}: {str(e).splitlines()[0]}") from None
+        self.ray = ray
+        self.task = ray.remote(num_cpus=cpus, num_gpus=gpus)(run_trial)
+        self.threads = threads
+
+    def submit(self, command: list[str], log: str) -> Future:
+        return self.task.remote(command, log, self.threads).future()
+
+    def close(self) -> None:
+        self.ray.shutdown()
+
+
+def sweep(grid: Grid, seeds: int, out: Path, backend, log=print, poll: float = 30.0) -> dict[str, list[Trial]]:
+    """Run every trial not yet done; report progress every ``poll`` seconds. Returns trials by state."""
+    steps = {p: apply_overrides(preset(p), grid.overrides).steps for p in grid.presets}
+    todo = [t for t in trials(grid, seeds, out) if not t.done(steps[t.preset])]
+    skipped = len(trials(grid, seeds, out)) - len(todo)
+    log(f"[sweep] {grid.name}: {len(todo)} runs to do, {skipped} already done -> {out}")
+    running: dict[Future, Trial] = {}
+    for t in todo:
+        t.run.parent.mkdir(parents=True, exist_ok=True)
+        running[backend.submit(t.command(grid.overrides), str(t.log))] = t
+    state: dict[str, list[Trial]] = {"done": [], "failed": []}
+    start = time.time()
+    while running:
+        finished, _ = wait(list(running), timeout=poll, return_when=FIRST_COMPLETED)
+        for fut in finished:
+            t = running.pop(fut)
+            try:
+                ok = fut.result() == 0
+            except Exception as e:  # noqa: BLE001  (a lost worker is a failed run, not a failed sweep)
+                t.log.open("a").write(f"\n[sweep] the run's worker failed: {e}\n")
+                ok = False
+            state["done" if ok else "failed"].append(t)
+            if not ok:
+                log(f"[sweep] FAILED {t.preset} seed {t.seed} ({t.log}):\n{tail(t.log)}")
+        active = sum(f.running() for f in running)
+        log(f"[sweep] {len(state['done']) + skipped} done, {active} running, {len(running) - active} queued, "
+            f"{len(state['failed'])} failed ({(time.time() - start) / 60:.1f} min)")
+    backend.close()
+    return state
