@@ -223,6 +223,22 @@ def cmd_sweep(args: argparse.Namespace) -> None:
         sys.exit(1)
 
 
+def cmd_plot(args: argparse.Namespace) -> None:
+    from pathlib import Path
+
+    from viewimag.analysis import results as res
+
+    sweeps = [res.load_sweep(d) for d in args.runs]
+    if not any(s["curves"] for s in sweeps):
+        raise UserError(f"no test returns yet in {', '.join(args.runs)}")
+    out = Path(args.out or Path(args.runs[0]) / "figure1")
+    for path in res.figure(sweeps, out):
+        print(path)
+    for path in res.write_table(res.table(sweeps), out.parent / "results"):
+        print(path)
+    print((out.parent / "results.md").read_text())
+
+
 def cmd_bench(args: argparse.Namespace) -> None:
     from viewimag.benchmarks import agent as bench_agent
     from viewimag.benchmarks import env as bench_env
@@ -310,6 +326,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--poll", type=float, default=30.0, help="seconds between progress lines")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="for every run, e.g. synthesis.checkpoint=PATH")
     p.set_defaults(func=cmd_sweep)
+
+    p = sub.add_parser("plot", help="the paper's Figure 1 (one panel per sweep) and the results table")
+    p.add_argument("--runs", nargs="+", required=True, help="sweep directories (viewimag sweep --out)")
+    p.add_argument("--out", help="figure path without suffix (default: <first sweep>/figure1); .png and .pdf")
+    p.set_defaults(func=cmd_plot)
 
     p = sub.add_parser("bench", help="benchmarks that print a table against a baseline run alongside")
     p.add_argument("what", choices=["env", "nerf", "agent", "vi"])

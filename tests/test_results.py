@@ -1,0 +1,60 @@
+"""Figure 1 and the results table from sweep directories, on planted metrics with known answers."""
+
+import json
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from tests.test_cli import viewimag
+from viewimag.analysis.results import load_sweep, mean_band, table
+
+
+def _plant(out, grid, curves):
+    """curves: {preset: [returns per seed]} at test steps 1000, 2000, ..."""
+    out.mkdir(parents=True)
+    (out / "sweep.json").write_text(json.dumps({"grid": grid, "presets": list(curves)}))
+    for name, seeds in curves.items():
+        for s, returns in enumerate(seeds):
+            run = out / name / f"seed{s}"
+            run.mkdir(parents=True)
+            lines = [{"step": 1000 * (i + 1), "test/return": r, "test/success": float(r > 50)}
+                     for i, r in enumerate(returns)]
+            lines.insert(1, {"step": 1500, "train/return": -99.0})  # ignored: not a test
+            (run / "metrics.jsonl").write_text("".join(json.dumps(m) + "\n" for m in lines))
+
+
+def test_band_is_the_t_interval_over_seeds(tmp_path):
+    _plant(tmp_path / "s", "fig1-middle-cpu", {"door-single-front-cpu": [[1, 2, 3], [3, 4, 7], [2, 3, 5]]})
+    runs = load_sweep(tmp_path / "s")["curves"]["door-single-front-cpu"]
+    steps, mean, half = mean_band(runs)
+    assert steps.tolist() == [1000, 2000, 3000] and mean.tolist() == [2, 3, 5]
+    assert half[2] == pytest.approx(stats.t.ppf(0.975, 2) * np.std([3, 7, 5], ddof=1) / np.sqrt(3))
+
+
+def test_table_reports_final_best_success_and_the_papers_ratios(tmp_path):
+    _plant(tmp_path / "m", "fig1-middle-cpu", {
+        "door-single-front-cpu": [[10, 20], [10, 20]],
+        "door-multi-front-side-cpu": [[20, 40], [20, 40]],
+        "door-vi-learn-22-cpu": [[30, 60], [40, 60]],
+    })
+    _plant(tmp_path / "r", "fig1-right-cpu", {"door-vi-random-22-cpu": [[10, 30], [10, 30]]})
+    results = table([load_sweep(tmp_path / "m"), load_sweep(tmp_path / "r")])
+    learn = results["runs"]["door-vi-learn-22-cpu"]
+    assert learn["final_return"] == 60 and learn["best_return"] == 60 and learn["success_rate"] == 1.0
+    ratios = results["ratios"]
+    assert ratios["vi-learn-22 / single-front (paper 2.2x)"] == pytest.approx(3.0)
+    assert ratios["vi-learn-22 / multi-front-side (paper 1.4x)"] == pytest.approx(1.5)
+    assert ratios["vi-random-22 between single (0) and multi (1) (paper: between)"] == pytest.approx(0.5)
+
+
+def test_plot_command_writes_png_pdf_and_tables(tmp_path):
+    _plant(tmp_path / "m", "fig1-middle-cpu", {"door-single-front-cpu": [[1, 2], [2, 3]],
+                                                "door-vi-learn-3-cpu": [[2, 4], [3, 5]]})
+    r = viewimag("plot", "--runs", str(tmp_path / "m"))
+    assert r.returncode == 0, r.stderr
+    for name in ("figure1.png", "figure1.pdf", "results.md", "results.json"):
+        assert (tmp_path / "m" / name).stat().st_size > 0
+    assert "| door-vi-learn-3-cpu | 2 | 2,000 | 4.5 ± 0.5 | 4.5 | 0% |" in r.stdout
+    r = viewimag("plot", "--runs", str(tmp_path / "nothing"))
+    assert r.returncode == 2 and "not a sweep directory" in r.stderr

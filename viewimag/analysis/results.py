@@ -1,0 +1,115 @@
+"""The paper's Figure 1 and results table from sweep directories (``viewimag sweep``)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from viewimag.analysis.views import pyplot, save
+from viewimag.errors import UserError
+from viewimag.run.logger import read_metrics
+
+
+def load_sweep(directory: str | Path) -> dict:
+    """{"grid", "presets", "curves": {preset: [(steps, returns, successes) per seed]}}."""
+    directory = Path(directory)
+    manifest = directory / "sweep.json"
+    if not manifest.exists():
+        raise UserError(f"{directory}: not a sweep directory (no sweep.json)")
+    info = json.loads(manifest.read_text())
+    curves: dict[str, list] = {}
+    for name in info["presets"]:
+        for run in sorted((directory / name).glob("seed*")):
+            if not (run / "metrics.jsonl").exists():
+                continue
+            tests = [m for m in read_metrics(run / "metrics.jsonl") if "test/return" in m]
+            if tests:
+                curves.setdefault(name, []).append((np.array([m["step"] for m in tests]),
+                                                    np.array([m["test/return"] for m in tests]),
+                                                    np.array([m["test/success"] for m in tests])))
+    return {"grid": info["grid"], "presets": info["presets"], "curves": curves, "dir": str(directory)}
+
+
+def mean_band(runs: list[tuple]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean test return over seeds at the test steps all seeds reached, and a 95% t-interval."""
+    from scipy import stats
+
+    length = min(len(r[0]) for r in runs)
+    steps = runs[0][0][:length]
+    values = np.stack([r[1][:length] for r in runs])
+    mean = values.mean(0)
+    if len(runs) < 2:
+        return steps, mean, np.zeros_like(mean)
+    half = stats.t.ppf(0.975, len(runs) - 1) * values.std(0, ddof=1) / np.sqrt(len(runs))
+    return steps, mean, half
+
+
+def figure(sweeps: list[dict], out: str | Path) -> list[Path]:
+    """One panel per sweep: test return against environment steps, mean and 95% band over seeds."""
+    plt = pyplot()
+    fig, axes = plt.subplots(1, len(sweeps), figsize=(5.2 * len(sweeps), 3.8), squeeze=False)
+    for ax, sweep in zip(axes[0], sweeps, strict=True):
+        for name in sweep["presets"]:
+            runs = sweep["curves"].get(name)
+            if not runs:
+                continue
+            steps, mean, half = mean_band(runs)
+            line, = ax.plot(steps, mean, label=f"{name} ({len(runs)} seeds)")
+            ax.fill_between(steps, mean - half, mean + half, color=line.get_color(), alpha=0.2)
+        ax.set_title(sweep["grid"], fontsize=10)
+        ax.set_xlabel("environment steps")
+        ax.set_ylabel("test return")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    out = Path(out)
+    pdf = out.with_suffix(".pdf")
+    pdf.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(pdf)
+    return [save(fig, out.with_suffix(".png")), pdf]  # save() closes the figure
+
+
+def _variant(name: str) -> str:
+    """'door-vi-learn-22-cpu' -> 'vi-learn-22'; 'door-single-front' -> 'single-front'."""
+    parts = name.removesuffix("-cpu").split("-")
+    return "-".join(parts[1:])
+
+
+def table(sweeps: list[dict]) -> dict:
+    rows = {}
+    for sweep in sweeps:
+        for name, runs in sweep["curves"].items():
+            finals = np.array([r[1][-1] for r in runs])
+            steps, mean, _ = mean_band(runs)
+            rows[name] = {"seeds": len(runs), "final_return": float(finals.mean()),
+                          "final_return_std": float(finals.std()), "best_return": float(mean.max()),
+                          "success_rate": float(np.mean([r[2][-1] for r in runs])), "env_steps": int(steps[-1])}
+    by_variant = {_variant(n): r["final_return"] for n, r in rows.items()}
+    ratios = {}
+    learn, single, multi = (by_variant.get(k) for k in ("vi-learn-22", "single-front", "multi-front-side"))
+    if learn is not None and single:
+        ratios["vi-learn-22 / single-front (paper 2.2x)"] = learn / single
+    if learn is not None and multi:
+        ratios["vi-learn-22 / multi-front-side (paper 1.4x)"] = learn / multi
+    rand = by_variant.get("vi-random-22")
+    if rand is not None and single is not None and multi is not None and multi != single:
+        ratios["vi-random-22 between single (0) and multi (1) (paper: between)"] = (rand - single) / (multi - single)
+    return {"runs": rows, "ratios": ratios}
+
+
+def write_table(results: dict, out: str | Path) -> tuple[Path, Path]:
+    out = Path(out)
+    lines = ["| run | seeds | env steps | final test return | best (mean curve) | success |",
+             "|---|---|---|---|---|---|"]
+    for name, r in results["runs"].items():
+        lines.append(f"| {name} | {r['seeds']} | {r['env_steps']:,} | {r['final_return']:.1f} ± "
+                     f"{r['final_return_std']:.1f} | {r['best_return']:.1f} | {r['success_rate']:.0%} |")
+    if results["ratios"]:
+        lines += ["", "| ratio | value |", "|---|---|"]
+        lines += [f"| {k} | {v:.2f} |" for k, v in results["ratios"].items()]
+    md, js = out.with_suffix(".md"), out.with_suffix(".json")
+    md.write_text("\n".join(lines) + "\n")
+    js.write_text(json.dumps(results, indent=2))
+    return md, js
