@@ -176,28 +176,18 @@ def cmd_viewpoints(args: argparse.Namespace) -> None:
     import numpy as np
 
     from viewimag.analysis.viewpoints import viewpoint_figure
-    from viewimag.envs.tasks import ViewEnv
     from viewimag.run.imagine import inspect_viewpoints
-    from viewimag.run.train import TEST_SEED_OFFSET, build_agent, episode_seed, load_run, restore_agent, run_episode
 
-    cfg, state = load_run(args.run)
-    if not cfg.imagines:
-        raise UserError(f"{args.run}: not a view-imagination run (agent.viewpoint.mode=none)")
     if args.states <= 0:
         raise UserError(f"--states {args.states}: must be positive")
-    env = ViewEnv(cfg.env)
-    try:
-        agent, imaginer = build_agent(cfg, env)
-        restore_agent(agent, state, Path(args.run) / "checkpoint.pt")
-        seed = episode_seed(cfg.seed, 3 * TEST_SEED_OFFSET + args.seed)
-        episode = run_episode(env, agent, seed, "greedy", np.random.default_rng(args.seed), imaginer)
-        T = len(episode["reward"])
-        steps = [int(t) for t in np.linspace(1, T - 1, args.states).round()]
-        rows = inspect_viewpoints(agent, imaginer, episode, env.cameras()[1][0], env.episode_xml(), steps)
-    finally:
-        env.close()
+    agent, imaginer, cfg, episode, extra = _greedy_episode(args.run, args.seed)
+    if imaginer is None:
+        raise UserError(f"{args.run}: not a view-imagination run (agent.viewpoint.mode=none)")
+    T = len(episode["reward"])
+    steps = [int(t) for t in np.linspace(1, T - 1, args.states).round()]
+    rows = inspect_viewpoints(agent, imaginer, episode, extra["real_K"], extra["xml"], steps)
     out = args.out or Path(args.run) / "viewpoints.png"
-    title = f"{args.run}: critic value of every candidate viewpoint (env step {state['counters']['env_steps']:,})"
+    title = f"{args.run}: critic value of every candidate viewpoint (env step {extra['env_steps']:,})"
     print(viewpoint_figure(rows, [v.name for v in imaginer.candidates], out, title))
 
 
@@ -237,6 +227,59 @@ def cmd_plot(args: argparse.Namespace) -> None:
     for path in res.write_table(res.table(sweeps), out.parent / "results"):
         print(path)
     print((out.parent / "results.md").read_text())
+
+
+def _greedy_episode(run: str, seed: int):
+    """A run's agent, imaginer, config and one test episode with the deterministic actor."""
+    from pathlib import Path
+
+    import numpy as np
+
+    from viewimag.envs.tasks import ViewEnv
+    from viewimag.run.train import TEST_SEED_OFFSET, build_agent, episode_seed, load_run, restore_agent, run_episode
+
+    cfg, state = load_run(run)
+    env = ViewEnv(cfg.env)
+    try:
+        agent, imaginer = build_agent(cfg, env)
+        restore_agent(agent, state, Path(run) / "checkpoint.pt")
+        episode = run_episode(env, agent, episode_seed(cfg.seed, 3 * TEST_SEED_OFFSET + seed), "greedy",
+                              np.random.default_rng(seed), imaginer)
+        extra = {"real_K": env.cameras()[1][0], "xml": env.episode_xml(), "env_steps": state["counters"]["env_steps"]}
+    finally:
+        env.close()
+    return agent, imaginer, cfg, episode, extra
+
+
+def cmd_saliency(args: argparse.Namespace) -> None:
+    from pathlib import Path
+
+    import numpy as np
+
+    from viewimag.analysis.saliency import saliency_figure, saliency_maps
+
+    panels = []
+    for run in [r for r in (args.baseline, args.run) if r]:
+        agent, imaginer, cfg, episode, _ = _greedy_episode(run, args.seed)
+        T = len(episode["reward"])
+        steps = [int(t) for t in np.linspace(1, T - 1, args.states).round()]
+        prior = agent.step_priors(episode, steps)
+        labels = [v.name for v in resolve_view_names(cfg)]
+        if imaginer is not None:
+            labels.append("imagined")
+        maps = {m: saliency_maps(agent, prior, episode["images"][steps], episode["c2w"][steps], m)
+                for m in ("gradient", "occlusion")}
+        panels.append({"name": Path(run).name, "labels": labels, "steps": steps, "images": episode["images"][steps],
+                       "maps": maps})
+    out = args.out or Path(args.run) / "saliency.png"
+    title = "saliency of the actor's output (red) on each input view"
+    print(saliency_figure(panels, out, title))
+
+
+def resolve_view_names(cfg):
+    from viewimag.envs.tasks import resolve_views
+
+    return resolve_views(cfg.env.views, cfg.env.task)
 
 
 def cmd_bench(args: argparse.Namespace) -> None:
@@ -326,6 +369,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--poll", type=float, default=30.0, help="seconds between progress lines")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="for every run, e.g. synthesis.checkpoint=PATH")
     p.set_defaults(func=cmd_sweep)
+
+    p = sub.add_parser("saliency", help="saliency of the actor on each input view, baseline and VI side by side")
+    p.add_argument("--run", required=True, help="training run directory (e.g. vi-learn-3)")
+    p.add_argument("--baseline", help="a baseline run shown beside it (e.g. single-front)")
+    p.add_argument("--states", type=int, default=3, help="steps of a test episode shown")
+    p.add_argument("--seed", type=int, default=0, help="which test episode")
+    p.add_argument("--out", help=".png or .pdf (default: <run>/saliency.png)")
+    p.set_defaults(func=cmd_saliency)
 
     p = sub.add_parser("plot", help="the paper's Figure 1 (one panel per sweep) and the results table")
     p.add_argument("--runs", nargs="+", required=True, help="sweep directories (viewimag sweep --out)")

@@ -135,6 +135,17 @@ class Dreamer(nn.Module):
         return action, Carry(state, action)
 
     @torch.no_grad()
+    def step_priors(self, episode: dict[str, np.ndarray], steps: list[int]) -> State:
+        """The priors (S, ·) of the given steps (>= 1) of a recorded episode, re-filtered by the
+        world model: the state of each step before its observation is seen."""
+        with self.autocast():
+            batch = self.to_device({k: episode[k][None] for k in ("images", "c2w", "action")})
+            post, _ = self.wm.rssm.observe(self.wm.embed(batch["images"], batch["c2w"]), batch["action"])
+            t = torch.tensor(steps, device=self.device)
+            prev = post.map(lambda x: x[0, t - 1])
+            return self.wm.rssm.img_step(prev, batch["action"][0, t])
+
+    @torch.no_grad()
     def open_loop(self, batch: dict[str, torch.Tensor], context: int = 5) -> tuple[torch.Tensor, torch.Tensor]:
         """True and predicted images (B, T, V, H, W, 3) uint8: filtered for ``context`` steps, then
         imagined open loop from the recorded actions."""

@@ -29,8 +29,9 @@ def mlp(inp: int, out: int, layers: int, units: int) -> nn.Sequential:
 
 
 def preprocess(images: torch.Tensor) -> torch.Tensor:
-    """uint8 (..., H, W, 3) -> float (..., 3, H, W) in [-0.5, 0.5]."""
-    return images.permute(*range(images.ndim - 3), -1, -3, -2).float() / 255.0 - 0.5
+    """uint8 (or float, for saliency) (..., H, W, 3) in [0, 255] -> float (..., 3, H, W) in [-0.5, 0.5]."""
+    x = images.permute(*range(images.ndim - 3), -1, -3, -2)
+    return (x if x.is_floating_point() else x.float()) / 255.0 - 0.5
 
 
 class MultiViewEncoder(nn.Module):

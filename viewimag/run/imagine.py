@@ -119,16 +119,16 @@ def inspect_viewpoints(agent: Dreamer, imaginer: Imaginer, episode: dict[str, np
                        xml: str, steps: list[int]) -> list[dict]:
     """For steps of a recorded episode: the imagined view of every candidate, the critic's value of
     each, and the viewpoint policy's probabilities (states re-filtered by the world model)."""
-    with torch.no_grad(), agent.autocast():
-        batch = agent.to_device({k: episode[k][None] for k in ("images", "c2w", "action")})
-        post, _ = agent.wm.rssm.observe(agent.wm.embed(batch["images"], batch["c2w"]), batch["action"])
-        rows = []
-        for t in steps:
-            prior = agent.wm.rssm.img_step(post.map(lambda x, t=t: x[:, t - 1]), batch["action"][:, t])
-            real = episode["images"][t, 0]
-            imagined = imaginer.imagine(real[None], episode["c2w"][t, :1], real_K[None], episode["sim_state"][t:t + 1],
-                                        xml, list(range(imaginer.n)))[0]
-            e_real = agent.wm.encoder.embed_views(batch["images"][:, t, 0], pose_features(batch["c2w"][:, t, 0]))
+    priors = agent.step_priors(episode, steps)
+    rows = []
+    for i, t in enumerate(steps):
+        real = episode["images"][t, 0]
+        imagined = imaginer.imagine(real[None], episode["c2w"][t, :1], real_K[None], episode["sim_state"][t:t + 1],
+                                    xml, list(range(imaginer.n)))[0]
+        with torch.no_grad(), agent.autocast():
+            prior = priors.map(lambda x, i=i: x[i:i + 1])
+            real_pose = pose_features(torch.from_numpy(episode["c2w"][t, :1]).to(agent.device))
+            e_real = agent.wm.encoder.embed_views(torch.from_numpy(real[None]).to(agent.device), real_pose)
             poses = pose_features(imaginer.c2w.to(agent.device))[None]
             e_cand = agent.wm.encoder.embed_views(torch.from_numpy(imagined[None]).to(agent.device), poses)
             values = candidate_values(agent, prior, e_real, e_cand)[0].float().cpu().numpy()
@@ -136,5 +136,5 @@ def inspect_viewpoints(agent: Dreamer, imaginer: Imaginer, episode: dict[str, np
                 probs = agent.viewpoint(policy_input(prior, e_real)).softmax(-1)[0].float().cpu().numpy()
             else:
                 probs = np.full(imaginer.n, 1 / imaginer.n)
-            rows.append({"t": t, "real": real, "imagined": imagined, "values": values, "probs": probs})
+        rows.append({"t": t, "real": real, "imagined": imagined, "values": values, "probs": probs})
     return rows

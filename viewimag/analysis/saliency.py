@@ -1,0 +1,79 @@
+"""Saliency of the actor's output with respect to each input view (the paper's Figure 2, right).
+
+The actor's output at step t is a function of that step's views, with the RSSM prior fixed (the
+state before the step's observation): f(o) = ||tanh μ(posterior mean(prior_t, embed(o)))||². Two
+methods, both from Captum: gradient saliency |∂f/∂o| and occlusion (the change of f when an
+8×8 patch of a view is greyed out). Maps are summed over colour channels and normalised per
+step over all its views, so that the views of a step compare.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from viewimag.analysis.views import pyplot, save
+
+
+class ActorOutput(torch.nn.Module):
+    """f(views) for a batch of steps: images (B, V, H, W, 3) as floats in [0, 255]."""
+
+    def __init__(self, agent, prior, c2w: torch.Tensor):
+        super().__init__()
+        self.agent, self.prior, self.c2w = agent, prior, c2w
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        wm = self.agent.wm
+        state = wm.rssm.posterior(self.prior, wm.embed(images, self.c2w))
+        feat = torch.cat([state.mean, state.deter], -1)  # the posterior mean: f must not be random
+        return (self.agent.ac.actor(feat).mode() ** 2).sum(-1)
+
+
+def saliency_maps(agent, prior, images: np.ndarray, c2w: np.ndarray, method: str = "gradient") -> np.ndarray:
+    """Maps (B, V, H, W) >= 0 for steps with views ``images`` (B, V, H, W, 3) uint8 seen from ``c2w``."""
+    from captum.attr import Occlusion, Saliency
+
+    f = ActorOutput(agent, prior, torch.as_tensor(c2w, device=agent.device).float())
+    x = torch.as_tensor(images, device=agent.device).float().requires_grad_()
+    if method == "gradient":
+        attr = Saliency(f).attribute(x, abs=True)
+    elif method == "occlusion":
+        attr = Occlusion(f).attribute(x, sliding_window_shapes=(1, 8, 8, 3), strides=(1, 4, 4, 3),
+                                      baselines=127.5).abs()
+    else:
+        raise ValueError(f"unknown saliency method '{method}'")
+    maps = attr.sum(-1).detach().cpu().numpy()
+    peak = maps.reshape(maps.shape[0], -1).max(-1)[:, None, None, None]  # per step, over its views
+    return maps / np.where(peak > 0, peak, 1)
+
+
+def overlay(image: np.ndarray, sal: np.ndarray) -> np.ndarray:
+    """The frame darkened, with the saliency in red on top."""
+    out = image.astype(np.float32) * 0.45
+    out[..., 0] += 255 * 0.55 * sal
+    return out.clip(0, 255).astype(np.uint8)
+
+
+def saliency_figure(panels: list[dict], out: str | Path, title: str = "") -> Path:
+    """``panels``: per run ``name``, ``labels`` (V view names), ``steps``, ``images`` (S, V, H, W, 3),
+    ``maps`` {method: (S, V, H, W)}. Runs side by side, steps in rows, views x methods in columns."""
+    plt = pyplot()
+    methods = list(panels[0]["maps"])
+    cols = [(p, v, m) for p in panels for v in range(len(p["labels"])) for m in methods]
+    rows = len(panels[0]["steps"])
+    fig, axes = plt.subplots(rows, len(cols), figsize=(1.6 * len(cols), 1.75 * rows), squeeze=False)
+    for c, (p, v, m) in enumerate(cols):
+        for r in range(rows):
+            ax = axes[r, c]
+            ax.imshow(overlay(p["images"][r, v], p["maps"][m][r, v]))
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if r == 0:
+                ax.set_title(f"{p['name']}\n{p['labels'][v]}, {m}", fontsize=6)
+            if c == 0:
+                ax.set_ylabel(f"t={p['steps'][r]}", fontsize=7)
+    fig.suptitle(title, fontsize=8)
+    fig.tight_layout()
+    return save(fig, out)
