@@ -171,3 +171,15 @@ def test_replay_samples_contiguous_steps_and_restores_only_known_episodes(tmp_pa
     again = EpisodeReplay(tmp_path)
     again.restore(replay.names[:2])
     assert len(again) == 2 and sorted(p.name for p in tmp_path.iterdir()) == replay.names[:2]
+
+
+def test_tanh_gaussian_sample_log_prob_matches_the_density_and_stays_finite_when_saturated():
+    dist = TanhGaussian(torch.tensor([[0.3, -1.2]]), torch.tensor([[0.7, 1.5]]))
+    torch.manual_seed(0)
+    a, logp = dist.rsample_log_prob()
+    assert torch.allclose(logp, dist.log_prob(a), atol=1e-4)
+    far = TanhGaussian(torch.tensor([[12.0]], requires_grad=True), torch.tensor([[0.1]]))
+    a, logp = far.rsample_log_prob()
+    assert a.item() == 1.0 and torch.isfinite(logp).all()  # tanh saturates in float32, the density does not
+    logp.sum().backward()
+    assert far.mean.grad.item() > 0  # the entropy bonus (−log p) pushes the mean back from saturation

@@ -34,6 +34,7 @@ class BehaviorConfig:
     init_std: float = 5.0
     min_std: float = 1e-4
     mean_scale: float = 5.0
+    actor_entropy: float = 0.0  # weight of an entropy bonus in the actor loss (DreamerV1: none; V2: 1e-4)
 
 
 def lambda_return(reward: torch.Tensor, value: torch.Tensor, bootstrap: torch.Tensor, gamma: float,
@@ -56,6 +57,14 @@ class TanhGaussian:
 
     def rsample(self) -> torch.Tensor:
         return torch.tanh(self.mean + self.std * torch.randn_like(self.std))
+
+    def rsample_log_prob(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """A sample and its log-density, computed from the pre-tanh value (stable where tanh saturates)."""
+        eps = torch.randn_like(self.std)
+        u = self.mean + self.std * eps
+        normal = -0.5 * eps**2 - torch.log(self.std) - 0.5 * math.log(2 * math.pi)
+        log_det = 2 * (math.log(2) - u - F.softplus(-2 * u))  # log(1 - tanh(u)^2)
+        return torch.tanh(u), (normal - log_det).sum(-1)
 
     def mode(self) -> torch.Tensor:
         return torch.tanh(self.mean)
@@ -108,9 +117,10 @@ class ActorCritic(nn.Module):
 
     def imagine(self, start, dynamics) -> torch.Tensor:
         """Features (horizon, N, F) of the states after each imagined action from ``start``."""
-        state, feats = start, []
+        state, feats, self._entropy = start, [], []
         for _ in range(self.cfg.horizon):
-            action = self.actor(dynamics.feature(state).detach()).rsample()
+            action, log_prob = self.actor(dynamics.feature(state).detach()).rsample_log_prob()
+            self._entropy.append(-log_prob)  # a one-sample estimate of the entropy
             state = dynamics.img_step(state, action)
             feats.append(dynamics.feature(state))
         return torch.stack(feats, 0)
@@ -125,6 +135,8 @@ class ActorCritic(nn.Module):
         returns = lambda_return(reward[:-1], value[:-1], value[-1], self.cfg.gamma, self.cfg.lam)
         discount = self.cfg.gamma ** torch.arange(returns.shape[0], device=returns.device, dtype=returns.dtype)
         actor_loss = -(discount[:, None] * returns).mean()
+        if self.cfg.actor_entropy:
+            actor_loss = actor_loss - self.cfg.actor_entropy * torch.stack(self._entropy[:-1]).mean()
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
         actor_norm = nn.utils.clip_grad_norm_(self.actor.parameters(), self.cfg.grad_clip)
