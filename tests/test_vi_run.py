@@ -42,6 +42,10 @@ def test_vi_learn_with_the_oracle_resumes_bit_exactly_after_sigkill(tmp_path):
     assert "viewpoint" in state["optim"] and any(k.startswith("viewpoint.") for k in state["agent"])
     killed = tmp_path / "killed"
     kill_then_resume(_args(killed, "synthesis.name=oracle"), killed, straight)
+    r = viewimag("viewpoints", "--run", str(straight), "--states", "2")
+    assert r.returncode == 0 and (straight / "viewpoints.png").stat().st_size > 0, r.stderr
+    r = viewimag("saliency", "--run", str(straight), "--states", "2", "--out", str(tmp_path / "s.png"))
+    assert r.returncode == 0 and (tmp_path / "s.png").stat().st_size > 0, r.stderr
 
 
 def test_vi_learn_with_a_small_nerf_trains_and_resumes_after_sigkill(tiny_nerf, tmp_path):
