@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
-# Set up a fresh machine: Debian GL and allocator packages, a virtual environment in .venv,
+# Set up a fresh machine: Debian GL, allocator and browser (report tests) packages, a virtual environment in .venv,
 # torch 2.13.0 (CPU build) first so that nothing pulls a CUDA build, then viewimag itself.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-PKGS="libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 libosmesa6 libjemalloc2"
+PKGS="libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 libosmesa6 libjemalloc2 chromium"
 if command -v dpkg >/dev/null 2>&1; then
   missing=$(for p in $PKGS; do dpkg -s "$p" >/dev/null 2>&1 || echo "$p"; done)
   if [ -n "$missing" ]; then

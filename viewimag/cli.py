@@ -282,6 +282,14 @@ def resolve_view_names(cfg):
     return resolve_views(cfg.env.views, cfg.env.task)
 
 
+def cmd_report(args: argparse.Namespace) -> None:
+    from pathlib import Path
+
+    from viewimag.analysis.report import build
+
+    print(build(args.runs, args.out or Path(args.runs[0]) / "report.html"))
+
+
 def cmd_bench(args: argparse.Namespace) -> None:
     from viewimag.benchmarks import agent as bench_agent
     from viewimag.benchmarks import env as bench_env
@@ -382,6 +390,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--runs", nargs="+", required=True, help="sweep directories (viewimag sweep --out)")
     p.add_argument("--out", help="figure path without suffix (default: <first sweep>/figure1); .png and .pdf")
     p.set_defaults(func=cmd_plot)
+
+    p = sub.add_parser("report", help="one static HTML page: Figure 1, table, videos, saliency, viewpoint stats")
+    p.add_argument("--runs", nargs="+", required=True, help="sweep directories")
+    p.add_argument("--out", help=".html (default: <first sweep>/report.html)")
+    p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("bench", help="benchmarks that print a table against a baseline run alongside")
     p.add_argument("what", choices=["env", "nerf", "agent", "vi"])

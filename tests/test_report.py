@@ -1,0 +1,35 @@
+"""The HTML report renders in a real headless browser (Debian's chromium) and shows every figure."""
+
+import json
+import re
+import shutil
+import subprocess
+
+import imageio.v2 as imageio
+import numpy as np
+
+from tests.test_cli import viewimag
+from tests.test_results import _plant
+
+
+def test_report_renders_every_figure_in_headless_chromium(tmp_path):
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    assert chromium, "Debian's chromium is missing: scripts/setup.sh installs it"
+    _plant(tmp_path / "m", "fig1-middle-cpu", {"door-single-front-cpu": [[1, 2], [2, 3]],
+                                                "door-vi-learn-3-cpu": [[2, 4], [3, 5]]})
+    vi = tmp_path / "m" / "door-vi-learn-3-cpu" / "seed0"
+    with open(vi / "metrics.jsonl", "a") as f:
+        for step, frac in ((1000, [0.2, 0.5, 0.3]), (2000, [0.1, 0.8, 0.1])):
+            f.write(json.dumps({"step": step, **{f"viewpoint/chosen/v3_0{i}": x for i, x in enumerate(frac)},
+                                "viewpoint/policy_entropy": 1.0 - step / 4000}) + "\n")
+    (vi / "videos").mkdir()
+    imageio.mimsave(vi / "videos" / "test-00002000.gif", [np.full((8, 16, 3), 40 * k, np.uint8) for k in range(4)])
+    r = viewimag("report", "--runs", str(tmp_path / "m"))
+    assert r.returncode == 0, r.stderr
+    page = tmp_path / "m" / "report.html"
+    dom = subprocess.run([chromium, "--headless=new", "--no-sandbox", "--disable-gpu", "--virtual-time-budget=5000",
+                          "--dump-dom", page.as_uri()], capture_output=True, text=True, timeout=120).stdout
+    loaded = re.search(r'data-images="(\d+)/(\d+)"', dom)
+    assert loaded, dom[:500]
+    assert loaded.group(1) == loaded.group(2) == "3"  # Figure 1, the test video, the viewpoint statistics
+    assert "door-vi-learn-3-cpu" in dom and "Viewpoint statistics" in dom

@@ -1,0 +1,112 @@
+"""One static HTML page for sweeps: Figure 1, the results table, real-vs-imagined videos, saliency
+maps and viewpoint statistics. Every picture is embedded (data URIs): the page works offline and
+can be mailed as one file."""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+from pathlib import Path
+
+import numpy as np
+
+from viewimag.analysis import results as res
+from viewimag.analysis.views import pyplot
+from viewimag.run.logger import read_metrics
+
+# Each image reports whether it loaded; the page's <body> says how many did (checked by the tests
+# in a headless browser).
+_CHECK = """<script>
+window.addEventListener('load', () => {
+  const imgs = [...document.images];
+  const ok = imgs.filter(i => i.complete && i.naturalWidth > 0).length;
+  document.body.setAttribute('data-images', ok + '/' + imgs.length);
+});
+</script>"""
+
+
+def _data_uri(data: bytes, mime: str) -> str:
+    return f"data:{mime};base64,{base64.b64encode(data).decode()}"
+
+
+def _figure_uri(fig) -> str:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    pyplot().close(fig)
+    return _data_uri(buf.getvalue(), "image/png")
+
+
+def _img(uri: str, caption: str) -> str:
+    text = html.escape(caption)
+    return f'<figure><img src="{uri}" alt="{text}"><figcaption>{text}</figcaption></figure>'
+
+
+def viewpoint_stats_figure(run: Path) -> str | None:
+    """How often each candidate was chosen (train episodes), and the policy's entropy over training."""
+    metrics = read_metrics(run / "metrics.jsonl")
+    chosen = [m for m in metrics if any(k.startswith("viewpoint/chosen/") for k in m)]
+    if not chosen:
+        return None
+    names = [k.removeprefix("viewpoint/chosen/") for k in chosen[0] if k.startswith("viewpoint/chosen/")]
+    frac = np.mean([[m[f"viewpoint/chosen/{n}"] for n in names] for m in chosen], 0)
+    plt = pyplot()
+    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 2.8))
+    a.bar(range(len(names)), frac)
+    a.set_xticks(range(len(names)), names, rotation=90, fontsize=6)
+    a.set_ylabel("fraction of steps")
+    a.set_title("viewpoints chosen while training", fontsize=9)
+    ent = [(m["step"], m["viewpoint/policy_entropy"]) for m in metrics if "viewpoint/policy_entropy" in m]
+    if ent:
+        s, e = np.array(ent).T
+        b.plot(s, e)
+        b.axhline(np.log(len(names)), color="gray", ls="--", label="uniform")
+        b.legend(fontsize=7)
+    b.set_xlabel("environment steps")
+    b.set_title("viewpoint policy entropy (value-learning states)", fontsize=9)
+    fig.tight_layout()
+    return _figure_uri(fig)
+
+
+def build(sweep_dirs: list[str | Path], out: str | Path) -> Path:
+    sweeps = [res.load_sweep(d) for d in sweep_dirs]
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    png, _ = res.figure(sweeps, out.parent / "figure1")
+    results = res.table(sweeps)
+    md, _ = res.write_table(results, out.parent / "results")
+    parts = ["<h2>Figure 1: test return</h2>", _img(_data_uri(png.read_bytes(), "image/png"),
+                                                    "test return, mean and 95% interval over seeds")]
+    parts.append("<h2>Results</h2><table><tr><th>run</th><th>seeds</th><th>env steps</th><th>final test return</th>"
+                 "<th>best</th><th>success</th></tr>")
+    for name, r in results["runs"].items():
+        parts.append(f"<tr><td>{html.escape(name)}</td><td>{r['seeds']}</td><td>{r['env_steps']:,}</td>"
+                     f"<td>{r['final_return']:.1f} ± {r['final_return_std']:.1f}</td><td>{r['best_return']:.1f}</td>"
+                     f"<td>{r['success_rate']:.0%}</td></tr>")
+    parts.append("</table>")
+    if results["ratios"]:
+        parts.append("<ul>" + "".join(f"<li>{html.escape(k)}: {v:.2f}</li>" for k, v in results["ratios"].items())
+                     + "</ul>")
+    videos, saliency, stats = [], [], []
+    for sweep in sweeps:
+        for name in sweep["presets"]:
+            run = Path(sweep["dir"]) / name / "seed0"
+            gifs = sorted((run / "videos").glob("test-*.gif"))
+            if gifs:
+                videos.append(_img(_data_uri(gifs[-1].read_bytes(), "image/gif"), f"{name}: last test episode"))
+            for sal in sorted(run.glob("saliency*.png")):
+                saliency.append(_img(_data_uri(sal.read_bytes(), "image/png"), f"{name}: {sal.name}"))
+            if (run / "metrics.jsonl").exists() and (uri := viewpoint_stats_figure(run)):
+                stats.append(_img(uri, f"{name}: viewpoint statistics"))
+    for title, items in (("Real and imagined views (test episodes)", videos), ("Saliency", saliency),
+                         ("Viewpoint statistics", stats)):
+        if items:
+            parts.append(f"<h2>{title}</h2>" + "".join(items))
+    names = ", ".join(s["grid"] for s in sweeps)
+    page = (f"<!doctype html><html><head><meta charset='utf-8'><title>viewimag report: {html.escape(names)}</title>"
+            "<style>body{font-family:sans-serif;max-width:1100px;margin:auto}figure{display:inline-block;margin:6px}"
+            "img{max-width:100%}table{border-collapse:collapse}td,th{border:1px solid #ccc;padding:3px 8px}</style>"
+            f"{_CHECK}</head><body><h1>viewimag report: {html.escape(names)}</h1>{''.join(parts)}"
+            f"<p>Table as markdown: {html.escape(str(md))}</p></body></html>")
+    out.write_text(page)
+    return out
