@@ -159,3 +159,19 @@ def test_a_nerf_for_another_task_or_candidate_set_is_refused(tmp_path, lift_env)
     agent = _agent("learn", 3)
     with pytest.raises(UserError, match="no such NeRF checkpoint"):
         Imaginer(lift_env, agent, resolve_views("3", "Lift"), SynthesisConfig("nerf", str(tmp_path / "x.pt")))
+
+
+def test_candidate_values_stay_fp32_under_bf16_autocast():
+    agent = _agent()
+    S, N = 4, 22
+    g = torch.Generator().manual_seed(2)
+    prior = agent.wm.rssm.initial(S, "cpu").map(lambda x: x + torch.randn(x.shape, generator=g))
+    real = torch.randn(S, agent.wm.encoder.view_dim, generator=g)
+    cand = real[:, None] + 1e-3 * torch.randn(S, N, agent.wm.encoder.view_dim, generator=g)  # nearly alike
+    with torch.no_grad():
+        fp32 = candidate_values(agent, prior, real, cand)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            mixed = candidate_values(agent, prior, real, cand)
+    assert mixed.dtype == torch.float32 and torch.equal(mixed, fp32)
+    rounded = mixed.to(torch.bfloat16).float()  # what a bf16 critic head would have returned
+    assert len(set(mixed[0].tolist())) > len(set(rounded[0].tolist()))  # rounding would have made ties

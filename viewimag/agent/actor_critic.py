@@ -113,7 +113,10 @@ class ActorCritic(nn.Module):
         self.value_opt = torch.optim.Adam(self.value.parameters(), cfg.value_lr, eps=adam_eps)
 
     def state_value(self, feat: torch.Tensor) -> torch.Tensor:
-        return self.value(feat).squeeze(-1).float()
+        """V(s) in fp32 even under bf16 autocast: bf16's 8-bit mantissa would round values that
+        differ by less than ~0.4% (the candidates of value learning) to the same number."""
+        with torch.autocast(feat.device.type, enabled=False):
+            return self.value(feat.float()).squeeze(-1)
 
     def imagine(self, start, dynamics) -> torch.Tensor:
         """Features (horizon, N, F) of the states after each imagined action from ``start``."""

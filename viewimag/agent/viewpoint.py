@@ -66,9 +66,10 @@ def policy_input(prior: State, real_embed: torch.Tensor) -> torch.Tensor:
 def candidate_values(agent, prior: State, real_embed: torch.Tensor, cand_embed: torch.Tensor) -> torch.Tensor:
     """V_ψ(s_t(o_t, õ_t(v_i))) (S, N) for S states: prior (S, ·), real_embed (S, D), cand_embed (S, N, D)."""
     S, N = cand_embed.shape[:2]
-    embed = torch.cat([real_embed[:, None].expand(S, N, -1), cand_embed], -1)
-    post = agent.wm.rssm.posterior(prior.map(lambda x: x[:, None].expand(S, N, -1)), embed)
-    return agent.ac.state_value(torch.cat([post.mean, post.deter], -1))
+    embed = torch.cat([real_embed[:, None].expand(S, N, -1), cand_embed], -1).float()
+    with torch.autocast(embed.device.type, enabled=False):  # fp32: candidates differ by small margins
+        post = agent.wm.rssm.posterior(prior.map(lambda x: x[:, None].expand(S, N, -1).float()), embed)
+        return agent.ac.state_value(torch.cat([post.mean, post.deter], -1))
 
 
 def value_learning_step(policy: ViewpointPolicy, s: torch.Tensor, values: torch.Tensor) -> dict[str, float]:

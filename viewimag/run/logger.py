@@ -11,15 +11,17 @@ import numpy as np
 
 
 class RunLogger:
-    def __init__(self, run_dir: Path, resume_bytes: int = 0, resume_step: int = 0):
+    def __init__(self, run_dir: Path, resume_bytes: int = 0, resume_step: int | None = None):
+        """``resume_step``: the checkpoint's step (None: a fresh run, whose leftovers all go)."""
         from torch.utils.tensorboard import SummaryWriter
 
         self.path = run_dir / "metrics.jsonl"
         if self.path.exists():
             with open(self.path, "r+b") as f:  # drop what was logged after the checkpoint
-                f.truncate(resume_bytes)
+                f.truncate(min(resume_bytes, os.path.getsize(self.path)))
         self._file = open(self.path, "a")
-        self._tb = SummaryWriter(str(run_dir / "tb"), purge_step=resume_step or None)
+        # TensorBoard hides events at steps >= purge_step: those of the checkpoint's step stay
+        self._tb = SummaryWriter(str(run_dir / "tb"), purge_step=0 if resume_step is None else resume_step + 1)
 
     @property
     def offset(self) -> int:

@@ -293,13 +293,16 @@ class Run:
             self.counters = Counters(**state["counters"])
             self.rng.bit_generator.state = state["rng"]["numpy"]
             torch.set_rng_state(state["rng"]["torch"])
+            if state["rng"].get("cuda") and torch.cuda.is_available():
+                torch.cuda.set_rng_state_all(state["rng"]["cuda"])
             self.replay.restore(state["episodes"])
             self.trim_pools()
             log(f"[train] resumed {self.dir} at env step {self.counters.env_steps:,} "
                 f"({len(self.replay)} episodes, {self.counters.updates:,} updates)")
         else:
             self.replay.restore([])
-        self.logger = RunLogger(self.dir, state["metrics_bytes"] if state else 0, self.counters.env_steps)
+        self.logger = RunLogger(self.dir, state["metrics_bytes"] if state else 0,
+                                self.counters.env_steps if state else None)
 
     def checkpoint(self) -> None:
         state = {
@@ -308,7 +311,8 @@ class Run:
             "agent": self.agent.state_dict(),
             "optim": {name: opt.state_dict() for name, opt in self.agent.optimizers().items()},
             "counters": dataclasses.asdict(self.counters),
-            "rng": {"numpy": self.rng.bit_generator.state, "torch": torch.get_rng_state()},
+            "rng": {"numpy": self.rng.bit_generator.state, "torch": torch.get_rng_state(),
+                    "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []},
             "episodes": list(self.replay.names),
             "metrics_bytes": self.logger.offset,
         }
