@@ -408,12 +408,12 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-LONG_RUNNING = ("train", "train-nerf", "bench", "eval")
+JEMALLOC_COMMANDS = ("train-nerf", "bench", "eval")  # not train: see viewimag/run/process.py
 
 
 def main(argv: list[str] | None = None) -> None:
     args = build_parser().parse_args(argv)
-    if argv is None and args.command in LONG_RUNNING:
+    if argv is None and args.command in JEMALLOC_COMMANDS:
         from viewimag.run.process import reexec_with_jemalloc
 
         reexec_with_jemalloc(sys.argv[1:])

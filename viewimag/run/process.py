@@ -1,10 +1,11 @@
-"""How long runs start: with jemalloc preloaded when the system has it.
+"""How long runs start: NeRF training, benchmarks and evaluation with jemalloc preloaded (decay
+off) when the system has it; the agent's training loop under the default allocator.
 
-A DreamerV1 update allocates and frees large tensors every step; under glibc malloc that costs
-seconds of page faults per update on a CPU, jemalloc keeps freed pages for reuse. Decay is slowed
-to 30 s rather than turned off: with decay off, a training run's memory grew by ~17 MB per update
-(24 GB, killed by the OOM killer, after 35 minutes) while 30 s keeps it flat.
-Set VIEWIMAG_JEMALLOC=0 to run under the default allocator.
+Measured on 2 cores: NeRF training runs 2.85 it/s under jemalloc with decay off, 2.40 under glibc
+and 1.6 with any decay (page faults: 15 s of system time in 30 s). In the agent's training loop,
+though, jemalloc with decay off grew memory by ~17 MB per update (24 GB and the OOM killer after
+35 minutes), and with decay on it was no faster than glibc at the CPU presets' size; so ``train``
+keeps glibc. Set VIEWIMAG_JEMALLOC=0 to run everything under the default allocator.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import os
 import sys
 from pathlib import Path
 
-JEMALLOC_CONF = "dirty_decay_ms:30000,muzzy_decay_ms:30000"
+JEMALLOC_CONF = "dirty_decay_ms:-1,muzzy_decay_ms:-1"
 _CANDIDATES = ("/usr/lib/x86_64-linux-gnu/libjemalloc.so.2", "/usr/lib/aarch64-linux-gnu/libjemalloc.so.2",
                "/usr/lib64/libjemalloc.so.2", "/usr/local/lib/libjemalloc.so.2")
 
