@@ -231,18 +231,12 @@ def cmd_plot(args: argparse.Namespace) -> None:
 
 def _greedy_episode(run: str, seed: int):
     """A run's agent, imaginer, config and one test episode with the deterministic actor."""
-    from pathlib import Path
-
     import numpy as np
 
-    from viewimag.envs.tasks import ViewEnv
-    from viewimag.run.train import TEST_SEED_OFFSET, build_agent, episode_seed, load_run, restore_agent, run_episode
+    from viewimag.run.train import TEST_SEED_OFFSET, episode_seed, open_run, run_episode
 
-    cfg, state = load_run(run)
-    env = ViewEnv(cfg.env)
+    cfg, state, env, agent, imaginer = open_run(run)
     try:
-        agent, imaginer = build_agent(cfg, env)
-        restore_agent(agent, state, Path(run) / "checkpoint.pt")
         episode = run_episode(env, agent, episode_seed(cfg.seed, 3 * TEST_SEED_OFFSET + seed), "greedy",
                               np.random.default_rng(seed), imaginer)
         extra = {"real_K": env.cameras()[1][0], "xml": env.episode_xml(), "env_steps": state["counters"]["env_steps"]}
@@ -257,6 +251,7 @@ def cmd_saliency(args: argparse.Namespace) -> None:
     import numpy as np
 
     from viewimag.analysis.saliency import saliency_figure, saliency_maps
+    from viewimag.envs.tasks import resolve_views
 
     panels = []
     for run in [r for r in (args.baseline, args.run) if r]:
@@ -264,7 +259,7 @@ def cmd_saliency(args: argparse.Namespace) -> None:
         T = len(episode["reward"])
         steps = [int(t) for t in np.linspace(1, T - 1, args.states).round()]
         prior = agent.step_priors(episode, steps)
-        labels = [v.name for v in resolve_view_names(cfg)]
+        labels = [v.name for v in resolve_views(cfg.env.views, cfg.env.task)]
         if imaginer is not None:
             labels.append("imagined")
         maps = {m: saliency_maps(agent, prior, episode["images"][steps], episode["c2w"][steps], m)
@@ -274,12 +269,6 @@ def cmd_saliency(args: argparse.Namespace) -> None:
     out = args.out or Path(args.run) / "saliency.png"
     title = "saliency of the actor's output (red) on each input view"
     print(saliency_figure(panels, out, title))
-
-
-def resolve_view_names(cfg):
-    from viewimag.envs.tasks import resolve_views
-
-    return resolve_views(cfg.env.views, cfg.env.task)
 
 
 def cmd_report(args: argparse.Namespace) -> None:

@@ -420,13 +420,24 @@ def train(run_dir: str | Path, cfg: TrainConfig, log=print) -> Path:
         run.close()
 
 
-def evaluate(run_dir: str | Path, episodes: int, log=print) -> dict:
-    """Test return and success of a run's checkpoint over ``episodes`` episodes (deterministic actor)."""
+def open_run(run_dir: str | Path) -> tuple[TrainConfig, dict, ViewEnv, Dreamer, Imaginer | None]:
+    """A run's config and checkpoint, a fresh environment and the restored agent (for eval and
+    analysis); the caller closes the environment."""
     cfg, state = load_run(run_dir)
     env = ViewEnv(cfg.env)
     try:
         agent, imaginer = build_agent(cfg, env)
         restore_agent(agent, state, Path(run_dir) / "checkpoint.pt")
+    except BaseException:
+        env.close()
+        raise
+    return cfg, state, env, agent, imaginer
+
+
+def evaluate(run_dir: str | Path, episodes: int, log=print) -> dict:
+    """Test return and success of a run's checkpoint over ``episodes`` episodes (deterministic actor)."""
+    cfg, state, env, agent, imaginer = open_run(run_dir)
+    try:
         rng = np.random.default_rng(cfg.seed)
         returns, successes = [], []
         for k in range(episodes):
