@@ -37,7 +37,7 @@ def cmd_collect(args: argparse.Namespace) -> None:
 
     env_cfg = _env_config(args)
     cfg = CollectConfig(out=args.out, episodes=args.episodes, workers=args.workers, seed=args.seed,
-                        policy=args.policy, resume=args.resume)
+                        policy=args.policy, noise=args.noise, resume=args.resume)
     try:
         collect(env_cfg, cfg, log=lambda line: print(line, flush=True))
     except KeyboardInterrupt:
@@ -282,10 +282,12 @@ def cmd_report(args: argparse.Namespace) -> None:
 def cmd_bench(args: argparse.Namespace) -> None:
     from viewimag.benchmarks import agent as bench_agent
     from viewimag.benchmarks import env as bench_env
+    from viewimag.benchmarks import expert as bench_expert
     from viewimag.benchmarks import nerf as bench_nerf
     from viewimag.benchmarks import vi as bench_vi
 
-    {"env": bench_env.main, "nerf": bench_nerf.main, "agent": bench_agent.main, "vi": bench_vi.main}[args.what](args)
+    {"env": bench_env.main, "nerf": bench_nerf.main, "agent": bench_agent.main, "vi": bench_vi.main,
+     "expert": bench_expert.main}[args.what](args)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -298,7 +300,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--workers", type=int, default=2, help="parallel worker processes (default: 2)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--policy", default="random")
+    p.add_argument("--policy", default="random", help="random, expert (scripted, Lift) or mixed (expert with random "
+                   "actions mixed in; covers the whole task)")
+    p.add_argument("--noise", type=float, default=0.1, help="std of the expert's action noise (default: 0.1)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted collection or add episodes")
     p.set_defaults(func=cmd_collect)
 
@@ -386,11 +390,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("bench", help="benchmarks that print a table against a baseline run alongside")
-    p.add_argument("what", choices=["env", "nerf", "agent", "vi"])
+    p.add_argument("what", choices=["env", "nerf", "agent", "vi", "expert"])
     p.add_argument("--steps", type=int, default=100, help="env, agent: environment steps per measurement")
     p.add_argument("--updates", type=int, default=5, help="agent, vi: CPU-size updates timed per setting")
     p.add_argument("--paper-updates", type=int, default=2, help="agent: paper-size updates timed per precision")
-    p.add_argument("--episodes", type=int, default=4, help="env: episodes per parallel-collection measurement")
+    p.add_argument("--episodes", type=int, default=4, help="env: episodes per parallel-collection measurement; "
+                   "expert: episodes per policy")
+    p.add_argument("--task", default="Lift", help="expert: the task")
+    p.add_argument("--noise", type=lambda s: [float(x) for x in s.split(",")], default=[0.0, 0.1, 0.3],
+                   help="expert: comma-separated noise levels (default: 0,0.1,0.3)")
+    p.add_argument("--out", help="expert: also write the rows to this JSON file")
     p.add_argument("--checkpoint", help="nerf, vi: nerf.pt of a train-nerf run")
     p.add_argument("--data", help="nerf: held-out dataset to measure PSNR on")
     p.set_defaults(func=cmd_bench)

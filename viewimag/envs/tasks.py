@@ -227,10 +227,16 @@ class ViewEnv:
                 bodies.add(b)
         return np.flatnonzero(np.isin(self.model.geom_bodyid, list(bodies)))
 
+    def task_obs(self) -> dict[str, np.ndarray]:
+        """robosuite's low-dimensional observation of the current step (object and end-effector
+        poses, joint states): for scripted experts, never shown to the agent."""
+        return self._task_obs
+
     # -- Gymnasium-style interface -------------------------------------------------------
     def _observe(self, obs: dict) -> dict:
         # mj_step leaves body poses from before its integration; images must show the saved state.
         mujoco.mj_forward(self.model, self.data)
+        self._task_obs = obs
         images = self.render() if self.viewpoints else np.zeros((0, *([self.config.image_size] * 2), 3), np.uint8)
         return {"images": images, "proprio": obs["robot0_proprio-state"].astype(np.float32)}
 

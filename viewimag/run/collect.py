@@ -23,22 +23,9 @@ import numpy as np
 
 from viewimag.envs import dataset as ds
 from viewimag.envs.cameras import CONVENTION
+from viewimag.envs.policies import POLICIES, make_policy
 from viewimag.envs.tasks import EnvConfig, ViewEnv, resolve_views
 from viewimag.errors import UserError
-
-
-class RandomPolicy:
-    """Uniform random actions in [-1, 1]."""
-
-    def __init__(self, env: ViewEnv, rng: np.random.Generator):
-        self.action_dim, self.rng = env.action_dim, rng
-
-    def __call__(self, obs: dict) -> np.ndarray:
-        return self.rng.uniform(-1.0, 1.0, self.action_dim)
-
-
-# Policies that collect data, by name: each is built as ``Policy(env, rng)`` and called on observations.
-POLICIES: dict[str, Callable] = {"random": RandomPolicy}
 
 
 @dataclass
@@ -47,7 +34,8 @@ class CollectConfig:
     episodes: int = 10
     workers: int = 2
     seed: int = 0
-    policy: str = "random"
+    policy: str = "random"  # random, expert (scripted, reads the simulator state) or mixed
+    noise: float = 0.1  # std of the expert's action noise (mixed: the mean of its per-episode std)
     resume: bool = False
 
     def validate(self) -> None:
@@ -55,6 +43,8 @@ class CollectConfig:
             raise UserError(f"episodes must be a positive integer (got {self.episodes})")
         if self.workers <= 0:
             raise UserError(f"workers must be a positive integer (got {self.workers})")
+        if self.noise < 0:
+            raise UserError(f"noise must be >= 0 (got {self.noise})")
         if self.policy not in POLICIES:
             raise UserError(f"unknown policy '{self.policy}'; valid: {', '.join(POLICIES)}")
 
@@ -64,8 +54,8 @@ def episode_seed(seed: int, k: int) -> int:
     return int(np.random.SeedSequence([seed, k]).generate_state(1)[0])
 
 
-def run_episode(env: ViewEnv, policy_name: str, seed: int) -> ds.Episode:
-    policy = POLICIES[policy_name](env, np.random.default_rng(seed))
+def run_episode(env: ViewEnv, policy_name: str, seed: int, noise: float = 0.0) -> ds.Episode:
+    policy = make_policy(policy_name, env, np.random.default_rng(seed), noise)
     obs, _ = env.reset(seed=seed)
     c2w, K = env.cameras()
     images, proprio, states = [obs["images"]], [obs["proprio"]], [env.state()]
@@ -95,7 +85,7 @@ def file_attrs(env_cfg: EnvConfig, cfg: CollectConfig) -> dict:
         "viewpoint_names": [v.name for v in views], "viewpoints": [asdict(v) for v in views],
         "image_size": [env_cfg.image_size, env_cfg.image_size], "camera_convention": CONVENTION,
         "env_config": asdict(env_cfg), "policy": cfg.policy, "seed": cfg.seed,
-    }
+    } | ({"noise": cfg.noise} if cfg.policy != "random" else {})
 
 
 # -- worker side ---------------------------------------------------------------------------
@@ -125,7 +115,7 @@ def _init_worker(env_cfg: EnvConfig, cfg: CollectConfig, staging: str, threads: 
 def _collect_one(k: int) -> tuple[int, int, float, bool, float]:
     start = time.perf_counter()
     cfg = _worker["cfg"]
-    episode = run_episode(_worker["env"], cfg.policy, episode_seed(cfg.seed, k))
+    episode = run_episode(_worker["env"], cfg.policy, episode_seed(cfg.seed, k), cfg.noise)
     ds.write_episode_file(_worker["staging"] / f"{ds.episode_key(k)}.h5", k, episode, _worker["attrs"])
     return k, len(episode.actions), float(episode.rewards.sum()), bool(episode.success.any()), \
         time.perf_counter() - start

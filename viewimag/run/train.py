@@ -27,6 +27,7 @@ from viewimag.agent.dreamer import AgentConfig, Dreamer
 from viewimag.analysis.curves import filmstrip, return_curve
 from viewimag.analysis.views import label_frames
 from viewimag.config import apply_overrides, flat, from_dict
+from viewimag.envs.policies import POLICIES, expert_class, make_policy
 from viewimag.envs.tasks import EnvConfig, ViewEnv, resolve_views
 from viewimag.errors import UserError
 from viewimag.run.collect import episode_seed
@@ -45,7 +46,9 @@ class TrainConfig:
     env: EnvConfig = field(default_factory=EnvConfig)
     agent: AgentConfig = field(default_factory=AgentConfig)
     steps: int = 1_000_000  # environment steps of the run
-    prefill: int = 5000  # environment steps of random episodes before training starts
+    prefill: int = 5000  # environment steps of prefill episodes before training starts
+    prefill_policy: str = "random"  # random (DreamerV1), expert or mixed (scripted, see envs/policies.py)
+    prefill_noise: float = 0.1  # action noise of the expert and mixed prefill policies
     train_every: int = 1000
     train_steps: int = 100
     batch_size: int = 50
@@ -64,6 +67,10 @@ class TrainConfig:
                 raise UserError(f"{key}={getattr(self, key)}: must be positive")
         if self.prefill < 0:
             raise UserError(f"prefill={self.prefill}: must be >= 0")
+        if self.prefill_policy not in POLICIES:
+            raise UserError(f"prefill_policy={self.prefill_policy}: valid: {', '.join(POLICIES)}")
+        if self.prefill_policy != "random":
+            expert_class(self.env.task)
         if self.batch_length > self.env.horizon // self.env.action_repeat + 1:
             raise UserError(f"batch_length={self.batch_length} is longer than an episode "
                             f"({self.env.horizon // self.env.action_repeat + 1} steps)")
@@ -123,8 +130,10 @@ def preset(name: str) -> TrainConfig:
 
 # -- episodes -----------------------------------------------------------------------------------
 def run_episode(env: ViewEnv, agent: Dreamer, seed: int, mode: str, rng: np.random.Generator,
-                imaginer: Imaginer | None = None, pool: bool = False) -> dict[str, np.ndarray]:
-    """One episode with the ``random`` policy, the ``explore``-ing actor or the ``greedy`` one.
+                imaginer: Imaginer | None = None, pool: bool = False, prefill: tuple[str, float] = ("random", 0.0),
+                ) -> dict[str, np.ndarray]:
+    """One episode with the ``random`` mode's ``prefill`` policy (name, noise), the ``explore``-ing
+    actor or the ``greedy`` one.
 
     With an ``imaginer`` (view-imagination) every observation is the real view plus the view
     imagined at the chosen viewpoint, and the choice is recorded; ``pool`` adds the value-learning
@@ -156,10 +165,11 @@ def run_episode(env: ViewEnv, agent: Dreamer, seed: int, mode: str, rng: np.rand
         steps["success"].append(success)
 
     observe(obs, np.zeros(env.action_dim, np.float32), 0.0, info["success"])
+    policy = make_policy(prefill[0], env, rng, prefill[1]) if mode == "random" else None
     done = False
     while not done:
-        if mode == "random":
-            action = rng.uniform(-1, 1, env.action_dim).astype(np.float32)
+        if policy is not None:
+            action = policy(obs).astype(np.float32)
         else:
             a, carry = agent.act(torch.from_numpy(steps["images"][-1][None]), torch.from_numpy(steps["c2w"][-1][None]),
                                  carry, explore=mode == "explore", prior=prior)
@@ -375,7 +385,8 @@ class Run:
         while c.env_steps < cfg.steps:
             mode = "random" if c.env_steps < cfg.prefill else "explore"
             episode = run_episode(self.env, self.agent, episode_seed(cfg.seed, c.episodes), mode, self.rng,
-                                  self.imaginer, pool=self.agent.viewpoint is not None)
+                                  self.imaginer, pool=self.agent.viewpoint is not None,
+                                  prefill=(cfg.prefill_policy, cfg.prefill_noise))
             self.replay.add(episode)
             self.trim_pools()
             c.episodes += 1
@@ -400,7 +411,8 @@ class Run:
             rate = (c.env_steps - start_steps) / max(time.time() - start_time, 1e-9)
             eta = (cfg.steps - c.env_steps) / max(rate, 1e-9)
             self.log(f"[train] env step {c.env_steps:,}/{cfg.steps:,} ({c.env_steps / cfg.steps:.0%}), "
-                     f"episode {c.episodes} ({mode}) return {ret:.1f}, {c.updates:,} updates, "
+                     f"episode {c.episodes} ({cfg.prefill_policy if mode == 'random' else mode}) return {ret:.1f}, "
+                     f"{c.updates:,} updates, "
                      f"{rate:.1f} env steps/s, ETA {eta / 60:.0f} min")
         return self.dir
 

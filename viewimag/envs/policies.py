@@ -1,0 +1,148 @@
+"""Policies that collect data without learning: uniform random actions, scripted experts that read
+the simulator's state (Lift: reach, grasp, lift), and a
+mix of the two whose episodes cover the whole task as well as the states around it.
+
+Every policy is built per episode as ``make_policy(name, env, rng, noise)`` and called on the
+environment's observation; experts read the task state from ``env.task_obs()``. Actions are
+OSC_POSE deltas in [-1, 1]: (dx, dy, dz, rx, ry, rz, gripper), gripper +1 closes.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+
+from viewimag.envs.tasks import ViewEnv
+from viewimag.errors import UserError
+
+POSITION_GAIN = 15.0  # action per metre of position error (an action of 1 moves ~2.4 cm per agent step)
+YAW_GAIN = 2.0  # action per radian of yaw error (an action of 1 turns up to 0.5 rad per control step)
+OPEN, CLOSE = -1.0, 1.0
+
+
+def _yaw(quat_xyzw: np.ndarray) -> float:
+    """Rotation about the world z axis of a frame, from the direction its x axis points in the xy-plane."""
+    x, y, z, w = quat_xyzw
+    return math.atan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z))
+
+
+def _wrap(angle: float, period: float) -> float:
+    return (angle + period / 2) % period - period / 2
+
+
+def _move(error: np.ndarray, gripper: float, yaw_error: float = 0.0) -> np.ndarray:
+    action = np.zeros(7)
+    action[:3] = np.clip(POSITION_GAIN * error, -1, 1)
+    action[5] = np.clip(YAW_GAIN * yaw_error, -1, 1)
+    action[6] = gripper
+    return action
+
+
+class RandomPolicy:
+    """Uniform random actions in [-1, 1]."""
+
+    def __init__(self, env: ViewEnv, rng: np.random.Generator, noise: float = 0.0):
+        self.action_dim, self.rng = env.action_dim, rng
+
+    def __call__(self, obs: dict) -> np.ndarray:
+        return self.rng.uniform(-1.0, 1.0, self.action_dim)
+
+
+class Expert:
+    """A phase machine over the task state plus Gaussian action noise of std ``noise``."""
+
+    task = ""
+
+    def __init__(self, env: ViewEnv, rng: np.random.Generator, noise: float = 0.0):
+        if env.config.task.removesuffix("Occluded") != self.task:
+            raise UserError(f"the {self.task} expert cannot act in {env.config.task}")
+        if env.config.controller != "OSC_POSE":
+            raise UserError(f"the scripted experts need controller OSC_POSE (got {env.config.controller})")
+        self.env, self.rng, self.noise = env, rng, noise
+        self.phase, self.timer = 0, 0
+
+    def __call__(self, obs: dict) -> np.ndarray:
+        action = self.act(self.env.task_obs())
+        if self.noise:
+            action = action + self.noise * self.rng.standard_normal(action.shape)
+        return np.clip(action, -1.0, 1.0)
+
+    def go(self, phase: int) -> None:
+        self.phase, self.timer = phase, 0
+
+    def act(self, s: dict) -> np.ndarray:
+        raise NotImplementedError
+
+
+class LiftExpert(Expert):
+    """Above the cube, yaw aligned with its faces; down; close; lift. Starts over if the cube slips."""
+
+    task = "Lift"
+    HOVER, GRASP_STEPS, LIFT = 0.08, 5, 0.25
+
+    def act(self, s: dict) -> np.ndarray:
+        eef, cube = s["robot0_eef_pos"], s["cube_pos"]
+        yaw_error = _wrap(_yaw(s["cube_quat"]) - _yaw(s["robot0_eef_quat"]), math.pi / 2)
+        self.timer += 1
+        if self.phase == 0:  # hover above the cube, open, turn to its faces
+            error = cube + [0, 0, self.HOVER] - eef
+            if np.linalg.norm(error[:2]) < 0.01 and abs(error[2]) < 0.03 and abs(yaw_error) < 0.1:
+                self.go(1)
+            return _move(error, OPEN, yaw_error)
+        if self.phase == 1:  # descend around it
+            error = cube - eef
+            if np.linalg.norm(error) < 0.012 or self.timer > 30:
+                self.go(2)
+            return _move(error, OPEN, yaw_error)
+        if self.phase == 2:  # close the fingers in place
+            if self.timer >= self.GRASP_STEPS:
+                self.go(3)
+            return _move(cube - eef, CLOSE)
+        if np.linalg.norm(cube - eef) > 0.04:  # the cube slipped out: start over
+            self.go(0)
+            return _move(np.zeros(3), OPEN)
+        return _move(np.array([0.0, 0.0, cube[2] + self.LIFT - eef[2]]), CLOSE)
+
+
+EXPERTS: dict[str, type[Expert]] = {cls.task: cls for cls in (LiftExpert,)}
+
+
+def expert_class(task: str) -> type[Expert]:
+    """The scripted expert of a task (an occluded variant shares its task's expert)."""
+    base = task.removesuffix("Occluded")
+    if base not in EXPERTS:
+        raise UserError(f"no scripted expert for task {task}; experts: {', '.join(EXPERTS)}")
+    return EXPERTS[base]
+
+
+class ExpertPolicy:
+    """The scripted expert of the environment's task."""
+
+    def __new__(cls, env: ViewEnv, rng: np.random.Generator, noise: float = 0.0) -> Expert:
+        return expert_class(env.config.task)(env, rng, noise)
+
+
+class MixedPolicy:
+    """Per episode, an expert with noise std drawn from U(0, 2·noise) that takes a uniform random
+    action with a probability drawn from U(0, 0.5) at each step: the task is solved in many
+    episodes, and the states next to the expert's path are visited too."""
+
+    def __init__(self, env: ViewEnv, rng: np.random.Generator, noise: float = 0.1):
+        self.expert = ExpertPolicy(env, rng, rng.uniform(0, 2 * noise))
+        self.random = RandomPolicy(env, rng)
+        self.rng, self.epsilon = rng, rng.uniform(0, 0.5)
+
+    def __call__(self, obs: dict) -> np.ndarray:
+        action = self.expert(obs)  # the expert's phase machine advances at every step
+        return self.random(obs) if self.rng.random() < self.epsilon else action
+
+
+POLICIES: dict[str, Callable] = {"random": RandomPolicy, "expert": ExpertPolicy, "mixed": MixedPolicy}
+
+
+def make_policy(name: str, env: ViewEnv, rng: np.random.Generator, noise: float = 0.0) -> Callable:
+    if name not in POLICIES:
+        raise UserError(f"unknown policy '{name}'; valid: {', '.join(POLICIES)}")
+    return POLICIES[name](env, rng, noise)
