@@ -279,6 +279,14 @@ def cmd_report(args: argparse.Namespace) -> None:
     print(build(args.runs, args.out or Path(args.runs[0]) / "report.html"))
 
 
+def cmd_visibility(args: argparse.Namespace) -> None:
+    from viewimag.analysis.visibility import visibility_table
+
+    env_cfg = _env_config(args)
+    visibility_table(env_cfg, [s.strip() for s in args.sets.split(",")], args.policies.split(","), args.episodes,
+                     args.stride, args.out, log=lambda line: print(line, flush=True))
+
+
 def cmd_bench(args: argparse.Namespace) -> None:
     from viewimag.benchmarks import agent as bench_agent
     from viewimag.benchmarks import env as bench_env
@@ -388,6 +396,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--runs", nargs="+", required=True, help="sweep directories")
     p.add_argument("--out", help=".html (default: <first sweep>/report.html)")
     p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("visibility", help="which viewpoints see the target object, state by state (a table)")
+    _env_flags(p)
+    p.add_argument("--sets", default="front,3,22", help="real views and candidate sets, comma-separated")
+    p.add_argument("--policies", default="random,expert", help="policies whose episodes give the states")
+    p.add_argument("--episodes", type=int, default=10, help="episodes per policy")
+    p.add_argument("--stride", type=int, default=10, help="every stride-th step is a state")
+    p.add_argument("--out", help="write the result as JSON (and the table as .md beside it)")
+    p.set_defaults(func=cmd_visibility)
 
     p = sub.add_parser("bench", help="benchmarks that print a table against a baseline run alongside")
     p.add_argument("what", choices=["env", "nerf", "agent", "vi", "expert"])

@@ -2,7 +2,7 @@
 
 File attributes: ``format`` ("viewimag-multiview"), ``version``, ``task``, ``viewpoint_names``,
 ``viewpoints`` (JSON), ``image_size`` (H, W), ``camera_convention``, ``state_layout`` (JSON list of
-[component, size]), ``env_config`` (JSON), ``policy``, ``seed``.
+[component, size]), ``env_config`` (JSON), ``policy``, ``seed``, and for expert and mixed data ``noise``.
 
 One group ``episode_<k>`` per episode (T agent steps, V viewpoints, P proprio, S state size):
 ``images`` (T+1, V, H, W, 3) uint8 for observations 0..T, ``actions`` (T, A), ``rewards`` (T,),
@@ -28,6 +28,7 @@ VERSION = 1
 FILE_ATTRS = ("format", "version", "task", "viewpoint_names", "viewpoints", "image_size",
               "camera_convention", "state_layout", "env_config", "policy", "seed")
 JSON_ATTRS = ("viewpoints", "state_layout", "env_config")
+OPTIONAL_ATTRS = ("noise",)  # the expert's action noise, for expert and mixed data
 EPISODE_FIELDS = ("images", "actions", "rewards", "success", "proprio", "states", "c2w", "intrinsics")
 
 
@@ -50,7 +51,7 @@ def episode_key(k: int) -> str:
 
 
 def write_attrs(f: h5py.File, attrs: dict) -> None:
-    for key in FILE_ATTRS:
+    for key in FILE_ATTRS + tuple(k for k in OPTIONAL_ATTRS if k in attrs):
         value = attrs[key]
         f.attrs[key] = json.dumps(value) if key in JSON_ATTRS else value
 

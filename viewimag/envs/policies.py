@@ -80,10 +80,13 @@ class LiftExpert(Expert):
     """Above the cube, yaw aligned with its faces; down; close; lift. Starts over if the cube slips."""
 
     task = "Lift"
-    HOVER, GRASP_STEPS, LIFT = 0.08, 5, 0.25
+    HOVER, GRASP_STEPS, LIFT = 0.08, 5, 0.12  # LIFT: above the cube's resting height (success: 0.04)
+    rest: float | None = None
 
     def act(self, s: dict) -> np.ndarray:
         eef, cube = s["robot0_eef_pos"], s["cube_pos"]
+        if self.rest is None:
+            self.rest = float(cube[2])  # the cube's resting height, read at the episode's first step
         yaw_error = _wrap(_yaw(s["cube_quat"]) - _yaw(s["robot0_eef_quat"]), math.pi / 2)
         self.timer += 1
         if self.phase == 0:  # hover above the cube, open, turn to its faces
@@ -103,7 +106,7 @@ class LiftExpert(Expert):
         if np.linalg.norm(cube - eef) > 0.04:  # the cube slipped out: start over
             self.go(0)
             return _move(np.zeros(3), OPEN)
-        return _move(np.array([0.0, 0.0, cube[2] + self.LIFT - eef[2]]), CLOSE)
+        return _move(np.array([0.0, 0.0, self.rest + self.LIFT - eef[2]]), CLOSE)
 
 
 EXPERTS: dict[str, type[Expert]] = {cls.task: cls for cls in (LiftExpert,)}

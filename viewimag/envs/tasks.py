@@ -15,6 +15,7 @@ import mujoco
 import numpy as np
 
 from viewimag.envs.cameras import NAMED_CAMERAS, Viewpoint, camera_name, hemisphere, load_viewpoints
+from viewimag.envs.occluded import OcclusionConfig, lift_occluded_class
 from viewimag.envs.render import RenderConfig, ViewRenderer, get_state, state_layout
 from viewimag.errors import UserError
 
@@ -30,6 +31,7 @@ class TaskSpec:
 
 TASKS = {
     "Lift": TaskSpec("Lift", (0.0, 0.0, 0.85), 1.0, "cube_main", ((-0.6, -0.5, 0.78), (0.5, 0.5, 1.6))),
+    "LiftOccluded": TaskSpec("LiftOccluded", (0.0, 0.0, 0.85), 1.0, "cube_main", ((-0.6, -0.5, 0.78), (0.5, 0.5, 1.6))),
     "Door": TaskSpec("Door", (-0.15, -0.2, 1.0), 1.5, "Door_latch", ((-0.7, -0.8, 0.75), (0.4, 0.45, 1.7))),
 }
 # The room of robosuite's arenas (floor and walls), which holds every camera.
@@ -38,6 +40,7 @@ ROOM = ((-2.1, -3.1, -0.05), (3.1, 3.1, 3.05))
 CONTROLLERS = ("OSC_POSE", "OSC_POSITION", "JOINT_VELOCITY", "JOINT_POSITION", "IK_POSE")
 NAMED_SETS = (3, 22)
 MODEL_SEED = 0  # robosuite's generator while it builds the model
+MIN_PIXELS = 4  # a viewpoint sees the target object when this many pixels of it are drawn
 
 
 @dataclass
@@ -54,15 +57,23 @@ class EnvConfig:
     reward_shaping: bool = True
     hard_reset: bool = False  # False keeps resets at ~0.05 s; the door is still randomized
     render: RenderConfig = field(default_factory=RenderConfig)
+    occlusion: OcclusionConfig = field(default_factory=OcclusionConfig)  # occluders of the *Occluded tasks
 
     def validate(self) -> None:
         task_spec(self.task)
+        if self.occluded:
+            self.occlusion.validate()
         for key in ("image_size", "horizon", "action_repeat", "control_freq"):
             if getattr(self, key) <= 0:
                 raise UserError(f"{key.replace('_', '-')} must be a positive integer (got {getattr(self, key)})")
         if self.controller not in CONTROLLERS:
             raise UserError(f"unknown controller '{self.controller}'; valid: {', '.join(CONTROLLERS)}")
         resolve_views(self.views, self.task)
+
+
+    @property
+    def occluded(self) -> bool:
+        return self.task.endswith("Occluded")
 
 
 def task_spec(task: str) -> TaskSpec:
@@ -140,6 +151,10 @@ class ViewEnv:
         self.spec = task_spec(config.task)
         self.viewpoints = resolve_views(config.views, config.task) if viewpoints is None else list(viewpoints)
         suite = import_robosuite()
+        extra = {}
+        if config.occluded:
+            lift_occluded_class()  # registers the variant with robosuite
+            extra["occlusion"] = config.occlusion
         self._env = suite.make(
             self.spec.robosuite_name,
             robots="Panda",
@@ -155,11 +170,14 @@ class ViewEnv:
             # robosuite draws model properties (Lift's cube size) from this generator while it builds
             # the model: a fixed seed gives every process the same scene; reset(seed) reseeds it.
             seed=MODEL_SEED,
+            **extra,
         )
         self._renderer: ViewRenderer | None = None
         self._steps = 0
         self._needs_reset = True
         self.action_dim = self._env.action_spec[0].shape[0]
+        if config.occluded:
+            self._check_occluders()
 
     # -- simulator access ----------------------------------------------------------------
     @property
@@ -231,6 +249,21 @@ class ViewEnv:
         """robosuite's low-dimensional observation of the current step (object and end-effector
         poses, joint states): for scripted experts, never shown to the agent."""
         return self._task_obs
+
+    def target_visible(self, viewpoints: list[Viewpoint], min_pixels: int = MIN_PIXELS) -> np.ndarray:
+        """(V,) bool: whether each viewpoint sees the target object in the current state."""
+        target = self.target_geoms()
+        return np.array([np.isin(self.renderer.segmentation(self.data, vp), target).sum() >= min_pixels
+                         for vp in viewpoints])
+
+    def _check_occluders(self) -> None:
+        """A clear error when, in a reset state, no candidate of the named sets sees the target."""
+        self.reset(seed=0)
+        candidates = [vp for n in NAMED_SETS for vp in viewpoint_set(n, self.config.task)]
+        if not self.target_visible(candidates).any():
+            raise UserError(f"{self.config.task}: the occluders (env.occlusion) hide the {self.spec.target_body} "
+                            f"from every candidate viewpoint of the sets {NAMED_SETS}; make them smaller")
+        self._needs_reset = True
 
     # -- Gymnasium-style interface -------------------------------------------------------
     def _observe(self, obs: dict) -> dict:

@@ -1,0 +1,131 @@
+"""Scripted experts, mixed data, expert prefill, the occluded Lift variant and the visibility table.
+
+References: robosuite's own success check for the experts; geometry for the occluders (a camera
+on the −y side of the divider sees the cube exactly when the cube is on the −y side); the
+visibility summary against a hand count."""
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+import yaml
+
+from tests.test_cli import viewimag
+from tests.test_train import TINY
+from viewimag.analysis.visibility import Visibility, summarise
+from viewimag.envs.occluded import OcclusionConfig
+from viewimag.envs.policies import make_policy
+from viewimag.envs.tasks import EnvConfig, ViewEnv, resolve_views
+from viewimag.errors import UserError
+from viewimag.run.collect import episode_seed
+
+
+def _rollout(env, policy, seed, noise=0.0):
+    act = make_policy(policy, env, np.random.default_rng(seed), noise)
+    obs, _ = env.reset(seed=seed)
+    done, success, ret = False, False, 0.0
+    while not done:
+        obs, reward, _, done, info = env.step(act(obs))
+        success, ret = success or info["success"], ret + reward
+    return success, ret
+
+
+@pytest.fixture(scope="module")
+def occluded_env():
+    env = ViewEnv(EnvConfig(task="LiftOccluded", views="", horizon=120))
+    yield env
+    env.close()
+
+
+def test_lift_expert_lifts_the_cube_where_random_actions_do_not():
+    env = ViewEnv(EnvConfig(task="Lift", views="", horizon=120))
+    try:
+        expert = [_rollout(env, "expert", episode_seed(0, k)) for k in range(4)]
+        random = [_rollout(env, "random", episode_seed(0, k)) for k in range(2)]
+    finally:
+        env.close()
+    assert all(s for s, _ in expert)  # robosuite's check: the cube is 4 cm above the table
+    assert not any(s for s, _ in random)
+    assert min(r for _, r in expert) > 10 * max(r for _, r in random)
+
+
+def test_lift_expert_works_in_the_occluded_variant(occluded_env):
+    # the occluders are visual only: the arm reaches through the divider's plane to a cube on either side
+    assert all(_rollout(occluded_env, "expert", episode_seed(1, k))[0] for k in range(3))
+
+
+def test_experts_refuse_what_they_do_not_know(door_env):
+    with pytest.raises(UserError, match="no scripted expert for task Door"):
+        make_policy("expert", door_env, np.random.default_rng(0))
+    with pytest.raises(UserError, match="unknown policy 'greedy'"):
+        make_policy("greedy", door_env, np.random.default_rng(0))
+    r = viewimag("train", "--preset", "door-single-front-cpu", "--run", "/nonexistent/x", "prefill_policy=expert")
+    assert r.returncode == 2 and "no scripted expert for task Door" in r.stderr
+
+
+def test_occluders_are_visual_only_and_split_the_views(occluded_env, lift_env):
+    env = occluded_env
+    names = [env.model.geom(g).name for g in range(env.model.ngeom)]
+    panels = [g for g, n in enumerate(names) if n.startswith("occluder_")]
+    assert len(panels) == 2
+    assert not env.model.geom_contype[panels].any() and not env.model.geom_conaffinity[panels].any()
+    front, v0, v1, v2 = resolve_views("front,3", "LiftOccluded")
+    sides = []
+    for k in range(8):
+        env.reset(seed=episode_seed(7, k))
+        cube_y = env.task_obs()["cube_pos"][1]
+        assert 0.05 - 1e-6 <= abs(cube_y) <= 0.2 + 1e-6  # the split placement
+        # the occluders are in no observation vector: the same fields and sizes as Lift's
+        assert {k: np.shape(v) for k, v in env.task_obs().items()} == \
+            {k: np.shape(v) for k, v in lift_env.task_obs().items()}
+        seen = env.target_visible([front, v0, v1, v2])
+        assert not seen[0] and not seen[1]  # behind the front wall
+        # v3_01 stands on the -y side of the divider, v3_02 on the +y side
+        assert seen[2] == (cube_y < 0) and seen[3] == (cube_y > 0), (cube_y, seen)
+        sides.append(cube_y > 0)
+    assert 0 < sum(sides) < len(sides)
+
+
+def test_occluders_that_hide_the_cube_from_every_candidate_are_refused():
+    with pytest.raises(UserError, match="hide the cube_main from every candidate viewpoint"):
+        ViewEnv(EnvConfig(task="LiftOccluded", views="front", occlusion=OcclusionConfig(thickness=0.5)))
+    with pytest.raises(UserError, match="front_wall_x"):
+        EnvConfig(task="LiftOccluded", occlusion=OcclusionConfig(front_wall_x=0.1)).validate()
+
+
+def test_visibility_summary_matches_a_hand_count():
+    seen = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 0], [1, 1, 0]], bool)
+    vis = Visibility(["a", "b", "c"], ["random", "random", "expert", "expert"], seen)
+    out = summarise(vis, {"ab": ["a", "b"], "bc": ["b", "c"]})
+    assert out["viewpoints"]["a"] == {"all": 0.5, "expert": 0.5, "random": 0.5}
+    assert out["viewpoints"]["b"]["expert"] == 0.5 and out["viewpoints"]["c"]["all"] == 0.0
+    assert out["sets"]["ab"]["per_state_best"] == 0.75  # states 0, 1, 3
+    assert out["sets"]["bc"] == {"candidates": 2, "best_single": "b", "best_single_fraction": 0.5,
+                                 "per_state_best": 0.5}
+
+
+def test_collect_mixed_covers_the_task(tmp_path):
+    out = tmp_path / "mixed.h5"
+    r = viewimag("collect", "--task", "Lift", "--views", "front", "--horizon", "100", "--episodes", "4",
+                 "--workers", "1", "--policy", "mixed", "--noise", "0.05", "--out", str(out), timeout=600)
+    assert r.returncode == 0, r.stderr
+    with h5py.File(out) as f:
+        assert f.attrs["policy"] == "mixed" and f.attrs["noise"] == 0.05
+        successes = [bool(f[k]["success"][()].any()) for k in f if k.startswith("episode_")]
+        actions = np.concatenate([f[k]["actions"][()] for k in f if k.startswith("episode_")])
+    assert any(successes)  # the task is solved in some episodes ...
+    assert np.abs(actions[:, 6]).min() < 0.9  # ... and random actions are mixed in (the expert's gripper is ±1)
+
+
+def test_expert_prefill_is_recorded_and_fills_the_replay(tmp_path):
+    run = tmp_path / "run"
+    r = viewimag("train", "--preset", "lift-single-front-cpu", "--run", str(run), "steps=160", *TINY,
+                 "env.horizon=100", "prefill=100", "prefill_policy=expert", "prefill_noise=0.0", timeout=600)
+    assert r.returncode == 0, r.stderr
+    cfg = yaml.safe_load((run / "config.yaml").read_text())
+    assert cfg["prefill_policy"] == "expert" and cfg["prefill_noise"] == 0.0
+    metrics = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    episodes = [m for m in metrics if "train/return" in m]
+    assert episodes[0]["train/prefill"] == 1.0 and episodes[0]["train/success"] == 1.0
+    assert episodes[-1]["train/prefill"] == 0.0

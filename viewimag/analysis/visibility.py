@@ -1,0 +1,104 @@
+"""Which viewpoints see the task's target object (the cube, the door handle), state by state.
+
+A viewpoint sees the target when at least ``MIN_PIXELS`` pixels of the segmentation render at the
+environment's image size belong to the target's geoms (``ViewEnv.target_visible``). Measured over
+the states of random and expert episodes: the fraction of states each viewpoint sees it in, the best single candidate of
+a set, and the fraction of states in which *some* candidate of the set sees it (the best
+candidate chosen per state, the bound of what an adaptive viewpoint can do).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from viewimag.envs.cameras import Viewpoint
+from viewimag.envs.policies import make_policy
+from viewimag.envs.tasks import MIN_PIXELS, EnvConfig, ViewEnv, resolve_views
+from viewimag.run.collect import episode_seed
+
+
+@dataclass
+class Visibility:
+    names: list[str]  # viewpoints
+    policies: list[str]  # policy of each state
+    seen: np.ndarray  # (states, V) bool
+
+
+def measure(env_cfg: EnvConfig, viewpoints: list[Viewpoint], policies: list[str], episodes: int,
+            stride: int = 10, noise: float = 0.1, log=print) -> Visibility:
+    """Visibility of the target at every ``stride``-th step of ``episodes`` episodes of each policy."""
+    env = ViewEnv(dataclasses.replace(env_cfg, views=""))
+    seen, labels = [], []
+    try:
+        for p, policy in enumerate(policies):
+            for k in range(episodes):
+                seed = episode_seed(1000 + p, k)
+                act = make_policy(policy, env, np.random.default_rng(seed), noise)
+                obs, _ = env.reset(seed=seed)
+                step, done = 0, False
+                while not done:
+                    if step % stride == 0:
+                        seen.append(env.target_visible(viewpoints))
+                        labels.append(policy)
+                    obs, _, _, done, _ = env.step(act(obs))
+                    step += 1
+                log(f"  visibility: {policy} episode {k + 1}/{episodes}, {len(seen)} states")
+    finally:
+        env.close()
+    return Visibility([vp.name for vp in viewpoints], labels, np.stack(seen))
+
+
+def summarise(vis: Visibility, sets: dict[str, list[str]]) -> dict:
+    """Per viewpoint: the fraction of states seen (per policy and overall); per set: the best single
+    candidate and the fraction of states some candidate sees the target in."""
+    col = {n: i for i, n in enumerate(vis.names)}
+    policies = sorted(set(vis.policies))
+    rows = {}
+    for n, i in col.items():
+        rows[n] = {"all": float(vis.seen[:, i].mean())} | {
+            p: float(vis.seen[np.array(vis.policies) == p, i].mean()) for p in policies}
+    summary = {}
+    for set_name, names in sets.items():
+        idx = [col[n] for n in names]
+        best = max(names, key=lambda n: rows[n]["all"])
+        summary[set_name] = {"candidates": len(names), "best_single": best, "best_single_fraction": rows[best]["all"],
+                             "per_state_best": float(vis.seen[:, idx].any(1).mean())}
+    return {"states": len(vis.policies), "policies": {p: vis.policies.count(p) for p in policies},
+            "min_pixels": MIN_PIXELS, "viewpoints": rows, "sets": summary}
+
+
+def markdown(result: dict, task: str) -> str:
+    policies = list(result["policies"])
+    lines = [f"Visibility of the target in {task}: fraction of {result['states']} states "
+             f"({', '.join(f'{n} {p}' for p, n in result['policies'].items())}; visible = at least "
+             f"{result['min_pixels']} pixels in the segmentation render)", "",
+             "| viewpoint | " + " | ".join(policies) + " | all |", "|---|" + "---|" * (len(policies) + 1)]
+    for name, r in result["viewpoints"].items():
+        lines.append(f"| {name} | " + " | ".join(f"{r[p]:.0%}" for p in policies) + f" | {r['all']:.0%} |")
+    lines += ["", "| set | candidates | best single candidate | its fraction | best candidate per state |",
+              "|---|---|---|---|---|"]
+    for name, s in result["sets"].items():
+        lines.append(f"| {name} | {s['candidates']} | {s['best_single']} | {s['best_single_fraction']:.0%} "
+                     f"| {s['per_state_best']:.0%} |")
+    return "\n".join(lines)
+
+
+def visibility_table(env_cfg: EnvConfig, sets: list[str], policies: list[str], episodes: int, stride: int,
+                     out: str | None, log=print) -> dict:
+    """Measure and print the visibility table of the real views and candidate sets named in ``sets``."""
+    named = {s: [vp.name for vp in resolve_views(s, env_cfg.task)] for s in sets}
+    viewpoints = list({vp.name: vp for s in sets for vp in resolve_views(s, env_cfg.task)}.values())
+    result = summarise(measure(env_cfg, viewpoints, policies, episodes, stride, log=log),
+                       {s: n for s, n in named.items() if s.isdigit()})
+    table = markdown(result, env_cfg.task)
+    log(table)
+    if out:
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+        Path(out).write_text(json.dumps(result, indent=1))
+        Path(out).with_suffix(".md").write_text(table + "\n")
+    return result
