@@ -35,6 +35,7 @@ class BehaviorConfig:
     min_std: float = 1e-4
     mean_scale: float = 5.0
     actor_entropy: float = 0.0  # weight of an entropy bonus in the actor loss (DreamerV1: none; V2: 1e-4)
+    return_norm: bool = False  # DreamerV3: returns / max(1, EMA of their 95th - 5th percentile) in the actor loss
 
 
 def lambda_return(reward: torch.Tensor, value: torch.Tensor, bootstrap: torch.Tensor, gamma: float,
@@ -109,6 +110,8 @@ class ActorCritic(nn.Module):
         self.cfg = cfg
         self.actor = Actor(feat_dim, action_dim, cfg)
         self.value = mlp(feat_dim, 1, cfg.layers, cfg.units)
+        if cfg.return_norm:
+            self.register_buffer("return_scale", torch.ones(()))
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), cfg.actor_lr, eps=adam_eps)
         self.value_opt = torch.optim.Adam(self.value.parameters(), cfg.value_lr, eps=adam_eps)
 
@@ -118,14 +121,24 @@ class ActorCritic(nn.Module):
         with torch.autocast(feat.device.type, enabled=False):
             return self.value(feat.float()).squeeze(-1)
 
+    @torch.no_grad()
+    def update_return_scale(self, returns: torch.Tensor, decay: float = 0.99) -> torch.Tensor:
+        """The EMA of the returns' 5th-95th percentile range, at least 1 (small returns are not scaled up)."""
+        lo, hi = torch.quantile(returns.float().flatten(), torch.tensor([0.05, 0.95], device=returns.device))
+        self.return_scale.mul_(decay).add_((1 - decay) * (hi - lo))
+        return self.return_scale.clamp(min=1.0)
+
     def imagine(self, start, dynamics) -> torch.Tensor:
         """Features (horizon, N, F) of the states after each imagined action from ``start``."""
-        state, feats, self._entropy = start, [], []
+        state, feats, self._entropy, saturated = start, [], [], []
         for _ in range(self.cfg.horizon):
-            action, log_prob = self.actor(dynamics.feature(state).detach()).rsample_log_prob()
+            dist = self.actor(dynamics.feature(state).detach())
+            action, log_prob = dist.rsample_log_prob()
+            saturated.append((dist.mode().detach().abs() > 0.99).float().mean())
             self._entropy.append(-log_prob)  # a one-sample estimate of the entropy
             state = dynamics.img_step(state, action)
             feats.append(dynamics.feature(state))
+        self._saturation = torch.stack(saturated).mean().item()  # share of |tanh(mean)| > 0.99: a collapsed actor
         return torch.stack(feats, 0)
 
     def update(self, start, dynamics, reward_fn, frozen_modules: tuple[nn.Module, ...] = (),
@@ -137,7 +150,8 @@ class ActorCritic(nn.Module):
             value = self.state_value(feats)
         returns = lambda_return(reward[:-1], value[:-1], value[-1], self.cfg.gamma, self.cfg.lam)
         discount = self.cfg.gamma ** torch.arange(returns.shape[0], device=returns.device, dtype=returns.dtype)
-        actor_loss = -(discount[:, None] * returns).mean()
+        scale = self.update_return_scale(returns) if self.cfg.return_norm else 1.0
+        actor_loss = -(discount[:, None] * returns).mean() / scale
         if self.cfg.actor_entropy:
             actor_loss = actor_loss - self.cfg.actor_entropy * torch.stack(self._entropy[:-1]).mean()
         self.actor_opt.zero_grad(set_to_none=True)
@@ -154,4 +168,6 @@ class ActorCritic(nn.Module):
         self.value_opt.step()
         return {"behavior/actor_loss": actor_loss.item(), "behavior/value_loss": value_loss.item(),
                 "behavior/imagined_reward": reward.mean().item(), "behavior/value": value.mean().item(),
-                "behavior/actor_grad_norm": actor_norm.item(), "behavior/value_grad_norm": value_norm.item()}
+                "behavior/actor_grad_norm": actor_norm.item(), "behavior/value_grad_norm": value_norm.item(),
+                "behavior/action_saturation": self._saturation} | (
+                    {"behavior/return_scale": float(scale)} if self.cfg.return_norm else {})

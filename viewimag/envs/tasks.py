@@ -7,6 +7,7 @@ The rest of the project never touches robosuite: it sees ``ViewEnv`` (``reset(se
 from __future__ import annotations
 
 import logging
+import re
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -89,13 +90,19 @@ def viewpoint_set(n: int, task: str) -> list[Viewpoint]:
 
 
 def resolve_views(views: str, task: str) -> list[Viewpoint]:
-    """A views spec: a comma list of cameras (front, side, ...) and named sets ('3', '22'), or a file."""
+    """A views spec: a comma list of cameras (front, side, ...), named sets ('3', '22') and single
+    candidates of a set ('v3_02'), or a file."""
     spec = views.strip()
     if spec.endswith((".json", ".yaml", ".yml")):
         return load_viewpoints(spec)
     out: list[Viewpoint] = []
     for item in filter(None, (s.strip() for s in spec.split(","))):
-        if item.isdigit():
+        if re.fullmatch(r"v\d+_\d+", item):  # one candidate of a named set, e.g. v3_02
+            n, i = (int(x) for x in item[1:].split("_"))
+            if n not in NAMED_SETS or i >= n:
+                raise UserError(f"unknown candidate viewpoint '{item}': sets are {NAMED_SETS}, indices 0..N-1")
+            out.append(viewpoint_set(n, task)[i])
+        elif item.isdigit():
             if int(item) not in NAMED_SETS:
                 raise UserError(f"unknown viewpoint set '{item}'; valid: {', '.join(map(str, NAMED_SETS))}, "
                                 f"cameras ({', '.join(NAMED_CAMERAS)}) or a .yaml/.json file")

@@ -27,6 +27,10 @@ GRIDS: dict[str, list[str]] = {
     "fig1-right": ["door-vi-learn-22", "door-vi-learn-3", "door-vi-random-22", "door-vi-random-3"],
 }
 GRIDS |= {f"{name}-cpu": [f"{p}-cpu" for p in presets] for name, presets in list(GRIDS.items())}
+# Issue 7's CPU-scale protocol (vi-learn-3 with the oracle; the NeRF run adds
+# synthesis.name=nerf synthesis.checkpoint=PATH as grid overrides in a grid file).
+GRIDS["cpu-occluded"] = [f"liftoccluded-{p}-cpu" for p in
+                         ("single-front", "multi-front-best", "vi-random-3", "vi-learn-3")]
 
 
 @dataclass

@@ -106,20 +106,34 @@ VI_VARIANTS = {f"vi-{mode}-{n}": (mode, str(n)) for mode in ("learn", "random") 
 CPU_VI_CHANGES = {"agent.viewpoint.value_states": 16}  # states per value-learning step 32 -> 16
 
 
+# The CPU-scale protocol on LiftOccluded (issue 7): on top of CPU_CHANGES, short episodes, a prefill
+# of mixed scripted-expert episodes (the same for every run of a comparison), and a budget that
+# fits in an hour on one core. Its fixed multi-view baseline is the front view plus v3_02, the
+# candidate that sees the cube in the most states (results/cpu-occluded/visibility.md).
+OCCLUDED_CPU_CHANGES = {
+    "env.horizon": 200, "prefill": 10_000, "prefill_policy": "mixed", "steps": 30_000,
+    "test_every": 2500, "test_episodes": 4, "synthesis.name": "oracle",
+}
+OCCLUDED_VIEWS = {"single-front": "front", "multi-front-best": "front,v3_02"}
+OCCLUDED_VI = ("vi-random-3", "vi-learn-3")
+
+
 def _preset(task: str, name: str, cpu: bool) -> TrainConfig:
     if name in VI_VARIANTS:
         cfg = TrainConfig(env=EnvConfig(task=task, views="front"))
         cfg.agent.viewpoint.mode, cfg.agent.viewpoint.candidates = VI_VARIANTS[name]
     else:
-        cfg = TrainConfig(env=EnvConfig(task=task, views=BASELINE_VIEWS[name]))
+        cfg = TrainConfig(env=EnvConfig(task=task, views=(BASELINE_VIEWS | OCCLUDED_VIEWS)[name]))
     if cpu:
         changes = CPU_CHANGES | (CPU_VI_CHANGES if name in VI_VARIANTS else {})
+        changes |= OCCLUDED_CPU_CHANGES if task == "LiftOccluded" else {}
         apply_overrides(cfg, [f"{k}={v}" for k, v in changes.items()])
     return cfg
 
 
 PRESETS = {f"{task.lower()}-{name}{'-cpu' if cpu else ''}": (task, name, cpu)
            for task in ("Lift", "Door") for name in (*BASELINE_VIEWS, *VI_VARIANTS) for cpu in (False, True)}
+PRESETS |= {f"liftoccluded-{name}-cpu": ("LiftOccluded", name, True) for name in (*OCCLUDED_VIEWS, *OCCLUDED_VI)}
 
 
 def preset(name: str) -> TrainConfig:
