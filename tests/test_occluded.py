@@ -13,7 +13,7 @@ import yaml
 
 from tests.test_cli import viewimag
 from tests.test_train import TINY
-from viewimag.analysis.visibility import Visibility, summarise
+from viewimag.analysis.visibility import Visibility, choice_summary, episode_visibility, summarise
 from viewimag.envs.occluded import OcclusionConfig
 from viewimag.envs.policies import make_policy
 from viewimag.envs.tasks import EnvConfig, ViewEnv, resolve_views
@@ -103,6 +103,25 @@ def test_visibility_summary_matches_a_hand_count():
     assert out["sets"]["ab"]["per_state_best"] == 0.75  # states 0, 1, 3
     assert out["sets"]["bc"] == {"candidates": 2, "best_single": "b", "best_single_fraction": 0.5,
                                  "per_state_best": 0.5}
+
+
+def test_visibility_from_recorded_states_matches_the_live_render(occluded_env):
+    env, candidates = occluded_env, resolve_views("3", "LiftOccluded")
+    act = make_policy("mixed", env, np.random.default_rng(3), 0.1)
+    obs, _ = env.reset(seed=3)
+    live, states = [], []
+    for _ in range(30):
+        live.append(env.target_visible(candidates))
+        states.append(env.state())
+        obs, *_ = env.step(act(obs))
+    assert (episode_visibility(env, {"sim_state": np.stack(states)}, candidates) == np.stack(live)).all()
+
+
+def test_choice_summary_matches_a_hand_count():
+    seen = np.array([[1, 0], [0, 1], [0, 0], [1, 1]], bool)
+    out = choice_summary(seen, np.array([0, 0, 1, 1]), ["a", "b"])
+    assert out["chosen_sees"] == 0.5 and out["oracle_sees"] == 0.75 and out["uniform_sees"] == 0.5
+    assert out["best_fixed_sees"] == 0.5 and out["chosen_share"] == {"a": 0.5, "b": 0.5}
 
 
 def test_collect_mixed_covers_the_task(tmp_path):

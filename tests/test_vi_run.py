@@ -46,6 +46,11 @@ def test_vi_learn_with_the_oracle_resumes_bit_exactly_after_sigkill(tmp_path):
     assert r.returncode == 0 and (straight / "viewpoints.png").stat().st_size > 0, r.stderr
     r = viewimag("saliency", "--run", str(straight), "--states", "2", "--out", str(tmp_path / "s.png"))
     assert r.returncode == 0 and (tmp_path / "s.png").stat().st_size > 0, r.stderr
+    r = viewimag("visibility", "--run", str(straight), "--episodes", "1")
+    assert r.returncode == 0, r.stderr
+    v = json.loads((straight / "choice_visibility.json").read_text())
+    assert v["steps"] == 21 and abs(sum(v["chosen_share"].values()) - 1) < 1e-9
+    assert v["chosen_sees"] <= v["oracle_sees"] and v["uniform_sees"] <= v["oracle_sees"]
 
 
 def test_vi_learn_with_a_small_nerf_trains_and_resumes_after_sigkill(tiny_nerf, tmp_path):

@@ -282,9 +282,44 @@ def cmd_report(args: argparse.Namespace) -> None:
 def cmd_visibility(args: argparse.Namespace) -> None:
     from viewimag.analysis.visibility import visibility_table
 
+    if args.run:
+        return _choice_visibility(args)
     env_cfg = _env_config(args)
     visibility_table(env_cfg, [s.strip() for s in args.sets.split(",")], args.policies.split(","), args.episodes,
                      args.stride, args.out, log=lambda line: print(line, flush=True))
+
+
+def _choice_visibility(args: argparse.Namespace) -> None:
+    """How often a view-imagination run's chosen viewpoint sees the target, over greedy test episodes."""
+    import json
+    from pathlib import Path
+
+    import numpy as np
+
+    from viewimag.analysis.visibility import choice_summary, episode_visibility
+    from viewimag.run.train import TEST_SEED_OFFSET, episode_seed, open_run, run_episode
+
+    cfg, state, env, agent, imaginer = open_run(args.run)
+    try:
+        if imaginer is None:
+            raise UserError(f"{args.run}: not a view-imagination run (agent.viewpoint.mode=none)")
+        seen, chosen = [], []
+        for k in range(args.episodes):
+            episode = run_episode(env, agent, episode_seed(cfg.seed, 4 * TEST_SEED_OFFSET + k), "greedy",
+                                  np.random.default_rng(k), imaginer)
+            seen.append(episode_visibility(env, episode, imaginer.candidates))
+            chosen.append(episode["viewpoint"])
+            print(f"  visibility: episode {k + 1}/{args.episodes}", flush=True)
+    finally:
+        env.close()
+    result = choice_summary(np.concatenate(seen), np.concatenate(chosen), [v.name for v in imaginer.candidates])
+    result |= {"run": str(args.run), "env_steps": state["counters"]["env_steps"]}
+    print(f"{args.run} at env step {result['env_steps']:,}, {result['steps']} steps of {args.episodes} test episodes: "
+          f"the chosen viewpoint sees the {env.spec.target_body} in {result['chosen_sees']:.0%} of steps; some "
+          f"candidate in {result['oracle_sees']:.0%}; a uniformly random one in {result['uniform_sees']:.0%}; the best "
+          f"fixed one ({result['best_fixed']}) in {result['best_fixed_sees']:.0%}")
+    out = Path(args.out) if args.out else Path(args.run) / "choice_visibility.json"
+    out.write_text(json.dumps(result, indent=1))
 
 
 def cmd_bench(args: argparse.Namespace) -> None:
@@ -404,6 +439,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=10, help="episodes per policy")
     p.add_argument("--stride", type=int, default=10, help="every stride-th step is a state")
     p.add_argument("--out", help="write the result as JSON (and the table as .md beside it)")
+    p.add_argument("--run", help="instead: how often this view-imagination run's chosen viewpoint sees the target "
+                   "in --episodes greedy test episodes, against the visibility oracle")
     p.set_defaults(func=cmd_visibility)
 
     p = sub.add_parser("bench", help="benchmarks that print a table against a baseline run alongside")

@@ -18,6 +18,7 @@ import numpy as np
 
 from viewimag.envs.cameras import Viewpoint
 from viewimag.envs.policies import make_policy
+from viewimag.envs.render import set_state
 from viewimag.envs.tasks import MIN_PIXELS, EnvConfig, ViewEnv, resolve_views
 from viewimag.run.collect import episode_seed
 
@@ -70,6 +71,26 @@ def summarise(vis: Visibility, sets: dict[str, list[str]]) -> dict:
                              "per_state_best": float(vis.seen[:, idx].any(1).mean())}
     return {"states": len(vis.policies), "policies": {p: vis.policies.count(p) for p in policies},
             "min_pixels": MIN_PIXELS, "viewpoints": rows, "sets": summary}
+
+
+def episode_visibility(env: ViewEnv, episode: dict[str, np.ndarray], candidates: list[Viewpoint]) -> np.ndarray:
+    """(T, N) bool: which candidates see the target at each step of a view-imagination episode just
+    run in ``env`` (its model is still this episode's), from the simulator states it recorded."""
+    seen = []
+    for state in episode["sim_state"]:
+        set_state(env.model, env.data, state)
+        seen.append(env.target_visible(candidates))
+    return np.stack(seen)
+
+
+def choice_summary(seen: np.ndarray, chosen: np.ndarray, names: list[str]) -> dict:
+    """How often the viewpoint policy's choice sees the target, against the visibility oracle (some
+    candidate sees it), a uniformly random choice, and the best fixed candidate."""
+    fixed = seen.mean(0)
+    return {"steps": int(len(chosen)), "chosen_sees": float(seen[np.arange(len(chosen)), chosen].mean()),
+            "oracle_sees": float(seen.any(1).mean()), "uniform_sees": float(seen.mean()),
+            "best_fixed": names[int(fixed.argmax())], "best_fixed_sees": float(fixed.max()),
+            "chosen_share": {n: float((chosen == i).mean()) for i, n in enumerate(names)}}
 
 
 def markdown(result: dict, task: str) -> str:
