@@ -183,3 +183,31 @@ def test_tanh_gaussian_sample_log_prob_matches_the_density_and_stays_finite_when
     assert a.item() == 1.0 and torch.isfinite(logp).all()  # tanh saturates in float32, the density does not
     logp.sum().backward()
     assert far.mean.grad.item() > 0  # the entropy bonus (−log p) pushes the mean back from saturation
+
+
+def test_return_normalisation_scale_and_loss():
+    torch.manual_seed(0)
+    ac = ActorCritic(1, 1, BehaviorConfig(layers=2, units=8, return_norm=True))
+    assert "return_scale" in ac.state_dict()  # checkpointed with the agent
+    assert "return_scale" not in ActorCritic(1, 1, BehaviorConfig(layers=2, units=8)).state_dict()
+    returns = torch.linspace(0, 100, 1001)  # 5th percentile 5, 95th 95
+    assert math.isclose(ac.update_return_scale(returns).item(), 0.99 * 1 + 0.01 * 90, rel_tol=1e-5)
+    ac.return_scale.fill_(0.5)  # a small range never scales the returns up
+    assert ac.update_return_scale(torch.zeros(10)).item() == 1.0
+
+
+def test_behavior_learner_with_return_normalisation_still_solves_the_line_world():
+    torch.manual_seed(0)
+    cfg = BehaviorConfig(horizon=15, layers=2, units=64, actor_lr=1e-3, value_lr=1e-3, return_norm=True)
+    ac = ActorCritic(1, 1, cfg)
+    for _ in range(250):
+        metrics = ac.update(torch.empty(128, 1).uniform_(-2, 2), LineWorld(), lambda f: -(f[..., 0] ** 2))
+    assert metrics["behavior/return_scale"] > 1.0
+    s = torch.linspace(-2, 2, 41)[:, None]
+    with torch.no_grad():
+        learned = _rollout_return(lambda x: ac.actor(x).mode(), s).mean()
+        optimal = _rollout_return(lambda x: (-2 * x).clamp(-1, 1), s).mean()
+        idle = _rollout_return(torch.zeros_like, s).mean()
+    assert (learned - idle) > 0.95 * (optimal - idle), (learned, optimal, idle)
+    # the optimum saturates far from the origin and not near it: the saturation metric sees both
+    assert 0.0 < metrics["behavior/action_saturation"] < 1.0

@@ -111,7 +111,7 @@ CPU_VI_CHANGES = {"agent.viewpoint.value_states": 16}  # states per value-learni
 # fits in an hour on one core. Its fixed multi-view baseline is the front view plus v3_02, the
 # candidate that sees the cube in the most states (results/cpu-occluded/visibility.md).
 OCCLUDED_CPU_CHANGES = {
-    "env.horizon": 200, "prefill": 10_000, "prefill_policy": "mixed", "steps": 30_000,
+    "env.horizon": 200, "prefill": 10_000, "prefill_policy": "mixed", "steps": 25_000,
     "test_every": 2500, "test_episodes": 4, "synthesis.name": "oracle",
 }
 OCCLUDED_VIEWS = {"single-front": "front", "multi-front-best": "front,v3_02"}
