@@ -15,7 +15,7 @@ from tests.test_cli import viewimag
 from tests.test_train import TINY
 from viewimag.analysis.visibility import Visibility, choice_summary, episode_visibility, summarise
 from viewimag.envs.occluded import OcclusionConfig
-from viewimag.envs.policies import make_policy
+from viewimag.envs.policies import LiftExpert, expert_class, make_policy
 from viewimag.envs.tasks import EnvConfig, ViewEnv, resolve_views
 from viewimag.errors import UserError
 from viewimag.run.collect import episode_seed
@@ -55,13 +55,26 @@ def test_lift_expert_works_in_the_occluded_variant(occluded_env):
     assert all(_rollout(occluded_env, "expert", episode_seed(1, k))[0] for k in range(3))
 
 
+def test_door_expert_opens_the_door_where_random_actions_do_not():
+    env = ViewEnv(EnvConfig(task="Door", views="", horizon=240))
+    try:
+        expert = [_rollout(env, "expert", episode_seed(2, k)) for k in range(3)]
+        random = [_rollout(env, "random", episode_seed(2, k)) for k in range(2)]
+    finally:
+        env.close()
+    assert all(s for s, _ in expert)  # robosuite's check: the hinge turned past 0.3 rad
+    assert not any(s for s, _ in random)
+
+
 def test_experts_refuse_what_they_do_not_know(door_env):
-    with pytest.raises(UserError, match="no scripted expert for task Door"):
-        make_policy("expert", door_env, np.random.default_rng(0))
+    with pytest.raises(UserError, match="no scripted expert for task Stack"):
+        expert_class("Stack")
+    with pytest.raises(UserError, match="the Lift expert cannot act in Door"):
+        LiftExpert(door_env, np.random.default_rng(0))
     with pytest.raises(UserError, match="unknown policy 'greedy'"):
         make_policy("greedy", door_env, np.random.default_rng(0))
-    r = viewimag("train", "--preset", "door-single-front-cpu", "--run", "/nonexistent/x", "prefill_policy=expert")
-    assert r.returncode == 2 and "no scripted expert for task Door" in r.stderr
+    r = viewimag("train", "--preset", "door-single-front-cpu", "--run", "/nonexistent/x", "prefill_policy=nope")
+    assert r.returncode == 2 and "prefill_policy=nope" in r.stderr
 
 
 def test_occluders_are_visual_only_and_split_the_views(occluded_env, lift_env):

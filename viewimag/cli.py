@@ -343,8 +343,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--workers", type=int, default=2, help="parallel worker processes (default: 2)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--policy", default="random", help="random, expert (scripted, Lift) or mixed (expert with random "
-                   "actions mixed in; covers the whole task)")
+    p.add_argument("--policy", default="random", help="random, expert (scripted: Lift, Door) or mixed (expert "
+                   "with random actions mixed in; covers the whole task)")
     p.add_argument("--noise", type=float, default=0.1, help="std of the expert's action noise (default: 0.1)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted collection or add episodes")
     p.set_defaults(func=cmd_collect)

@@ -1,5 +1,5 @@
 """Policies that collect data without learning: uniform random actions, scripted experts that read
-the simulator's state (Lift: reach, grasp, lift), and a
+the simulator's state (Lift: reach, grasp, lift; Door: grasp the lever, turn it, pull), and a
 mix of the two whose episodes cover the whole task as well as the states around it.
 
 Every policy is built per episode as ``make_policy(name, env, rng, noise)`` and called on the
@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 
+import mujoco
 import numpy as np
 
 from viewimag.envs.tasks import ViewEnv
@@ -37,6 +38,12 @@ def _move(error: np.ndarray, gripper: float, yaw_error: float = 0.0) -> np.ndarr
     action[:3] = np.clip(POSITION_GAIN * error, -1, 1)
     action[5] = np.clip(YAW_GAIN * yaw_error, -1, 1)
     action[6] = gripper
+    return action
+
+
+def _pose(error: np.ndarray, rotation: np.ndarray, gripper: float) -> np.ndarray:
+    action = _move(error, gripper)
+    action[3:6] = np.clip(YAW_GAIN * rotation, -1, 1)
     return action
 
 
@@ -109,7 +116,81 @@ class LiftExpert(Expert):
         return _move(np.array([0.0, 0.0, self.rest + self.LIFT - eef[2]]), CLOSE)
 
 
-EXPERTS: dict[str, type[Expert]] = {cls.task: cls for cls in (LiftExpert,)}
+def _rotation_error(target: np.ndarray, quat_xyzw: np.ndarray) -> np.ndarray:
+    """Axis-angle (world frame) that turns the frame with orientation ``quat_xyzw`` into ``target`` (3×3)."""
+    current, wanted, diff, err = np.zeros(4), np.zeros(4), np.zeros(4), np.zeros(3)
+    mujoco.mju_mat2Quat(wanted, target.flatten())
+    current[:] = quat_xyzw[[3, 0, 1, 2]]  # robosuite's xyzw -> MuJoCo's wxyz
+    inverse = np.zeros(4)
+    mujoco.mju_negQuat(inverse, current)
+    mujoco.mju_mulQuat(diff, wanted, inverse)
+    mujoco.mju_quat2Vel(err, diff, 1.0)
+    return err
+
+
+class DoorExpert(Expert):
+    """Turn the hand to point at the door with the fingers above and below the lever; close on it;
+    turn the lever down (the latch opens); pull the handle toward the robot, the door swinging on its
+    hinge. Lets go and starts over if the handle slips out."""
+
+    task = "Door"
+    # gripper axes (columns): x along world x, finger axis along world z, approach along world -y
+    GRASP_ROTATION = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])
+    STANDOFF, GRASP_STEPS, TURN, PULL, OPENED = 0.10, 6, 0.03, 0.015, 0.35  # success: > 0.3 rad
+
+    def act(self, s: dict) -> np.ndarray:
+        eef, handle = s["robot0_eef_pos"], s["handle_pos"]
+        rot = _rotation_error(self.GRASP_ROTATION, s["robot0_eef_quat"])
+        self.timer += 1
+        if self.phase == 0:  # in front of the lever, turned, open
+            error = handle + [0, self.STANDOFF, 0] - eef
+            if np.linalg.norm(error) < 0.015 and np.linalg.norm(rot) < 0.1:
+                self.go(1)
+            return _pose(error, rot, OPEN)
+        if self.phase == 1:  # forward around it
+            error = handle + [0, 0.005, 0] - eef
+            if np.linalg.norm(error) < 0.01 or self.timer > 30:
+                self.go(2)
+            return _pose(error, rot, OPEN)
+        if self.phase == 2:  # close on the lever
+            if self.timer >= self.GRASP_STEPS:
+                self.go(3)
+            return _pose(handle - eef, rot, CLOSE)
+        if np.linalg.norm(handle - eef) > 0.08:  # lost the handle: start over
+            self.go(0)
+            return _pose(np.array([0.0, 0.05, 0.0]), rot, OPEN)
+        if self._joint("Door_hinge")[2] > self.OPENED:  # open: hold still
+            return _pose(np.zeros(3), np.zeros(3), CLOSE)
+        # the hand turns with the lever (until the latch is open) and the door, keeping its hold
+        lever = self._turned("Door_latch_joint") if self.phase == 3 else self.lever
+        rot = _rotation_error(self._turned("Door_hinge") @ lever @ self.GRASP_ROTATION, s["robot0_eef_quat"])
+        if self.phase == 3:  # turn the lever down, along its circle about the latch axis
+            if abs(float(s["handle_qpos"])) > 1.0 or self.timer > 40:
+                self.go(4)
+                self.lever = lever
+            r = (eef - self._joint("Door_latch_joint")[0])[[0, 2]]
+            tangent = np.array([-r[1], 0.0, r[0]]) / np.linalg.norm(r)
+            return _pose(self.TURN * (tangent if tangent[2] < 0 else -tangent), rot, CLOSE)
+        # pull along the handle's circle about the door's hinge (opening turns it about +z)
+        r = (eef - self._joint("Door_hinge")[0])[:2]
+        return _pose(self.PULL * np.array([-r[1], r[0], 0.0]) / np.linalg.norm(r), rot, CLOSE)
+
+    def _joint(self, name: str) -> tuple[np.ndarray, np.ndarray, float]:
+        """A hinge joint's anchor and axis in the world, and its angle, in the current state."""
+        model, data = self.env.model, self.env.data
+        j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
+        return data.xanchor[j].copy(), data.xaxis[j].copy(), float(data.qpos[model.jnt_qposadr[j]])
+
+    def _turned(self, name: str) -> np.ndarray:
+        """The rotation (3×3) a hinge joint has turned its body by."""
+        _, axis, angle = self._joint(name)
+        quat, mat = np.zeros(4), np.zeros(9)
+        mujoco.mju_axisAngle2Quat(quat, axis, angle)
+        mujoco.mju_quat2Mat(mat, quat)
+        return mat.reshape(3, 3)
+
+
+EXPERTS: dict[str, type[Expert]] = {cls.task: cls for cls in (LiftExpert, DoorExpert)}
 
 
 def expert_class(task: str) -> type[Expert]:
