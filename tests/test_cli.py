@@ -12,7 +12,7 @@ def viewimag(*args, timeout=300):
 
 
 @pytest.mark.parametrize("args,says", [
-    (["--task", "Stack"], "unknown task 'Stack'; valid: Lift, Door"),
+    (["--task", "Stack"], "unknown task 'Stack'; valid: Lift, LiftOccluded, Door"),
     (["--views", "front,top"], "unknown camera 'top'; valid: front, side, bird, agent"),
     (["--views", "5"], "unknown viewpoint set '5'; valid: 3, 22"),
     (["--image-size", "0"], "image-size must be a positive integer (got 0)"),

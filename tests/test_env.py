@@ -48,7 +48,7 @@ def test_camera_matrices_for_the_observation_views(lift_env):
 
 
 @pytest.mark.parametrize("change,match", [
-    ({"task": "Stack"}, "unknown task 'Stack'; valid: Lift, Door"),
+    ({"task": "Stack"}, "unknown task 'Stack'; valid: Lift, LiftOccluded, Door"),
     ({"image_size": 0}, "image-size must be a positive integer"),
     ({"horizon": -5}, "horizon must be a positive integer"),
     ({"controller": "OSC"}, "unknown controller 'OSC'"),
