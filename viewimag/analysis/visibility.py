@@ -2,9 +2,9 @@
 
 A viewpoint sees the target when at least ``MIN_PIXELS`` pixels of the segmentation render at the
 environment's image size belong to the target's geoms (``ViewEnv.target_visible``). Measured over
-the states of random and expert episodes: the fraction of states each viewpoint sees it in, the best single candidate of
-a set, and the fraction of states in which *some* candidate of the set sees it (the best
-candidate chosen per state, the bound of what an adaptive viewpoint can do).
+the states of random and expert episodes: the fraction of states each viewpoint sees it in, the
+best single candidate of a set, and the fraction of states in which *some* candidate of the set
+sees it (the best candidate chosen per state, the bound of what an adaptive viewpoint can do).
 """
 
 from __future__ import annotations

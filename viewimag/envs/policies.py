@@ -19,7 +19,7 @@ from viewimag.envs.tasks import ViewEnv
 from viewimag.errors import UserError
 
 POSITION_GAIN = 15.0  # action per metre of position error (an action of 1 moves ~2.4 cm per agent step)
-YAW_GAIN = 2.0  # action per radian of yaw error (an action of 1 turns up to 0.5 rad per control step)
+ROTATION_GAIN = 2.0  # action per radian of orientation error (an action of 1 turns up to 0.5 rad per control step)
 OPEN, CLOSE = -1.0, 1.0
 
 
@@ -36,14 +36,14 @@ def _wrap(angle: float, period: float) -> float:
 def _move(error: np.ndarray, gripper: float, yaw_error: float = 0.0) -> np.ndarray:
     action = np.zeros(7)
     action[:3] = np.clip(POSITION_GAIN * error, -1, 1)
-    action[5] = np.clip(YAW_GAIN * yaw_error, -1, 1)
+    action[5] = np.clip(ROTATION_GAIN * yaw_error, -1, 1)
     action[6] = gripper
     return action
 
 
 def _pose(error: np.ndarray, rotation: np.ndarray, gripper: float) -> np.ndarray:
     action = _move(error, gripper)
-    action[3:6] = np.clip(YAW_GAIN * rotation, -1, 1)
+    action[3:6] = np.clip(ROTATION_GAIN * rotation, -1, 1)
     return action
 
 
