@@ -9,13 +9,13 @@ import numpy as np
 from viewimag.analysis.views import pyplot, save
 
 
-def return_curve(metrics: list[dict], out: str | Path, title: str = "") -> Path:
-    """Train and test return against environment steps, with the random policy's mean return
-    (the prefill episodes) as a reference line."""
+def return_curve(metrics: list[dict], out: str | Path, title: str = "", prefill_policy: str = "random") -> Path:
+    """Train and test return against environment steps, with the mean return of the prefill
+    episodes (the ``prefill_policy``'s) as a reference line."""
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     train = [(m["step"], m["train/return"]) for m in metrics if "train/return" in m and not m.get("train/prefill")]
-    random = [m["train/return"] for m in metrics if m.get("train/prefill")]
+    prefill = [m["train/return"] for m in metrics if m.get("train/prefill")]
     test = [(m["step"], m["test/return"], m.get("test/return_std", 0.0)) for m in metrics if "test/return" in m]
     if train:
         s, r = np.array(train).T
@@ -24,8 +24,9 @@ def return_curve(metrics: list[dict], out: str | Path, title: str = "") -> Path:
         s, r, sd = np.array(test).T
         ax.plot(s, r, "o-", color="tab:red", label="test (deterministic actor)")
         ax.fill_between(s, r - sd, r + sd, color="tab:red", alpha=0.15)
-    if random:
-        ax.axhline(float(np.mean(random)), color="gray", ls="--", label=f"random policy ({len(random)} episodes)")
+    if prefill:
+        ax.axhline(float(np.mean(prefill)), color="gray", ls="--",
+                   label=f"{prefill_policy} policy, prefill ({len(prefill)} episodes)")
     ax.set_xlabel("environment steps")
     ax.set_ylabel("episode return")
     ax.set_title(title, fontsize=9)

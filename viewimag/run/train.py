@@ -420,7 +420,7 @@ class Run:
                 if c.env_steps >= c.next_test:
                     self.test_phase()
                     c.next_test = c.env_steps + cfg.test_every
-                    return_curve(self.logger.read(), self.dir / "returns.png", title=str(self.dir))
+                    return_curve(self.logger.read(), self.dir / "returns.png", str(self.dir), cfg.prefill_policy)
             self.checkpoint()
             rate = (c.env_steps - start_steps) / max(time.time() - start_time, 1e-9)
             eta = (cfg.steps - c.env_steps) / max(rate, 1e-9)
@@ -439,7 +439,7 @@ def train(run_dir: str | Path, cfg: TrainConfig, log=print) -> Path:
     run = Run(run_dir, cfg, log)
     try:
         out = run.train()
-        return_curve(run.logger.read(), run.dir / "returns.png", title=str(run.dir))
+        return_curve(run.logger.read(), run.dir / "returns.png", str(run.dir), cfg.prefill_policy)
         (run.dir / DONE).write_text(json.dumps({"steps": cfg.steps, "env_steps": run.counters.env_steps}))
         return out
     finally:
