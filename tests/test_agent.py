@@ -143,14 +143,15 @@ def _rollout_return(policy, s, steps=15, gamma=0.99):
     return total
 
 
-def test_behavior_learner_solves_a_latent_problem_with_known_optimum():
+@pytest.mark.parametrize("return_norm", [False, True])
+def test_behavior_learner_solves_a_latent_problem_with_known_optimum(return_norm):
     torch.manual_seed(0)
-    cfg = BehaviorConfig(horizon=15, layers=2, units=64, actor_lr=1e-3, value_lr=1e-3)
+    cfg = BehaviorConfig(horizon=15, layers=2, units=64, actor_lr=1e-3, value_lr=1e-3, return_norm=return_norm)
     ac = ActorCritic(1, 1, cfg)
     world = LineWorld()
     for _ in range(250):
         start = torch.empty(128, 1).uniform_(-2, 2)
-        ac.update(start, world, lambda f: -(f[..., 0] ** 2))
+        metrics = ac.update(start, world, lambda f: -(f[..., 0] ** 2))
     s = torch.linspace(-2, 2, 41)[:, None]
     with torch.no_grad():
         learned = _rollout_return(lambda x: ac.actor(x).mode(), s).mean()
@@ -158,6 +159,10 @@ def test_behavior_learner_solves_a_latent_problem_with_known_optimum():
         idle = _rollout_return(torch.zeros_like, s).mean()
     # returns are negative costs: the learned policy removes ≥ 95 % of the gap from doing nothing
     assert (learned - idle) > 0.95 * (optimal - idle), (learned, optimal, idle)
+    if return_norm:
+        assert metrics["behavior/return_scale"] > 1.0
+        # the optimum saturates far from the origin and not near it: the saturation metric sees both
+        assert 0.0 < metrics["behavior/action_saturation"] < 1.0
 
 
 def test_replay_samples_contiguous_steps_and_restores_only_known_episodes(tmp_path):
@@ -194,20 +199,3 @@ def test_return_normalisation_scale_and_loss():
     assert math.isclose(ac.update_return_scale(returns).item(), 0.99 * 1 + 0.01 * 90, rel_tol=1e-5)
     ac.return_scale.fill_(0.5)  # a small range never scales the returns up
     assert ac.update_return_scale(torch.zeros(10)).item() == 1.0
-
-
-def test_behavior_learner_with_return_normalisation_still_solves_the_line_world():
-    torch.manual_seed(0)
-    cfg = BehaviorConfig(horizon=15, layers=2, units=64, actor_lr=1e-3, value_lr=1e-3, return_norm=True)
-    ac = ActorCritic(1, 1, cfg)
-    for _ in range(250):
-        metrics = ac.update(torch.empty(128, 1).uniform_(-2, 2), LineWorld(), lambda f: -(f[..., 0] ** 2))
-    assert metrics["behavior/return_scale"] > 1.0
-    s = torch.linspace(-2, 2, 41)[:, None]
-    with torch.no_grad():
-        learned = _rollout_return(lambda x: ac.actor(x).mode(), s).mean()
-        optimal = _rollout_return(lambda x: (-2 * x).clamp(-1, 1), s).mean()
-        idle = _rollout_return(torch.zeros_like, s).mean()
-    assert (learned - idle) > 0.95 * (optimal - idle), (learned, optimal, idle)
-    # the optimum saturates far from the origin and not near it: the saturation metric sees both
-    assert 0.0 < metrics["behavior/action_saturation"] < 1.0

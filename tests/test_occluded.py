@@ -38,32 +38,24 @@ def occluded_env():
     env.close()
 
 
-def test_lift_expert_lifts_the_cube_where_random_actions_do_not():
-    env = ViewEnv(EnvConfig(task="Lift", views="", horizon=120))
+@pytest.mark.parametrize("task, horizon, seed, experts", [("Lift", 120, 0, 4), ("Door", 240, 2, 3)])
+def test_expert_solves_the_task_where_random_actions_do_not(task, horizon, seed, experts):
+    env = ViewEnv(EnvConfig(task=task, views="", horizon=horizon))
     try:
-        expert = [_rollout(env, "expert", episode_seed(0, k)) for k in range(4)]
-        random = [_rollout(env, "random", episode_seed(0, k)) for k in range(2)]
+        expert = [_rollout(env, "expert", episode_seed(seed, k)) for k in range(experts)]
+        random = [_rollout(env, "random", episode_seed(seed, k)) for k in range(2)]
     finally:
         env.close()
-    assert all(s for s, _ in expert)  # robosuite's check: the cube is 4 cm above the table
+    # robosuite's check: the cube 4 cm above the table, the door's hinge past 0.3 rad
+    assert all(s for s, _ in expert)
     assert not any(s for s, _ in random)
-    assert min(r for _, r in expert) > 10 * max(r for _, r in random)
+    if task == "Lift":
+        assert min(r for _, r in expert) > 10 * max(r for _, r in random)
 
 
 def test_lift_expert_works_in_the_occluded_variant(occluded_env):
     # the occluders are visual only: the arm reaches through the divider's plane to a cube on either side
     assert all(_rollout(occluded_env, "expert", episode_seed(1, k))[0] for k in range(3))
-
-
-def test_door_expert_opens_the_door_where_random_actions_do_not():
-    env = ViewEnv(EnvConfig(task="Door", views="", horizon=240))
-    try:
-        expert = [_rollout(env, "expert", episode_seed(2, k)) for k in range(3)]
-        random = [_rollout(env, "random", episode_seed(2, k)) for k in range(2)]
-    finally:
-        env.close()
-    assert all(s for s, _ in expert)  # robosuite's check: the hinge turned past 0.3 rad
-    assert not any(s for s, _ in random)
 
 
 def test_experts_refuse_what_they_do_not_know(door_env):

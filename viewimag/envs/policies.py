@@ -201,11 +201,9 @@ def expert_class(task: str) -> type[Expert]:
     return EXPERTS[base]
 
 
-class ExpertPolicy:
+def expert_policy(env: ViewEnv, rng: np.random.Generator, noise: float = 0.0) -> Expert:
     """The scripted expert of the environment's task."""
-
-    def __new__(cls, env: ViewEnv, rng: np.random.Generator, noise: float = 0.0) -> Expert:
-        return expert_class(env.config.task)(env, rng, noise)
+    return expert_class(env.config.task)(env, rng, noise)
 
 
 class MixedPolicy:
@@ -214,7 +212,7 @@ class MixedPolicy:
     episodes, and the states next to the expert's path are visited too."""
 
     def __init__(self, env: ViewEnv, rng: np.random.Generator, noise: float = 0.1):
-        self.expert = ExpertPolicy(env, rng, rng.uniform(0, 2 * noise))
+        self.expert = expert_policy(env, rng, rng.uniform(0, 2 * noise))
         self.random = RandomPolicy(env, rng)
         self.rng, self.epsilon = rng, rng.uniform(0, 0.5)
 
@@ -223,7 +221,7 @@ class MixedPolicy:
         return self.random(obs) if self.rng.random() < self.epsilon else action
 
 
-POLICIES: dict[str, Callable] = {"random": RandomPolicy, "expert": ExpertPolicy, "mixed": MixedPolicy}
+POLICIES: dict[str, Callable] = {"random": RandomPolicy, "expert": expert_policy, "mixed": MixedPolicy}
 
 
 def make_policy(name: str, env: ViewEnv, rng: np.random.Generator, noise: float = 0.0) -> Callable:

@@ -6,6 +6,7 @@ The rest of the project never touches robosuite: it sees ``ViewEnv`` (``reset(se
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import re
 import xml.etree.ElementTree as ET
@@ -30,9 +31,10 @@ class TaskSpec:
     workspace: tuple[tuple[float, float, float], tuple[float, float, float]]  # box where things move
 
 
+LIFT = TaskSpec("Lift", (0.0, 0.0, 0.85), 1.0, "cube_main", ((-0.6, -0.5, 0.78), (0.5, 0.5, 1.6)))
 TASKS = {
-    "Lift": TaskSpec("Lift", (0.0, 0.0, 0.85), 1.0, "cube_main", ((-0.6, -0.5, 0.78), (0.5, 0.5, 1.6))),
-    "LiftOccluded": TaskSpec("LiftOccluded", (0.0, 0.0, 0.85), 1.0, "cube_main", ((-0.6, -0.5, 0.78), (0.5, 0.5, 1.6))),
+    "Lift": LIFT,
+    "LiftOccluded": dataclasses.replace(LIFT, robosuite_name="LiftOccluded"),  # envs/occluded.py
     "Door": TaskSpec("Door", (-0.15, -0.2, 1.0), 1.5, "Door_latch", ((-0.7, -0.8, 0.75), (0.4, 0.45, 1.7))),
 }
 # The room of robosuite's arenas (floor and walls), which holds every camera.
@@ -70,7 +72,6 @@ class EnvConfig:
         if self.controller not in CONTROLLERS:
             raise UserError(f"unknown controller '{self.controller}'; valid: {', '.join(CONTROLLERS)}")
         resolve_views(self.views, self.task)
-
 
     @property
     def occluded(self) -> bool:
