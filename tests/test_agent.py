@@ -143,10 +143,10 @@ def _rollout_return(policy, s, steps=15, gamma=0.99):
     return total
 
 
-@pytest.mark.parametrize("return_norm", [False, True])
-def test_behavior_learner_solves_a_latent_problem_with_known_optimum(return_norm):
+@pytest.mark.parametrize("options", [{}, {"return_norm": True}, {"target_every": 10}])
+def test_behavior_learner_solves_a_latent_problem_with_known_optimum(options):
     torch.manual_seed(0)
-    cfg = BehaviorConfig(horizon=15, layers=2, units=64, actor_lr=1e-3, value_lr=1e-3, return_norm=return_norm)
+    cfg = BehaviorConfig(horizon=15, layers=2, units=64, actor_lr=1e-3, value_lr=1e-3, **options)
     ac = ActorCritic(1, 1, cfg)
     world = LineWorld()
     for _ in range(250):
@@ -159,7 +159,7 @@ def test_behavior_learner_solves_a_latent_problem_with_known_optimum(return_norm
         idle = _rollout_return(torch.zeros_like, s).mean()
     # returns are negative costs: the learned policy removes ≥ 95 % of the gap from doing nothing
     assert (learned - idle) > 0.95 * (optimal - idle), (learned, optimal, idle)
-    if return_norm:
+    if "return_norm" in options:
         assert metrics["behavior/return_scale"] > 1.0
         # the optimum saturates far from the origin and not near it: the saturation metric sees both
         assert 0.0 < metrics["behavior/action_saturation"] < 1.0
@@ -199,3 +199,18 @@ def test_return_normalisation_scale_and_loss():
     assert math.isclose(ac.update_return_scale(returns).item(), 0.99 * 1 + 0.01 * 90, rel_tol=1e-5)
     ac.return_scale.fill_(0.5)  # a small range never scales the returns up
     assert ac.update_return_scale(torch.zeros(10)).item() == 1.0
+
+
+def test_slow_target_is_the_value_model_copied_every_k_updates():
+    torch.manual_seed(0)
+    ac = ActorCritic(1, 1, BehaviorConfig(horizon=3, layers=1, units=8, value_lr=1e-2, target_every=3))
+    world, reward = LineWorld(), lambda f: -(f[..., 0] ** 2)
+    values = []
+    for _ in range(5):
+        values.append([p.clone() for p in ac.value.parameters()])
+        ac.update(torch.empty(16, 1).uniform_(-2, 2), world, reward)
+    target = list(ac.target.parameters())
+    # copies before updates 0 and 3: the target now holds the value model as it was after 3 updates
+    assert all(torch.equal(t, v) for t, v in zip(target, values[3], strict=True))
+    assert not any(torch.equal(t, v) for t, v in zip(target, values[4], strict=True))
+    assert "target.0.weight" in ac.state_dict() and ac.updates.item() == 5

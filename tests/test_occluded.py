@@ -38,9 +38,11 @@ def occluded_env():
     env.close()
 
 
-@pytest.mark.parametrize("task, horizon, seed, experts", [("Lift", 120, 0, 4), ("Door", 240, 2, 3)])
-def test_expert_solves_the_task_where_random_actions_do_not(task, horizon, seed, experts):
-    env = ViewEnv(EnvConfig(task=task, views="", horizon=horizon))
+@pytest.mark.parametrize("task, controller, horizon, seed, experts",
+                         [("Lift", "OSC_POSE", 120, 0, 4), ("Lift", "OSC_POSITION", 120, 1, 2),
+                          ("Door", "OSC_POSE", 240, 2, 3)])
+def test_expert_solves_the_task_where_random_actions_do_not(task, controller, horizon, seed, experts):
+    env = ViewEnv(EnvConfig(task=task, views="", horizon=horizon, controller=controller))
     try:
         expert = [_rollout(env, "expert", episode_seed(seed, k)) for k in range(experts)]
         random = [_rollout(env, "random", episode_seed(seed, k)) for k in range(2)]
@@ -63,6 +65,10 @@ def test_experts_refuse_what_they_do_not_know(door_env):
         expert_class("Stack")
     with pytest.raises(UserError, match="the Lift expert cannot act in Door"):
         LiftExpert(door_env, np.random.default_rng(0))
+    position_only = ViewEnv(EnvConfig(task="Door", views="", controller="OSC_POSITION"))
+    with pytest.raises(UserError, match="the Door expert needs controller OSC_POSE \\(got OSC_POSITION\\)"):
+        expert_class("Door")(position_only, np.random.default_rng(0))
+    position_only.close()
     with pytest.raises(UserError, match="unknown policy 'greedy'"):
         make_policy("greedy", door_env, np.random.default_rng(0))
     r = viewimag("train", "--preset", "door-single-front-cpu", "--run", "/nonexistent/x", "prefill_policy=nope")

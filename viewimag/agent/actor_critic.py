@@ -11,6 +11,7 @@ problem with known dynamics (tests) as well as run on the RSSM.
 from __future__ import annotations
 
 import contextlib
+import copy
 import math
 from dataclasses import dataclass
 
@@ -36,6 +37,8 @@ class BehaviorConfig:
     mean_scale: float = 5.0
     actor_entropy: float = 0.0  # weight of an entropy bonus in the actor loss (DreamerV1: none; V2: 1e-4)
     return_norm: bool = False  # DreamerV3: returns / max(1, EMA of their 95th - 5th percentile) in the actor loss
+    target_every: int = 0  # updates between copies of the value model into the slow target the λ-returns
+    # bootstrap from (DreamerV2: 100); 0: the λ-returns bootstrap from the value model itself (DreamerV1)
 
 
 def lambda_return(reward: torch.Tensor, value: torch.Tensor, bootstrap: torch.Tensor, gamma: float,
@@ -110,16 +113,21 @@ class ActorCritic(nn.Module):
         self.cfg = cfg
         self.actor = Actor(feat_dim, action_dim, cfg)
         self.value = mlp(feat_dim, 1, cfg.layers, cfg.units)
+        if cfg.target_every:
+            self.target = copy.deepcopy(self.value).requires_grad_(False)
+            self.register_buffer("updates", torch.zeros((), dtype=torch.long))
         if cfg.return_norm:
             self.register_buffer("return_scale", torch.ones(()))
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), cfg.actor_lr, eps=adam_eps)
         self.value_opt = torch.optim.Adam(self.value.parameters(), cfg.value_lr, eps=adam_eps)
 
-    def state_value(self, feat: torch.Tensor) -> torch.Tensor:
-        """V(s) in fp32 even under bf16 autocast: bf16's 8-bit mantissa would round values that
-        differ by less than ~0.4% (the candidates of value learning) to the same number."""
+    def state_value(self, feat: torch.Tensor, target: bool = False) -> torch.Tensor:
+        """V(s) (of the slow target with ``target``) in fp32 even under bf16 autocast: bf16's 8-bit
+        mantissa would round values that differ by less than ~0.4% (the candidates of value
+        learning) to the same number."""
+        net = self.target if target and self.cfg.target_every else self.value
         with torch.autocast(feat.device.type, enabled=False):
-            return self.value(feat.float()).squeeze(-1)
+            return net(feat.float()).squeeze(-1)
 
     @torch.no_grad()
     def update_return_scale(self, returns: torch.Tensor, decay: float = 0.99) -> torch.Tensor:
@@ -144,10 +152,14 @@ class ActorCritic(nn.Module):
     def update(self, start, dynamics, reward_fn, frozen_modules: tuple[nn.Module, ...] = (),
                autocast=contextlib.nullcontext) -> dict[str, float]:
         """One actor and one value step on trajectories imagined from the (detached) ``start`` states."""
+        if self.cfg.target_every:
+            if self.updates % self.cfg.target_every == 0:
+                self.target.load_state_dict(self.value.state_dict())
+            self.updates += 1
         with frozen(*frozen_modules), autocast():
             feats = self.imagine(start, dynamics)
             reward = reward_fn(feats)
-            value = self.state_value(feats)
+            value = self.state_value(feats, target=True)
         returns = lambda_return(reward[:-1], value[:-1], value[-1], self.cfg.gamma, self.cfg.lam)
         discount = self.cfg.gamma ** torch.arange(returns.shape[0], device=returns.device, dtype=returns.dtype)
         scale = self.update_return_scale(returns) if self.cfg.return_norm else 1.0

@@ -4,7 +4,8 @@ mix of the two whose episodes cover the whole task as well as the states around 
 
 Every policy is built per episode as ``make_policy(name, env, rng, noise)`` and called on the
 environment's observation; experts read the task state from ``env.task_obs()``. Actions are
-OSC_POSE deltas in [-1, 1]: (dx, dy, dz, rx, ry, rz, gripper), gripper +1 closes.
+OSC_POSE deltas in [-1, 1]: (dx, dy, dz, rx, ry, rz, gripper), gripper +1 closes; under OSC_POSITION
+(Lift only) the rotation entries are dropped and the hand keeps its initial orientation.
 """
 
 from __future__ import annotations
@@ -61,17 +62,22 @@ class Expert:
     """A phase machine over the task state plus Gaussian action noise of std ``noise``."""
 
     task = ""
+    controllers = ("OSC_POSE",)
 
     def __init__(self, env: ViewEnv, rng: np.random.Generator, noise: float = 0.0):
         if env.config.task.removesuffix("Occluded") != self.task:
             raise UserError(f"the {self.task} expert cannot act in {env.config.task}")
-        if env.config.controller != "OSC_POSE":
-            raise UserError(f"the scripted experts need controller OSC_POSE (got {env.config.controller})")
+        if env.config.controller not in self.controllers:
+            raise UserError(f"the {self.task} expert needs controller {' or '.join(self.controllers)} "
+                            f"(got {env.config.controller})")
         self.env, self.rng, self.noise = env, rng, noise
+        self.turns = env.config.controller == "OSC_POSE"  # False: position-only control
         self.phase, self.timer = 0, 0
 
     def __call__(self, obs: dict) -> np.ndarray:
         action = self.act(self.env.task_obs())
+        if not self.turns:
+            action = action[[0, 1, 2, 6]]
         if self.noise:
             action = action + self.noise * self.rng.standard_normal(action.shape)
         return np.clip(action, -1.0, 1.0)
@@ -87,6 +93,7 @@ class LiftExpert(Expert):
     """Above the cube, yaw aligned with its faces; down; close; lift. Starts over if the cube slips."""
 
     task = "Lift"
+    controllers = ("OSC_POSE", "OSC_POSITION")
     HOVER, GRASP_STEPS, LIFT = 0.08, 5, 0.12  # LIFT: above the cube's resting height (success: 0.04)
     rest: float | None = None
 
@@ -98,7 +105,7 @@ class LiftExpert(Expert):
         self.timer += 1
         if self.phase == 0:  # hover above the cube, open, turn to its faces
             error = cube + [0, 0, self.HOVER] - eef
-            if np.linalg.norm(error[:2]) < 0.01 and abs(error[2]) < 0.03 and abs(yaw_error) < 0.1:
+            if np.linalg.norm(error[:2]) < 0.01 and abs(error[2]) < 0.03 and (abs(yaw_error) < 0.1 or not self.turns):
                 self.go(1)
             return _move(error, OPEN, yaw_error)
         if self.phase == 1:  # descend around it
