@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from viewimag.envs.tasks import EnvConfig, ViewEnv
+from viewimag.envs.tasks import TASKS, EnvConfig, ViewEnv
 from viewimag.errors import UserError
 
 
@@ -41,6 +41,37 @@ def test_step_repeats_actions_and_truncates():
     env.close()
 
 
+def _outside_hand_box(env, seed, steps=60):
+    """How far (m) the hand gets outside the task's hand box under bang-bang actions that switch
+    direction every 10 agent steps."""
+    lo, hi = (np.asarray(b) for b in TASKS[env.config.task].hand_box)
+    rng, worst = np.random.default_rng(seed), 0.0
+    env.reset(seed=seed)
+    for t in range(steps):
+        if t % 10 == 0:
+            action = rng.choice([-1.0, 1.0], env.action_dim)
+        env.step(action)
+        eef = env.task_obs()["robot0_eef_pos"]
+        worst = max(worst, float(np.max(np.maximum(lo - eef, 0) + np.maximum(eef - hi, 0))))
+    return worst
+
+
+def test_hand_box_keeps_the_hand_around_the_table():
+    free = ViewEnv(EnvConfig(task="Lift", views="", horizon=200, controller="OSC_POSITION"))
+    boxed = ViewEnv(EnvConfig(task="Lift", views="", horizon=200, controller="OSC_POSITION", hand_box=True))
+    try:
+        assert _outside_hand_box(free, 0) > 0.3  # robosuite lets the hand fly off ...
+        assert _outside_hand_box(boxed, 0) < 0.03  # ... the box stops it at its faces (OSC overshoots a little)
+        for env in (free, boxed):  # steps that stay inside are passed on unchanged
+            env.reset(seed=1)
+            for _ in range(3):
+                env.step(np.array([0.3, -0.5, -1.0, 1.0]))
+        np.testing.assert_array_equal(free.task_obs()["robot0_eef_pos"], boxed.task_obs()["robot0_eef_pos"])
+    finally:
+        free.close()
+        boxed.close()
+
+
 def test_camera_matrices_for_the_observation_views(lift_env):
     c2w, K = lift_env.cameras()
     assert c2w.shape == (1, 4, 4) and K.shape == (1, 3, 3)
@@ -53,6 +84,7 @@ def test_camera_matrices_for_the_observation_views(lift_env):
     ({"horizon": -5}, "horizon must be a positive integer"),
     ({"controller": "OSC"}, "unknown controller 'OSC'"),
     ({"views": "front,nowhere"}, "unknown camera 'nowhere'"),
+    ({"hand_box": True, "controller": "JOINT_VELOCITY"}, "env.hand_box needs an OSC controller"),
 ])
 def test_bad_config(change, match):
     cfg = EnvConfig(**change)

@@ -29,13 +29,16 @@ class TaskSpec:
     distance: float  # candidate viewpoints' distance from it
     target_body: str  # the object whose visibility matters (cube, door handle)
     workspace: tuple[tuple[float, float, float], tuple[float, float, float]]  # box where things move
+    hand_box: tuple[tuple[float, float, float], tuple[float, float, float]]  # where env.hand_box keeps the hand
 
 
-LIFT = TaskSpec("Lift", (0.0, 0.0, 0.85), 1.0, "cube_main", ((-0.6, -0.5, 0.78), (0.5, 0.5, 1.6)))
+LIFT = TaskSpec("Lift", (0.0, 0.0, 0.85), 1.0, "cube_main", ((-0.6, -0.5, 0.78), (0.5, 0.5, 1.6)),
+                ((-0.3, -0.3, 0.81), (0.3, 0.3, 1.15)))
 TASKS = {
     "Lift": LIFT,
     "LiftOccluded": dataclasses.replace(LIFT, robosuite_name="LiftOccluded"),  # envs/occluded.py
-    "Door": TaskSpec("Door", (-0.15, -0.2, 1.0), 1.5, "Door_latch", ((-0.7, -0.8, 0.75), (0.4, 0.45, 1.7))),
+    "Door": TaskSpec("Door", (-0.15, -0.2, 1.0), 1.5, "Door_latch", ((-0.7, -0.8, 0.75), (0.4, 0.45, 1.7)),
+                     ((-0.4, -0.45, 0.85), (0.15, 0.2, 1.3))),
 }
 # The room of robosuite's arenas (floor and walls), which holds every camera.
 ROOM = ((-2.1, -3.1, -0.05), (3.1, 3.1, 3.05))
@@ -57,6 +60,9 @@ class EnvConfig:
     action_repeat: int = 2
     control_freq: int = 20
     controller: str = "OSC_POSE"
+    # Keep the end effector in the task's hand box (TaskSpec.hand_box, around the table): position
+    # steps of the OSC controllers that would leave it stop at its faces. Off in robosuite.
+    hand_box: bool = False
     reward_shaping: bool = True
     hard_reset: bool = False  # False keeps resets at ~0.05 s; the door is still randomized
     render: RenderConfig = field(default_factory=RenderConfig)
@@ -72,6 +78,8 @@ class EnvConfig:
         if self.controller not in CONTROLLERS:
             raise UserError(f"unknown controller '{self.controller}'; valid: {', '.join(CONTROLLERS)}")
         resolve_views(self.views, self.task)
+        if self.hand_box and self.controller not in ("OSC_POSE", "OSC_POSITION"):
+            raise UserError(f"env.hand_box needs an OSC controller (OSC_POSE, OSC_POSITION), not {self.controller}")
 
     @property
     def occluded(self) -> bool:
@@ -184,6 +192,8 @@ class ViewEnv:
         self._steps = 0
         self._needs_reset = True
         self.action_dim = self._env.action_spec[0].shape[0]
+        arm = controller_config(config.controller)["body_parts"]["right"]
+        self._position_scale = np.asarray(arm["output_max"], np.float64)[:3] / arm["input_max"]  # metres per unit
         if config.occluded:
             self._check_occluders()
 
@@ -298,7 +308,7 @@ class ViewEnv:
         action = np.clip(action, -1.0, 1.0)
         reward, success = 0.0, False
         for _ in range(self.config.action_repeat):
-            obs, r, _, _ = self._env.step(action)
+            obs, r, _, _ = self._env.step(self._in_hand_box(action) if self.config.hand_box else action)
             reward += float(r)
             self._steps += 1
             success = success or bool(self._env._check_success())
@@ -307,6 +317,21 @@ class ViewEnv:
         truncated = self._steps >= self.config.horizon
         self._needs_reset = truncated
         return self._observe(obs), reward, False, truncated, {"success": success}
+
+    def _in_hand_box(self, action: np.ndarray) -> np.ndarray:
+        """The action with its position step shortened so that the goal stays in the hand box (the
+        robot base's axes, the frame of OSC steps, are the world's in these tasks)."""
+        lo, hi = (np.asarray(b) for b in self.spec.hand_box)
+        eef = self.data.site_xpos[self._eef_site]
+        step = action[:3] * self._position_scale
+        goal = np.clip(eef + step, lo, hi)
+        if np.array_equal(goal, eef + step):
+            return action
+        return np.concatenate([np.clip((goal - eef) / self._position_scale, -1.0, 1.0), action[3:]])
+
+    @property
+    def _eef_site(self) -> int:
+        return self._env.robots[0].eef_site_id["right"]
 
     def close(self) -> None:
         if self._renderer is not None:
