@@ -58,6 +58,21 @@ def test_free_nats_clip_value_and_gradient():
     assert torch.allclose(mean.grad, torch.full((8, 3), 2.0 / 8))  # d mean(0.5 Σ m²) / dm = m / 8
 
 
+def test_kl_balance_splits_the_gradient_between_prior_and_posterior():
+    post_mean = torch.full((8, 3), 2.0, requires_grad=True)
+    prior_mean = torch.zeros(8, 3, requires_grad=True)
+    post, prior = _state(post_mean, torch.ones(8, 3)), _state(prior_mean, torch.ones(8, 3))
+    loss, kl = kl_loss(post, prior, free_nats=1.0, balance=0.8)
+    assert loss.item() == pytest.approx(6.0) and kl.item() == pytest.approx(6.0)  # the value is the KL's
+    loss.backward()
+    # plain KL: ±(m_post − m_prior) / 8 on either mean; balanced: 2·0.8 of it on the prior, 2·0.2 on the posterior
+    assert torch.allclose(prior_mean.grad, torch.full((8, 3), -1.6 * 2.0 / 8))
+    assert torch.allclose(post_mean.grad, torch.full((8, 3), 0.4 * 2.0 / 8))
+    plain, _ = kl_loss(post, prior, free_nats=1.0)
+    balanced_even, _ = kl_loss(post, prior, free_nats=1.0, balance=0.5)
+    assert plain.item() == balanced_even.item()
+
+
 def test_tanh_gaussian_log_prob_is_the_derivative_of_its_cdf():
     mean, std = torch.tensor([0.3, -1.2], dtype=torch.float64), torch.tensor([0.7, 1.5], dtype=torch.float64)
     dist = TanhGaussian(mean, std)

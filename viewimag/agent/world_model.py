@@ -22,6 +22,7 @@ class WorldModelConfig:
     reward_units: int = 400
     min_std: float = 0.1
     free_nats: float = 3.0
+    kl_balance: float = 0.5  # 0.5: DreamerV1's KL; DreamerV2: 0.8 (see rssm.kl_loss)
     kl_scale: float = 1.0
     lr: float = 6e-4
     grad_clip: float = 100.0
@@ -55,7 +56,7 @@ class WorldModel(nn.Module):
         # Unit-variance Gaussian log-likelihoods, up to constants: sums of squared errors.
         image_loss = 0.5 * ((self.decode(feat, batch["c2w"]) - preprocess(batch["images"])) ** 2).sum((-4, -3, -2, -1))
         reward_loss = 0.5 * (self.predict_reward(feat) - batch["reward"]) ** 2
-        kl_term, kl = kl_loss(post, prior, self.cfg.free_nats)
+        kl_term, kl = kl_loss(post, prior, self.cfg.free_nats, self.cfg.kl_balance)
         loss = self.cfg.kl_scale * kl_term + image_loss.mean() + reward_loss.mean()
         metrics = {"model/loss": loss.item(), "model/image_loss": image_loss.mean().item(),
                    "model/reward_loss": reward_loss.mean().item(), "model/kl": kl.item()}
