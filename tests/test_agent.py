@@ -65,12 +65,11 @@ def test_kl_balance_splits_the_gradient_between_prior_and_posterior():
     loss, kl = kl_loss(post, prior, free_nats=1.0, balance=0.8)
     assert loss.item() == pytest.approx(6.0) and kl.item() == pytest.approx(6.0)  # the value is the KL's
     loss.backward()
-    # plain KL: ±(m_post − m_prior) / 8 on either mean; balanced: 2·0.8 of it on the prior, 2·0.2 on the posterior
-    assert torch.allclose(prior_mean.grad, torch.full((8, 3), -1.6 * 2.0 / 8))
-    assert torch.allclose(post_mean.grad, torch.full((8, 3), 0.4 * 2.0 / 8))
-    plain, _ = kl_loss(post, prior, free_nats=1.0)
-    balanced_even, _ = kl_loss(post, prior, free_nats=1.0, balance=0.5)
-    assert plain.item() == balanced_even.item()
+    # plain KL: ±(m_post − m_prior) / 8 on either mean; balanced: 0.8 of it on the prior, 0.2 on the posterior
+    assert torch.allclose(prior_mean.grad, torch.full((8, 3), -0.8 * 2.0 / 8))
+    assert torch.allclose(post_mean.grad, torch.full((8, 3), 0.2 * 2.0 / 8))
+    near = _state(prior_mean.detach() + 0.1, torch.ones(8, 3))
+    assert kl_loss(near, prior, free_nats=1.0, balance=0.8)[0].item() == pytest.approx(1.0)  # both terms clipped
 
 
 def test_tanh_gaussian_log_prob_is_the_derivative_of_its_cdf():

@@ -36,18 +36,18 @@ def gaussian_kl(post: State, prior: State) -> torch.Tensor:
     return 0.5 * (var_ratio + mean_term - 1.0 - torch.log(var_ratio)).sum(-1)
 
 
-def kl_loss(post: State, prior: State, free_nats: float, balance: float = 0.5) -> tuple[torch.Tensor, torch.Tensor]:
-    """The KL term and the mean KL. DreamerV1 (``balance`` 0.5): the mean KL, clipped below at
-    ``free_nats`` (no gradient there). DreamerV2's balancing: 2·(α·KL(sg(post) ‖ prior) +
-    (1 − α)·KL(post ‖ sg(prior))), each clipped, so α > 0.5 trains the prior toward the posterior
-    more than the posterior toward the prior; the value is the KL's either way."""
+def kl_loss(post: State, prior: State, free_nats: float, balance: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """The KL term and the mean KL. ``balance`` 0 (DreamerV1): the mean KL, clipped below at
+    ``free_nats`` (no gradient there). ``balance`` α in (0, 1) (DreamerV2, 0.8): α·KL(sg(post) ‖ prior)
+    + (1 − α)·KL(post ‖ sg(prior)), each clipped: the same value, but the prior is trained toward the
+    posterior with weight α and the posterior toward the prior with weight 1 − α."""
     kl = gaussian_kl(post, prior).mean()
-    if balance == 0.5:
+    if not balance:
         return torch.clamp(kl, min=free_nats), kl
     detach = lambda s: s.map(torch.Tensor.detach)  # noqa: E731
     to_prior = torch.clamp(gaussian_kl(detach(post), prior).mean(), min=free_nats)
     to_post = torch.clamp(gaussian_kl(post, detach(prior)).mean(), min=free_nats)
-    return 2 * (balance * to_prior + (1 - balance) * to_post), kl
+    return balance * to_prior + (1 - balance) * to_post, kl
 
 
 class RSSM(nn.Module):

@@ -22,7 +22,7 @@ class WorldModelConfig:
     reward_units: int = 400
     min_std: float = 0.1
     free_nats: float = 3.0
-    kl_balance: float = 0.5  # 0.5: DreamerV1's KL; DreamerV2: 0.8 (see rssm.kl_loss)
+    kl_balance: float = 0.0  # 0: DreamerV1's KL; DreamerV2's balancing: 0.8 (see rssm.kl_loss)
     kl_scale: float = 1.0
     lr: float = 6e-4
     grad_clip: float = 100.0
