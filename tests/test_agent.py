@@ -228,3 +228,20 @@ def test_slow_target_is_the_value_model_copied_every_k_updates():
     assert all(torch.equal(t, v) for t, v in zip(target, values[3], strict=True))
     assert not any(torch.equal(t, v) for t, v in zip(target, values[4], strict=True))
     assert "target.0.weight" in ac.state_dict() and ac.updates.item() == 5
+
+
+def test_model_warmup_updates_train_the_world_model_only():
+    from viewimag.agent.dreamer import AgentConfig, Dreamer
+
+    torch.manual_seed(0)
+    cfg = AgentConfig(model=WorldModelConfig(cnn_depth=4, deter=16, stoch=4, hidden=16, reward_units=16),
+                      behavior=BehaviorConfig(layers=1, units=8, horizon=3), device="cpu")
+    agent = Dreamer(1, 2, cfg)
+    batch = _moving_square_sequences()
+    before = {k: v.clone() for k, v in agent.state_dict().items()}
+    metrics, _ = agent.update(batch, behavior=False)
+    after = agent.state_dict()
+    changed = {k.split(".")[0] for k in before if not torch.equal(before[k], after[k])}
+    assert changed == {"wm"} and "behavior/actor_loss" not in metrics
+    agent.update(batch)
+    assert not torch.equal(agent.ac.actor.net[0].weight, before["ac.actor.net.0.weight"])

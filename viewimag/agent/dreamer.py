@@ -85,9 +85,9 @@ class Dreamer(nn.Module):
     def to_device(self, batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
         return {k: torch.as_tensor(v, device=self.device) for k, v in batch.items()}
 
-    def update(self, batch: dict[str, torch.Tensor]) -> tuple[dict[str, float], State]:
-        """One world-model step and one actor-critic step on a batch of sequences; the metrics and
-        the (detached) posterior states of the batch."""
+    def update(self, batch: dict[str, torch.Tensor], behavior: bool = True) -> tuple[dict[str, float], State]:
+        """One world-model step and (with ``behavior``) one actor-critic step on a batch of
+        sequences; the metrics and the (detached) posterior states of the batch."""
         t0 = time.perf_counter()
         with self.autocast():
             loss, post, metrics = self.wm.loss(batch)
@@ -97,8 +97,9 @@ class Dreamer(nn.Module):
         self.model_opt.step()
         t1 = time.perf_counter()
         post = post.map(lambda x: x.detach())
-        start = post.map(lambda x: x.reshape(-1, x.shape[-1]))
-        metrics |= self.ac.update(start, self.wm.rssm, self.wm.predict_reward, (self.wm,), self.autocast)
+        if behavior:
+            start = post.map(lambda x: x.reshape(-1, x.shape[-1]))
+            metrics |= self.ac.update(start, self.wm.rssm, self.wm.predict_reward, (self.wm,), self.autocast)
         t2 = time.perf_counter()
         metrics |= {"time/model_s": t1 - t0, "time/behavior_s": t2 - t1}
         return metrics, post

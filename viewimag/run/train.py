@@ -51,6 +51,9 @@ class TrainConfig:
     prefill_noise: float = 0.1  # action noise of the expert and mixed prefill policies
     train_every: int = 1000
     train_steps: int = 100
+    # world-model-only updates on the prefill data before the first actor-critic update: behaviour
+    # learned in a young model's imagination follows its errors (0: DreamerV1)
+    model_warmup: int = 0
     batch_size: int = 50
     batch_length: int = 50
     test_every: int = 10_000
@@ -65,8 +68,9 @@ class TrainConfig:
                     "test_episodes"):
             if getattr(self, key) <= 0:
                 raise UserError(f"{key}={getattr(self, key)}: must be positive")
-        if self.prefill < 0:
-            raise UserError(f"prefill={self.prefill}: must be >= 0")
+        for key in ("prefill", "model_warmup"):
+            if getattr(self, key) < 0:
+                raise UserError(f"{key}={getattr(self, key)}: must be >= 0")
         if self.prefill_policy not in POLICIES:
             raise UserError(f"prefill_policy={self.prefill_policy}: valid: {', '.join(POLICIES)}")
         if self.prefill_policy != "random":
@@ -349,22 +353,25 @@ class Run:
         for episode in self.replay.episodes[:-self.cfg.agent.viewpoint.pool_episodes]:
             episode.pop("pool_images", None)
 
-    def update(self) -> dict[str, float]:
-        """One training update: world model, actor-critic and, for vi-learn, value learning."""
+    def update(self, behavior: bool = True) -> dict[str, float]:
+        """One training update: world model and (with ``behavior``) actor-critic and, for vi-learn,
+        value learning."""
         sample = self.replay.sample(self.cfg.batch_size, self.cfg.batch_length, self.rng)
         batch = self.agent.to_device({k: sample[k] for k in ("images", "c2w", "action", "reward")})
-        metrics, post = self.agent.update(batch)
-        if self.agent.viewpoint is not None:
+        metrics, post = self.agent.update(batch, behavior)
+        if self.agent.viewpoint is not None and behavior:
             t0 = time.perf_counter()
             pool = self.imaginer.pool_of_batch(sample, self.replay.episodes, self.cfg.batch_length)
             metrics |= self.imaginer.value_learning(batch, post, pool, self.rng) or {}
             metrics["time/value_s"] = time.perf_counter() - t0
         return metrics
 
-    def train_phase(self, updates: int) -> None:
+    def train_phase(self, updates: int, behavior: bool = True) -> None:
         sums: dict[str, float] = defaultdict(float)
-        for _ in range(updates):
-            for k, v in self.update().items():
+        for i in range(updates):
+            if not behavior and i % 100 == 0:
+                self.log(f"[train] world-model warm-up: update {i:,}/{updates:,}")
+            for k, v in self.update(behavior).items():
                 sums[k] += v
         self.counters.updates += updates
         self.logger.scalars(self.counters.env_steps, {k: v / updates for k, v in sums.items()}
@@ -411,6 +418,8 @@ class Run:
                                 | viewpoint_stats(episode, self.imaginer))
             if c.env_steps >= cfg.prefill:
                 if c.trained_until < 0:  # pretraining on the prefill data, as DreamerV1
+                    if cfg.model_warmup:
+                        self.train_phase(cfg.model_warmup, behavior=False)
                     self.train_phase(cfg.train_steps)
                     c.trained_until = c.env_steps
                 due = (c.env_steps - c.trained_until) // cfg.train_every
