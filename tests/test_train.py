@@ -92,6 +92,16 @@ def test_eval_reports_return_and_success(straight_run, tmp_path):
     result = json.loads(out.read_text())
     assert len(result["returns"]) == 2 and result["env_steps"] == STEPS
     assert result["return_mean"] == pytest.approx(sum(result["returns"]) / 2)
+    # the random policy on the same environment and episodes: the baseline the agent must beat
+    baseline = [tmp_path / f"random{k}.json" for k in range(2)]
+    for path in baseline:
+        r = viewimag("eval", "--run", str(straight_run), "--episodes", "2", "--policy", "random", "--out", str(path))
+        assert r.returncode == 0, r.stderr
+    first, again = (json.loads(p.read_text()) for p in baseline)
+    assert first["policy"] == "random" and first["returns"] == again["returns"]  # the same seeded episodes
+    assert first["returns"] != result["returns"]
+    r = viewimag("eval", "--run", str(straight_run), "--policy", "greedy", "--out", str(tmp_path / "x.json"))
+    assert r.returncode == 2 and "unknown policy 'greedy'; valid: agent, random, expert, mixed" in r.stderr
 
 
 @pytest.mark.parametrize("extra,says", [

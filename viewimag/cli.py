@@ -163,8 +163,8 @@ def cmd_eval(args: argparse.Namespace) -> None:
 
     if args.episodes <= 0:
         raise UserError(f"--episodes {args.episodes}: must be positive")
-    result = evaluate(args.run, args.episodes, log=lambda line: print(line, flush=True))
-    out = Path(args.out or Path(args.run) / "eval.json")
+    result = evaluate(args.run, args.episodes, log=lambda line: print(line, flush=True), policy=args.policy)
+    out = Path(args.out or Path(args.run) / ("eval.json" if args.policy == "agent" else f"eval-{args.policy}.json"))
     out.write_text(json.dumps(result, indent=2))
     print(f"return {result['return_mean']:.1f} ± {result['return_std']:.1f}, success {result['success_rate']:.0%} "
           f"over {args.episodes} episodes at env step {result['env_steps']:,}; {out}")
@@ -390,7 +390,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("eval", help="test return and success of a training run's checkpoint")
     p.add_argument("--run", required=True, help="run directory of viewimag train")
     p.add_argument("--episodes", type=int, default=10)
-    p.add_argument("--out", help="results .json (default: <run>/eval.json)")
+    p.add_argument("--policy", default="agent", help="agent (the checkpoint's deterministic actor), or a baseline "
+                   "on the same environment and episodes: random, expert, mixed")
+    p.add_argument("--out", help="results .json (default: <run>/eval.json, <run>/eval-<policy>.json)")
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("viewpoints", help="critic value of every candidate viewpoint for states of an episode")

@@ -469,20 +469,25 @@ def open_run(run_dir: str | Path) -> tuple[TrainConfig, dict, ViewEnv, Dreamer, 
     return cfg, state, env, agent, imaginer
 
 
-def evaluate(run_dir: str | Path, episodes: int, log=print) -> dict:
-    """Test return and success of a run's checkpoint over ``episodes`` episodes (deterministic actor)."""
+def evaluate(run_dir: str | Path, episodes: int, log=print, policy: str = "agent") -> dict:
+    """Test return and success over ``episodes`` episodes of a run's checkpoint (deterministic
+    actor) or, as its baseline on the same environment and episode seeds, of a data ``policy``
+    (random, expert, mixed)."""
+    if policy != "agent" and policy not in POLICIES:
+        raise UserError(f"unknown policy '{policy}'; valid: agent, {', '.join(POLICIES)}")
     cfg, state, env, agent, imaginer = open_run(run_dir)
     try:
         rng = np.random.default_rng(cfg.seed)
+        mode, prefill = ("greedy", ("random", 0.0)) if policy == "agent" else ("random", (policy, cfg.prefill_noise))
         returns, successes = [], []
         for k in range(episodes):
             ret, success = summary(run_episode(env, agent, episode_seed(cfg.seed, 2 * TEST_SEED_OFFSET + k),
-                                               "greedy", rng, imaginer))
+                                               mode, rng, imaginer, prefill=prefill))
             returns.append(ret)
             successes.append(success)
             log(f"[eval] episode {k + 1}/{episodes}: return {ret:.1f}, success {success}")
     finally:
         env.close()
-    return {"run": str(run_dir), "env_steps": state["counters"]["env_steps"], "episodes": episodes,
+    return {"run": str(run_dir), "policy": policy, "env_steps": state["counters"]["env_steps"], "episodes": episodes,
             "return_mean": float(np.mean(returns)), "return_std": float(np.std(returns)),
             "success_rate": float(np.mean(successes)), "returns": returns}
