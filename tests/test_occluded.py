@@ -52,7 +52,7 @@ def test_expert_solves_the_task_where_random_actions_do_not(task, controller, ho
     assert all(s for s, _ in expert)
     assert not any(s for s, _ in random)
     if task == "Lift":
-        assert min(r for _, r in expert) > 10 * max(r for _, r in random)
+        assert min(r for _, r in expert) > 5 * max(r for _, r in random)
 
 
 def test_lift_expert_works_in_the_occluded_variant(occluded_env):

@@ -18,7 +18,7 @@ TINY = ["env.horizon=40", "prefill=80", "train_every=40", "train_steps=2", "batc
         "test_every=80", "test_episodes=1", "agent.precision=fp32", "agent.device=cpu",
         "agent.model.cnn_depth=4", "agent.model.deter=16", "agent.model.stoch=4", "agent.model.hidden=16",
         "agent.model.reward_units=16", "agent.behavior.units=16", "agent.behavior.layers=2",
-        "agent.behavior.horizon=5"]
+        "agent.behavior.horizon=5", "model_warmup=2"]
 STEPS = 280  # 7 episodes of 20 agent steps (40 control steps)
 
 
@@ -50,10 +50,11 @@ def test_run_trains_tests_and_writes_its_artifacts(straight_run):
     metrics = _metrics(run)
     assert sum("test/return" in m for m in metrics) == 3
     trained = [m for m in metrics if "model/loss" in m]
-    # pretraining after the prefill, then 2 updates per 40 env steps
-    assert [m["train/updates"] for m in trained] == [2, 4, 6, 8, 10, 12]
+    # 2 world-model warm-up updates and pretraining after the prefill, then 2 updates per 40 env steps
+    assert [m["train/updates"] for m in trained] == [2, 4, 6, 8, 10, 12, 14]
+    assert "behavior/actor_loss" not in trained[0] and "behavior/actor_loss" in trained[1]
     state = torch.load(run / "checkpoint.pt", weights_only=False)
-    assert state["counters"]["env_steps"] == STEPS and state["counters"]["updates"] == 12
+    assert state["counters"]["env_steps"] == STEPS and state["counters"]["updates"] == 14
 
 
 def kill_then_resume(args, run, reference=None):
@@ -86,6 +87,8 @@ def test_sigkill_then_same_command_resumes_to_the_same_result(straight_run, tmp_
 
 
 def test_eval_reports_return_and_success(straight_run, tmp_path):
+    from viewimag.run.train import eval_baselines
+
     out = tmp_path / "eval.json"
     r = viewimag("eval", "--run", str(straight_run), "--episodes", "2", "--out", str(out))
     assert r.returncode == 0, r.stderr
@@ -93,10 +96,14 @@ def test_eval_reports_return_and_success(straight_run, tmp_path):
     assert len(result["returns"]) == 2 and result["env_steps"] == STEPS
     assert result["return_mean"] == pytest.approx(sum(result["returns"]) / 2)
     # the random policy on the same environment and episodes: the baseline the agent must beat
-    baseline = [tmp_path / f"random{k}.json" for k in range(2)]
+    baseline = [straight_run / "eval-random.json", tmp_path / "random.json"]
+    (straight_run / "returns.png").unlink()
     for path in baseline:
-        r = viewimag("eval", "--run", str(straight_run), "--episodes", "2", "--policy", "random", "--out", str(path))
+        out_args = [] if path.parent == straight_run else ["--out", str(path)]
+        r = viewimag("eval", "--run", str(straight_run), "--episodes", "2", "--policy", "random", *out_args)
         assert r.returncode == 0, r.stderr
+    assert (straight_run / "returns.png").exists()  # redrawn with the baseline (by default only)
+    assert list(eval_baselines(straight_run).values()) == [json.loads(baseline[0].read_text())["return_mean"]]
     first, again = (json.loads(p.read_text()) for p in baseline)
     assert first["policy"] == "random" and first["returns"] == again["returns"]  # the same seeded episodes
     assert first["returns"] != result["returns"]

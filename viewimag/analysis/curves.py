@@ -9,9 +9,10 @@ import numpy as np
 from viewimag.analysis.views import pyplot, save
 
 
-def return_curve(metrics: list[dict], out: str | Path, title: str = "", prefill_policy: str = "random") -> Path:
+def return_curve(metrics: list[dict], out: str | Path, title: str = "", prefill_policy: str = "random",
+                 baselines: dict[str, float] | None = None) -> Path:
     """Train and test return against environment steps, with the mean return of the prefill
-    episodes (the ``prefill_policy``'s) as a reference line."""
+    episodes (the ``prefill_policy``'s) and the ``baselines`` ({label: return}) as reference lines."""
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     train = [(m["step"], m["train/return"]) for m in metrics if "train/return" in m and not m.get("train/prefill")]
@@ -27,6 +28,8 @@ def return_curve(metrics: list[dict], out: str | Path, title: str = "", prefill_
     if prefill:
         ax.axhline(float(np.mean(prefill)), color="gray", ls="--",
                    label=f"{prefill_policy} policy, prefill ({len(prefill)} episodes)")
+    for (label, value), color in zip((baselines or {}).items(), ("black", "tab:green", "tab:purple"), strict=False):
+        ax.axhline(value, color=color, ls=":", label=label)
     ax.set_xlabel("environment steps")
     ax.set_ylabel("episode return")
     ax.set_title(title, fontsize=9)

@@ -94,7 +94,10 @@ class TrainConfig:
 # -- presets ------------------------------------------------------------------------------------
 BASELINE_VIEWS = {"single-front": "front", "single-side": "side", "single-bird": "bird",
                   "multi-front-side": "front,side"}
-# What the CPU presets change from the paper's DreamerV1 (everything else is the published value):
+# What the CPU presets change from the paper's DreamerV1 (everything else is the published value).
+# Smaller networks and batches, and what DreamerV1 needs to learn within a CPU budget (README,
+# "Learning at CPU scale"): measured there, DreamerV1 as published collapses onto one saturated
+# action within a few hundred updates; these together let it learn Lift from the front view.
 CPU_CHANGES = {
     "batch_size": 16, "batch_length": 32,  # 50 x 50 -> 16 x 32 sequences per update
     "agent.model.cnn_depth": 16,  # encoder/decoder channels 32 -> 16
@@ -102,7 +105,16 @@ CPU_CHANGES = {
     "agent.precision": "bf16",
     "steps": 200_000,
     "test_every": 5000,  # a denser curve
+    "env.hand_box": True,  # the hand stays around the table, where the data is
+    "prefill": 10_000, "prefill_policy": "mixed",  # scripted-expert episodes with noise and random actions
+    "model_warmup": 1000,  # world-model-only updates before behaviour learning
+    "agent.model.free_nats": 1.0, "agent.model.kl_balance": 0.8,  # DreamerV2's KL: the prior learns
+    "agent.behavior.target_every": 100,  # DreamerV2's slow target critic
+    "agent.behavior.return_norm": True, "agent.behavior.actor_entropy": 3e-4,  # DreamerV3's actor objective
 }
+# Lift's CPU presets also control the hand's position only (4 actions, no rotation; the Lift expert
+# works so) in episodes of 200 control steps. Door keeps OSC_POSE: turning the lever needs rotation.
+LIFT_CPU_CHANGES = {"env.controller": "OSC_POSITION", "env.horizon": 200}
 
 
 # View-imagination: the real front view plus one imagined view; what the name says of the viewpoint.
@@ -110,14 +122,11 @@ VI_VARIANTS = {f"vi-{mode}-{n}": (mode, str(n)) for mode in ("learn", "random") 
 CPU_VI_CHANGES = {"agent.viewpoint.value_states": 16}  # states per value-learning step 32 -> 16
 
 
-# The CPU-scale protocol on LiftOccluded (issue 7): on top of CPU_CHANGES, short episodes, a prefill
-# of mixed scripted-expert episodes (the same for every run of a comparison), and a budget that
-# fits in an hour on one core. Its fixed multi-view baseline is the front view plus v3_02, the
-# candidate that sees the cube in the most states (results/cpu-occluded/visibility.md).
-OCCLUDED_CPU_CHANGES = {
-    "env.horizon": 200, "prefill": 10_000, "prefill_policy": "mixed", "steps": 25_000,
-    "test_every": 2500, "test_episodes": 4, "synthesis.name": "oracle",
-}
+# The CPU-scale protocol on LiftOccluded (issue 7): Lift's CPU presets (their mixed prefill is the
+# same for every run of a comparison) with a budget that fits in an hour on one core. Its fixed
+# multi-view baseline is the front view plus v3_02, the candidate that sees the cube in the most
+# states (results/cpu-occluded/visibility.md).
+OCCLUDED_CPU_CHANGES = {"steps": 25_000, "test_every": 2500, "test_episodes": 4, "synthesis.name": "oracle"}
 OCCLUDED_VIEWS = {"single-front": "front", "multi-front-best": "front,v3_02"}
 OCCLUDED_VI = ("vi-random-3", "vi-learn-3")
 
@@ -130,6 +139,7 @@ def _preset(task: str, name: str, cpu: bool) -> TrainConfig:
         cfg = TrainConfig(env=EnvConfig(task=task, views=(BASELINE_VIEWS | OCCLUDED_VIEWS)[name]))
     if cpu:
         changes = CPU_CHANGES | (CPU_VI_CHANGES if name in VI_VARIANTS else {})
+        changes |= LIFT_CPU_CHANGES if task.startswith("Lift") else {}
         changes |= OCCLUDED_CPU_CHANGES if task == "LiftOccluded" else {}
         apply_overrides(cfg, [f"{k}={v}" for k, v in changes.items()])
     return cfg
@@ -199,6 +209,19 @@ def run_episode(env: ViewEnv, agent: Dreamer, seed: int, mode: str, rng: np.rand
     if pool and imaginer is not None:
         episode |= imaginer.pool(episode, real_K[0], xml)
     return episode
+
+
+def eval_baselines(run_dir: Path) -> dict[str, float]:
+    """{label: mean return} of the baseline policies evaluated on a run (``eval --policy P``)."""
+    out = {}
+    for path in sorted(run_dir.glob("eval-*.json")):
+        r = json.loads(path.read_text())
+        out[f"{r['policy']} policy, test episodes ({r['episodes']})"] = r["return_mean"]
+    return out
+
+
+def plot_run(run_dir: Path, metrics: list[dict], cfg: TrainConfig) -> Path:
+    return return_curve(metrics, run_dir / "returns.png", str(run_dir), cfg.prefill_policy, eval_baselines(run_dir))
 
 
 def summary(episode: dict[str, np.ndarray]) -> tuple[float, bool]:
@@ -429,7 +452,7 @@ class Run:
                 if c.env_steps >= c.next_test:
                     self.test_phase()
                     c.next_test = c.env_steps + cfg.test_every
-                    return_curve(self.logger.read(), self.dir / "returns.png", str(self.dir), cfg.prefill_policy)
+                    plot_run(self.dir, self.logger.read(), cfg)
             self.checkpoint()
             rate = (c.env_steps - start_steps) / max(time.time() - start_time, 1e-9)
             eta = (cfg.steps - c.env_steps) / max(rate, 1e-9)
@@ -448,7 +471,7 @@ def train(run_dir: str | Path, cfg: TrainConfig, log=print) -> Path:
     run = Run(run_dir, cfg, log)
     try:
         out = run.train()
-        return_curve(run.logger.read(), run.dir / "returns.png", str(run.dir), cfg.prefill_policy)
+        plot_run(run.dir, run.logger.read(), cfg)
         (run.dir / DONE).write_text(json.dumps({"steps": cfg.steps, "env_steps": run.counters.env_steps}))
         return out
     finally:
