@@ -160,7 +160,7 @@ def cmd_eval(args: argparse.Namespace) -> None:
     from pathlib import Path
 
     from viewimag.run.logger import read_metrics
-    from viewimag.run.train import evaluate, load_run, plot_run
+    from viewimag.run.train import evaluate, plot_run
 
     if args.episodes <= 0:
         raise UserError(f"--episodes {args.episodes}: must be positive")
@@ -168,7 +168,7 @@ def cmd_eval(args: argparse.Namespace) -> None:
     out = Path(args.out or Path(args.run) / ("eval.json" if args.policy == "agent" else f"eval-{args.policy}.json"))
     out.write_text(json.dumps(result, indent=2))
     if args.policy != "agent" and not args.out:  # the run's return curve shows the baseline from now on
-        plot_run(Path(args.run), read_metrics(Path(args.run) / "metrics.jsonl"), load_run(args.run)[0])
+        plot_run(Path(args.run), read_metrics(Path(args.run) / "metrics.jsonl"), result["prefill_policy"])
     print(f"return {result['return_mean']:.1f} ± {result['return_std']:.1f}, success {result['success_rate']:.0%} "
           f"over {args.episodes} episodes at env step {result['env_steps']:,}; {out}")
 

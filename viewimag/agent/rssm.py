@@ -44,9 +44,8 @@ def kl_loss(post: State, prior: State, free_nats: float, balance: float = 0.0) -
     kl = gaussian_kl(post, prior).mean()
     if not balance:
         return torch.clamp(kl, min=free_nats), kl
-    detach = lambda s: s.map(torch.Tensor.detach)  # noqa: E731
-    to_prior = torch.clamp(gaussian_kl(detach(post), prior).mean(), min=free_nats)
-    to_post = torch.clamp(gaussian_kl(post, detach(prior)).mean(), min=free_nats)
+    to_prior = torch.clamp(gaussian_kl(post.map(torch.Tensor.detach), prior).mean(), min=free_nats)
+    to_post = torch.clamp(gaussian_kl(post, prior.map(torch.Tensor.detach)).mean(), min=free_nats)
     return balance * to_prior + (1 - balance) * to_post, kl
 
 

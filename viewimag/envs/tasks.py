@@ -167,6 +167,7 @@ class ViewEnv:
         self.spec = task_spec(config.task)
         self.viewpoints = resolve_views(config.views, config.task) if viewpoints is None else list(viewpoints)
         suite = import_robosuite()
+        controllers = controller_config(config.controller)
         extra = {}
         if config.occluded:
             lift_occluded_class()  # registers the variant with robosuite
@@ -174,7 +175,7 @@ class ViewEnv:
         self._env = suite.make(
             self.spec.robosuite_name,
             robots="Panda",
-            controller_configs=controller_config(config.controller),
+            controller_configs=controllers,
             has_renderer=False,
             has_offscreen_renderer=False,
             use_camera_obs=False,
@@ -192,8 +193,9 @@ class ViewEnv:
         self._steps = 0
         self._needs_reset = True
         self.action_dim = self._env.action_spec[0].shape[0]
-        arm = controller_config(config.controller)["body_parts"]["right"]
+        arm = controllers["body_parts"]["right"]
         self._position_scale = np.asarray(arm["output_max"], np.float64)[:3] / arm["input_max"]  # metres per unit
+        self._hand_box = np.asarray(self.spec.hand_box, np.float64)  # (2, 3): lower and upper corner
         if config.occluded:
             self._check_occluders()
 
@@ -321,10 +323,9 @@ class ViewEnv:
     def _in_hand_box(self, action: np.ndarray) -> np.ndarray:
         """The action with its position step shortened so that the goal stays in the hand box (the
         robot base's axes, the frame of OSC steps, are the world's in these tasks)."""
-        lo, hi = (np.asarray(b) for b in self.spec.hand_box)
         eef = self.data.site_xpos[self._eef_site]
         step = action[:3] * self._position_scale
-        goal = np.clip(eef + step, lo, hi)
+        goal = np.clip(eef + step, *self._hand_box)
         if np.array_equal(goal, eef + step):
             return action
         return np.concatenate([np.clip((goal - eef) / self._position_scale, -1.0, 1.0), action[3:]])

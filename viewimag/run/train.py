@@ -220,8 +220,9 @@ def eval_baselines(run_dir: Path) -> dict[str, float]:
     return out
 
 
-def plot_run(run_dir: Path, metrics: list[dict], cfg: TrainConfig) -> Path:
-    return return_curve(metrics, run_dir / "returns.png", str(run_dir), cfg.prefill_policy, eval_baselines(run_dir))
+def plot_run(run_dir: Path, metrics: list[dict], prefill_policy: str) -> Path:
+    """The run's returns.png, with the baselines evaluated on it."""
+    return return_curve(metrics, run_dir / "returns.png", str(run_dir), prefill_policy, eval_baselines(run_dir))
 
 
 def summary(episode: dict[str, np.ndarray]) -> tuple[float, bool]:
@@ -452,7 +453,7 @@ class Run:
                 if c.env_steps >= c.next_test:
                     self.test_phase()
                     c.next_test = c.env_steps + cfg.test_every
-                    plot_run(self.dir, self.logger.read(), cfg)
+                    plot_run(self.dir, self.logger.read(), cfg.prefill_policy)
             self.checkpoint()
             rate = (c.env_steps - start_steps) / max(time.time() - start_time, 1e-9)
             eta = (cfg.steps - c.env_steps) / max(rate, 1e-9)
@@ -471,7 +472,7 @@ def train(run_dir: str | Path, cfg: TrainConfig, log=print) -> Path:
     run = Run(run_dir, cfg, log)
     try:
         out = run.train()
-        plot_run(run.dir, run.logger.read(), cfg)
+        plot_run(run.dir, run.logger.read(), cfg.prefill_policy)
         (run.dir / DONE).write_text(json.dumps({"steps": cfg.steps, "env_steps": run.counters.env_steps}))
         return out
     finally:
@@ -511,6 +512,7 @@ def evaluate(run_dir: str | Path, episodes: int, log=print, policy: str = "agent
             log(f"[eval] episode {k + 1}/{episodes}: return {ret:.1f}, success {success}")
     finally:
         env.close()
-    return {"run": str(run_dir), "policy": policy, "env_steps": state["counters"]["env_steps"], "episodes": episodes,
+    return {"run": str(run_dir), "policy": policy, "prefill_policy": cfg.prefill_policy,
+            "env_steps": state["counters"]["env_steps"], "episodes": episodes,
             "return_mean": float(np.mean(returns)), "return_std": float(np.std(returns)),
             "success_rate": float(np.mean(successes)), "returns": returns}
