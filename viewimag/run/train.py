@@ -127,6 +127,10 @@ CPU_VI_CHANGES = {"agent.viewpoint.value_states": 16}  # states per value-learni
 # view in 0.024 s against the NeRF's 0.111 s). The paper trains for 1M steps.
 CPU_GRID_BUDGET = {"steps": 6000, "prefill": 2000, "model_warmup": 200, "test_every": 2000, "test_episodes": 2,
                    "synthesis.name": "oracle"}
+# The Door grids of Figure 1 (12 runs, 2 seeds) at 6,000 steps took 175 min on 2 cores; time goes with
+# the updates (300 at the end of prefill, 100 per 1,000 steps after), so 4,000 steps (500 updates, not
+# 700) fit about two hours.
+FIG1_CPU_BUDGET = CPU_GRID_BUDGET | {"steps": 4000, "test_every": 1000}
 # The CPU-scale protocol on LiftOccluded (issue 7): Lift's CPU presets (their mixed prefill is the
 # same for every run of a comparison) at that budget. N = 22: the smallest set in which some candidate
 # sees the cube in >= 95% of states. Its fixed multi-view baseline is the front view plus v22_06, the
