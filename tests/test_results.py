@@ -7,7 +7,7 @@ import pytest
 from scipy import stats
 
 from tests.test_cli import viewimag
-from viewimag.analysis.results import load_sweep, mean_band, table, write_table
+from viewimag.analysis.results import draw, load_sweep, mean_band, table, write_table
 from viewimag.analysis.results import panels as panels_of
 
 
@@ -98,3 +98,15 @@ def test_a_combined_sweep_draws_one_panel_per_paper_panel(tmp_path):
     assert sorted(panels[1]["curves"]) == ["door-vi-learn-22-cpu", "door-vi-random-3-cpu"]
     _plant(tmp_path / "m", "fig1-middle-cpu", {"door-single-front-cpu": [[1, 2]]})
     assert [p["grid"] for p in panels_of(load_sweep(tmp_path / "m"))] == ["fig1-middle-cpu"]  # a sweep of one panel
+
+
+def test_the_panels_share_one_return_axis(tmp_path):
+    # the middle panel's runs return ~1, the right panel's ~100: one shared axis must cover both
+    _plant(tmp_path / "d", "fig1-door-cpu", {"door-single-front-cpu": [[1, 2], [1, 3]],
+                                              "door-vi-random-3-cpu": [[90, 100], [95, 110]]})
+    fig = draw(panels_of(load_sweep(tmp_path / "d")))
+    middle, right = fig.axes[:2]
+    assert middle.get_ylim() == right.get_ylim()
+    lo, hi = middle.get_ylim()
+    assert lo <= 1 and hi >= 100
+    assert middle.get_ylabel() == "test return" and right.get_ylabel() == ""

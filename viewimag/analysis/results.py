@@ -65,10 +65,11 @@ def mean_band(runs: list[tuple]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return steps, mean, half
 
 
-def figure(sweeps: list[dict], out: str | Path) -> list[Path]:
-    """One panel per sweep: test return against environment steps, mean and 95% band over seeds."""
+def draw(sweeps: list[dict]):
+    """One panel per sweep: test return against environment steps, mean and 95% band over seeds; the
+    panels share their y axis, so that a return reads the same in each."""
     plt = pyplot()
-    fig, axes = plt.subplots(1, len(sweeps), figsize=(5.2 * len(sweeps), 3.8), squeeze=False)
+    fig, axes = plt.subplots(1, len(sweeps), figsize=(5.2 * len(sweeps), 3.8), squeeze=False, sharey=True)
     names = list(dict.fromkeys(name for sweep in sweeps for name in sweep["presets"]))
     colour = {name: f"C{i % 10}" for i, name in enumerate(names)}  # a run has one colour in every panel
     for ax, sweep in zip(axes[0], sweeps, strict=True):
@@ -81,10 +82,16 @@ def figure(sweeps: list[dict], out: str | Path) -> list[Path]:
             ax.fill_between(steps, mean - half, mean + half, color=colour[name], alpha=0.2)
         ax.set_title(sweep["grid"], fontsize=10)
         ax.set_xlabel("environment steps")
-        ax.set_ylabel("test return")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
+    axes[0, 0].set_ylabel("test return")
     fig.tight_layout()
+    return fig
+
+
+def figure(sweeps: list[dict], out: str | Path) -> list[Path]:
+    """:func:`draw` as PNG and PDF."""
+    fig = draw(sweeps)
     out = Path(out)
     pdf = out.with_suffix(".pdf")
     pdf.parent.mkdir(parents=True, exist_ok=True)
