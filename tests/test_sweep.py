@@ -132,3 +132,14 @@ def test_a_sweep_directory_of_another_grid_is_refused(tmp_path):
     (out / "sweep.json").write_text(json.dumps({"grid": "fig1-left-cpu", "presets": []}))
     r = viewimag("sweep", "--grid", "fig1-middle-cpu", "--out", str(out), "synthesis.name=oracle")
     assert r.returncode == 2 and "holds the sweep of grid 'fig1-left-cpu', not 'fig1-middle-cpu'" in r.stderr
+
+
+def test_paper_grid_budget_from_an_update_rate():
+    from viewimag.benchmarks.agent import paper_grid_budget
+
+    # 1M env steps, 100 updates per 1,000 steps; 6 presets x 3 seeds; 6 s/update, 50 env steps/s
+    b = paper_grid_budget(6.0, 50.0)
+    assert (b["updates"], b["runs"]) == (100_000, 18)
+    assert b["update_h"] == pytest.approx(100_000 * 6.0 / 3600)
+    assert b["acting_h"] == pytest.approx(1e6 / 50 / 3600)
+    assert b["grid_days"] == pytest.approx(18 * (100_000 * 6.0 + 1e6 / 50) / 86400)

@@ -12,6 +12,7 @@ import torch
 
 from viewimag.agent.dreamer import Dreamer
 from viewimag.envs.tasks import ViewEnv
+from viewimag.run.sweep import GRIDS
 from viewimag.run.train import preset
 
 
@@ -65,6 +66,19 @@ def acting_rate(steps: int) -> tuple[float, float]:
     return float(np.median(rates["agent"])), float(np.median(rates["random"]))
 
 
+def paper_grid_budget(seconds_per_update: float, env_steps_per_s: float, seeds: int = 3) -> dict[str, float]:
+    """Hours per paper-size run (updates, acting) and days for Figure 1 middle and right, at these rates.
+
+    Synthesis (one imagined view per step and the candidate pools) comes on top: ``bench vi``.
+    """
+    cfg = preset("door-single-front")
+    updates = cfg.steps // cfg.train_every * cfg.train_steps
+    runs = len(dict.fromkeys(GRIDS["fig1-middle"] + GRIDS["fig1-right"])) * seeds
+    update_h, acting_h = updates * seconds_per_update / 3600, cfg.steps / env_steps_per_s / 3600
+    return {"updates": updates, "runs": runs, "update_h": update_h, "acting_h": acting_h,
+            "grid_days": runs * (update_h + acting_h) / 24}
+
+
 def main(args: argparse.Namespace) -> None:
     rows = []
     for name, updates in (("lift-single-front", args.paper_updates), ("lift-single-front-cpu", args.updates)):
@@ -83,3 +97,8 @@ def main(args: argparse.Namespace) -> None:
     agent_rate, random_rate = acting_rate(args.steps)
     print(f"\nActing (Lift, front 64x64, CPU-size actor, exploring): {agent_rate:.1f} env steps/s; random actions "
           f"{random_rate:.1f} env steps/s; the actor costs {random_rate / agent_rate - 1:+.0%} time")
+    fastest = min(r["total"] for n, _, r in rows if n == "lift-single-front")
+    b = paper_grid_budget(fastest, agent_rate)
+    print(f"\nPaper-size budget on this device: {b['updates']:,} updates x {fastest:.3f} s = {b['update_h']:.1f} h and "
+          f"{b['acting_h']:.1f} h of acting per run; Figure 1 middle + right ({b['runs']} runs) "
+          f"{b['grid_days']:.1f} days, plus synthesis (bench vi)")
