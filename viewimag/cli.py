@@ -267,7 +267,9 @@ def cmd_saliency(args: argparse.Namespace) -> None:
             labels.append("imagined")
         maps = {m: saliency_maps(agent, prior, episode["images"][steps], episode["c2w"][steps], m)
                 for m in ("gradient", "occlusion")}
-        panels.append({"name": Path(run).name, "labels": labels, "steps": steps, "images": episode["images"][steps],
+        name = Path(run).resolve()
+        name = f"{name.parent.name}/{name.name}" if name.name.startswith("seed") else name.name  # <preset>/seed<k>
+        panels.append({"name": name, "labels": labels, "steps": steps, "images": episode["images"][steps],
                        "maps": maps})
     out = args.out or Path(args.run) / "saliency.png"
     title = "saliency of the actor's output (red) on each input view"
