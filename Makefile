@@ -33,12 +33,14 @@ $(DEMO)/vi/returns.png: $(DEMO)/nerf/nerf.pt
 		steps=3000 prefill=1000 env.horizon=100 train_every=500 train_steps=25 test_every=1000 test_episodes=2
 
 # Issue 7's CPU-scale protocol on LiftOccluded, hours on 2 cores (every step resumes or is skipped when
-# done): the oracle grid, a NeRF trained on mixed LiftOccluded data, vi-learn-22 with that NeRF, then
+# done): the visibility table, the oracle grid and a random policy's return, a NeRF trained on mixed
+# LiftOccluded data with its held-out evaluation and pictures, vi-learn-22 with that NeRF, then
 # Figure 1, the table and every run's metrics and config under results/cpu-occluded/.
 OCC_ENV := --task LiftOccluded --controller OSC_POSITION --hand-box true --horizon 200 --views front,22 --policy mixed
-cpu-occluded: setup
+OCC := results/cpu-occluded
+cpu-occluded: setup $(OCC)/visibility.json
 	$(VENV)/viewimag sweep --grid cpu-occluded --seeds 2 --workers 2 --threads 1
-	$(MAKE) runs/nerf-liftoccluded/nerf.pt
+	$(MAKE) $(OCC)/random_policy.json $(OCC)/nerf/eval.json $(OCC)/nerf/real_vs_imagined.png
 	$(VENV)/viewimag sweep --grid grids/cpu-occluded-nerf.yaml --seeds 2 --workers 2 --threads 1
 	for run in runs/cpu-occluded/*-vi-*/seed? runs/cpu-occluded-nerf/*/seed?; do \
 	  test -e $$run/choice_visibility.json || $(VENV)/viewimag visibility --run $$run --episodes 4 || exit 1; done
@@ -59,6 +61,20 @@ data/liftoccluded_eval.h5: | setup
 
 runs/nerf-liftoccluded/nerf.pt: data/liftoccluded.h5 data/liftoccluded_eval.h5
 	$(VENV)/viewimag train-nerf --data $< --eval-data data/liftoccluded_eval.h5 --out runs/nerf-liftoccluded --resume
+
+$(OCC)/visibility.json: | setup
+	$(VENV)/viewimag visibility --task LiftOccluded --controller OSC_POSITION --hand-box true --horizon 200 \
+		--episodes 10 --out $@
+
+$(OCC)/random_policy.json: | setup
+	$(VENV)/viewimag eval --run runs/cpu-occluded/liftoccluded-single-front-cpu/seed0 --policy random --episodes 20 --out $@
+
+$(OCC)/nerf/eval.json: runs/nerf-liftoccluded/nerf.pt
+	$(VENV)/viewimag eval-nerf --checkpoint $< --data data/liftoccluded_eval.h5 --out $@ --stride 10
+	install -m644 runs/nerf-liftoccluded/config.json runs/nerf-liftoccluded/metrics.jsonl $(@D)
+
+$(OCC)/nerf/real_vs_imagined.png: runs/nerf-liftoccluded/nerf.pt
+	$(VENV)/viewimag nerf-figure --checkpoint $< --data data/liftoccluded_eval.h5 --out $@
 
 test: setup lint
 	$(VENV)/python -m pytest -q

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Set up a fresh machine: Debian GL, allocator and browser (report tests) packages, a virtual environment in .venv,
-# torch 2.13.0 (CPU build) first so that nothing pulls a CUDA build, then viewimag itself.
+# torch 2.13.0 first (from pip's index, or TORCH_INDEX_URL, e.g. https://download.pytorch.org/whl/cpu for the
+# CPU build) so that no later requirement pulls another torch, then viewimag itself.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -26,7 +27,7 @@ fi
 "$PY" -c 'import sys; sys.exit(sys.version_info < (3, 11))' || { echo "setup: need Python >= 3.11 (got $("$PY" --version))" >&2; exit 1; }
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 pip=(.venv/bin/python -m pip install -q --disable-pip-version-check)
-.venv/bin/python -c 'import torch' 2>/dev/null || "${pip[@]}" torch==2.13.0
+.venv/bin/python -c 'import torch' 2>/dev/null || "${pip[@]}" torch==2.13.0 ${TORCH_INDEX_URL:+--index-url "$TORCH_INDEX_URL"}
 "${pip[@]}" -c constraints.txt -e '.[dev]' 2>&1 | grep -v "^WARNING: Location" || true
 .venv/bin/python -c 'import viewimag, robosuite, mujoco, h5py, torch' 2>/dev/null || { echo "setup: import check failed" >&2; exit 1; }
 touch .venv/.setup-done

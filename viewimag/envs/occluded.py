@@ -1,12 +1,13 @@
 """Occluded task variants: where the viewpoint decides.
 
-``LiftOccluded`` is Lift with two visual-only panels (no collision, not in any observation vector)
+``LiftOccluded`` is Lift with visual-only panels (no collision, not in any observation vector)
 and the cube placed anywhere on a wider patch of the table, on either side of a gap:
 
 - a *front wall* between the front camera and the table hides the cube from the front view
   (and from any low viewpoint on the front side);
 - a *divider* standing on the table along the x axis (y = 0) hides the cube from viewpoints on
-  the other side of it: the cube on the −y side is seen from the −y side only, and vice versa.
+  the other side of it: the cube on the −y side is seen from the −y side only, and vice versa;
+- with ``cross`` (the default), a second divider along the y axis (x = 0) does the same in x.
 
 So no fixed viewpoint sees the cube in every state, while in almost every state one candidate
 does, and which one depends on the state. Every size and place is a field of ``OcclusionConfig``

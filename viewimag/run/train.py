@@ -122,7 +122,7 @@ VI_VARIANTS = {f"vi-{mode}-{n}": (mode, str(n)) for mode in ("learn", "random") 
 CPU_VI_CHANGES = {"agent.viewpoint.value_states": 16}  # states per value-learning step 32 -> 16
 
 
-# The budget of the CPU grids (fig1-*-cpu, cpu-occluded): a smoke-scale comparison of 6,000 steps, 2,000
+# The budget of the CPU grid cpu-occluded (and, before the budget below, fig1-*-cpu): a smoke-scale comparison of 6,000 steps, 2,000
 # of them mixed prefill, that runs in 20-40 minutes on one core here with the oracle synthesizer (one
 # view in 0.024 s against the NeRF's 0.111 s). The paper trains for 1M steps.
 CPU_GRID_BUDGET = {"steps": 6000, "prefill": 2000, "model_warmup": 200, "test_every": 2000, "test_episodes": 2,
