@@ -122,9 +122,9 @@ VI_VARIANTS = {f"vi-{mode}-{n}": (mode, str(n)) for mode in ("learn", "random") 
 CPU_VI_CHANGES = {"agent.viewpoint.value_states": 16}  # states per value-learning step 32 -> 16
 
 
-# The budget of the CPU grid cpu-occluded (and, before the budget below, fig1-*-cpu): a smoke-scale comparison of 6,000 steps, 2,000
-# of them mixed prefill, that runs in 20-40 minutes on one core here with the oracle synthesizer (one
-# view in 0.024 s against the NeRF's 0.111 s). The paper trains for 1M steps.
+# The budget of the CPU grid cpu-occluded (fig1-*-cpu's too, before the one below): a smoke-scale
+# comparison of 6,000 steps, 2,000 of them mixed prefill, that runs in 20-40 minutes on one core here
+# with the oracle synthesizer (one view in 0.024 s against the NeRF's 0.111 s). The paper: 1M steps.
 CPU_GRID_BUDGET = {"steps": 6000, "prefill": 2000, "model_warmup": 200, "test_every": 2000, "test_episodes": 2,
                    "synthesis.name": "oracle"}
 # The Door grids of Figure 1 (12 runs, 2 seeds) at 6,000 steps took 175 min on 2 cores; time goes with
