@@ -108,5 +108,8 @@ def test_the_panels_share_one_return_axis(tmp_path):
     middle, right = fig.axes[:2]
     assert middle.get_ylim() == right.get_ylim()
     lo, hi = middle.get_ylim()
-    assert lo <= 1 and hi >= 100
+    assert lo <= 1 and hi >= 110
     assert middle.get_ylabel() == "test return" and right.get_ylabel() == ""
+    # the axis spans the seeds' returns (1..110) with a margin, not the 2-seed band (t = 12.7: up to 168)
+    half = stats.t.ppf(0.975, 1) * np.std([100, 110], ddof=1) / np.sqrt(2)
+    assert 105 + half > 160 and hi < 125 and lo > -15

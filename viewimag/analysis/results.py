@@ -66,12 +66,14 @@ def mean_band(runs: list[tuple]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def draw(sweeps: list[dict]):
-    """One panel per sweep: test return against environment steps, mean and 95% band over seeds; the
-    panels share their y axis, so that a return reads the same in each."""
+    """One panel per sweep: test return against environment steps, mean and 95% band over seeds, and
+    each seed as a thin line. The panels share their y axis, so that a return reads the same in each;
+    it spans the seeds' returns, so a wide band of few seeds (t = 12.7 for 2) is clipped, not the data."""
     plt = pyplot()
     fig, axes = plt.subplots(1, len(sweeps), figsize=(5.2 * len(sweeps), 3.8), squeeze=False, sharey=True)
     names = list(dict.fromkeys(name for sweep in sweeps for name in sweep["presets"]))
     colour = {name: f"C{i % 10}" for i, name in enumerate(names)}  # a run has one colour in every panel
+    seen: list[np.ndarray] = []
     for ax, sweep in zip(axes[0], sweeps, strict=True):
         for name in sweep["presets"]:
             runs = sweep["curves"].get(name)
@@ -80,11 +82,18 @@ def draw(sweeps: list[dict]):
             steps, mean, half = mean_band(runs)
             ax.plot(steps, mean, color=colour[name], label=f"{name} ({len(runs)} seeds)")
             ax.fill_between(steps, mean - half, mean + half, color=colour[name], alpha=0.2)
+            for seed_steps, returns, _ in runs:
+                ax.plot(seed_steps, returns, color=colour[name], lw=0.6, alpha=0.5)
+                seen.append(returns)
         ax.set_title(sweep["grid"], fontsize=10)
         ax.set_xlabel("environment steps")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     axes[0, 0].set_ylabel("test return")
+    if seen:
+        lo, hi = float(min(r.min() for r in seen)), float(max(r.max() for r in seen))
+        pad = 0.08 * max(hi - lo, 1.0)
+        axes[0, 0].set_ylim(lo - pad, hi + pad)
     fig.tight_layout()
     return fig
 
