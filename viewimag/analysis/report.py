@@ -50,20 +50,22 @@ def viewpoint_stats_figure(run: Path) -> str | None:
         return None
     names = [k.removeprefix("viewpoint/chosen/") for k in chosen[0] if k.startswith("viewpoint/chosen/")]
     frac = np.mean([[m[f"viewpoint/chosen/{n}"] for n in names] for m in chosen], 0)
-    plt = pyplot()
-    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 2.8))
+    ent = [(m["step"], m["viewpoint/policy_entropy"]) for m in metrics if "viewpoint/policy_entropy" in m]
+    plt = pyplot()  # the entropy panel only where a viewpoint policy learns (not vi-random)
+    fig, axes = plt.subplots(1, 2 if ent else 1, figsize=(9 if ent else 4.5, 2.8), squeeze=False)
+    a = axes[0, 0]
     a.bar(range(len(names)), frac)
     a.set_xticks(range(len(names)), names, rotation=90, fontsize=6)
     a.set_ylabel("fraction of steps")
     a.set_title("viewpoints chosen while training", fontsize=9)
-    ent = [(m["step"], m["viewpoint/policy_entropy"]) for m in metrics if "viewpoint/policy_entropy" in m]
     if ent:
+        b = axes[0, 1]
         s, e = np.array(ent).T
         b.plot(s, e)
         b.axhline(np.log(len(names)), color="gray", ls="--", label="uniform")
         b.legend(fontsize=7)
-    b.set_xlabel("environment steps")
-    b.set_title("viewpoint policy entropy (value-learning states)", fontsize=9)
+        b.set_xlabel("environment steps")
+        b.set_title("viewpoint policy entropy (value-learning states)", fontsize=9)
     fig.tight_layout()
     return _figure_uri(fig)
 
@@ -75,8 +77,8 @@ def build(sweep_dirs: list[str | Path], out: str | Path) -> Path:
     png, _ = res.figure([panel for s in sweeps for panel in res.panels(s)], out.parent / "figure1")
     results = res.table(sweeps)
     md, _ = res.write_table(results, out.parent / "results")
-    parts = ["<h2>Figure 1: test return</h2>", _img(_data_uri(png.read_bytes(), "image/png"),
-                                                    "test return, mean and 95% interval over seeds")]
+    caption = "test return: mean, 95% interval over seeds (clipped to the seeds' range), each seed thin"
+    parts = ["<h2>Figure 1: test return</h2>", _img(_data_uri(png.read_bytes(), "image/png"), caption)]
     parts.append("<h2>Results</h2><table><tr><th>run</th><th>seeds</th><th>env steps</th><th>final test return</th>"
                  "<th>best</th><th>success</th></tr>")
     for name, r in results["runs"].items():
