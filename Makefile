@@ -47,11 +47,16 @@ cpu-occluded: setup $(OCC)/visibility.json
 	$(VENV)/viewimag plot --runs runs/cpu-occluded runs/cpu-occluded-nerf --out results/cpu-occluded/figure1
 	scripts/keep-results.sh results/cpu-occluded runs/cpu-occluded runs/cpu-occluded-nerf
 
-# Issue 6: Figure 1 middle and right at the CPU budget of the fig1-door-cpu grid (about two hours here).
+# Issue 6: Figure 1 middle and right at the CPU budget of the fig1-door-cpu grid (about two hours here),
+# the saliency of single-front and vi-learn-22, and the HTML report ($(FIG1)/report.html).
+FIG1 := runs/fig1-door-cpu
 fig1-door-cpu: setup
 	$(VENV)/viewimag sweep --grid fig1-door-cpu --seeds 2 --workers 2 --threads 1
-	$(VENV)/viewimag plot --runs runs/fig1-door-cpu --out results/fig1-door-cpu/figure1
-	scripts/keep-results.sh results/fig1-door-cpu runs/fig1-door-cpu
+	$(VENV)/viewimag plot --runs $(FIG1) --out results/fig1-door-cpu/figure1
+	$(VENV)/viewimag saliency --run $(FIG1)/door-vi-learn-22-cpu/seed0 --baseline $(FIG1)/door-single-front-cpu/seed0
+	cp $(FIG1)/door-vi-learn-22-cpu/seed0/saliency.png results/fig1-door-cpu/saliency_vi-learn-22_vs_single-front_seed0.png
+	$(VENV)/viewimag report --runs $(FIG1)
+	scripts/keep-results.sh results/fig1-door-cpu $(FIG1)
 
 data/liftoccluded.h5: | setup
 	$(VENV)/viewimag collect $(OCC_ENV) --episodes 40 --out $@ --resume
