@@ -267,8 +267,8 @@ def cmd_saliency(args: argparse.Namespace) -> None:
             labels.append("imagined")
         maps = {m: saliency_maps(agent, prior, episode["images"][steps], episode["c2w"][steps], m)
                 for m in ("gradient", "occlusion")}
-        name = Path(run).resolve()
-        name = f"{name.parent.name}/{name.name}" if name.name.startswith("seed") else name.name  # <preset>/seed<k>
+        path = Path(run).resolve()
+        name = f"{path.parent.name}/{path.name}" if path.name.startswith("seed") else path.name  # <preset>/seed<k>
         panels.append({"name": name, "labels": labels, "steps": steps, "images": episode["images"][steps],
                        "maps": maps})
     out = args.out or Path(args.run) / "saliency.png"
