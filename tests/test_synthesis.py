@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from viewimag.analysis import nerf_eval
-from viewimag.envs.cameras import Viewpoint, intrinsics, pixel_rays, rays_through
+from viewimag.envs.cameras import Viewpoint, free_c2w, intrinsics, pixel_rays, rays_through
 from viewimag.envs.dataset import MultiViewDataset
 from viewimag.envs.tasks import EnvConfig
 from viewimag.errors import UserError
@@ -17,7 +17,7 @@ from viewimag.run.train_nerf import preset, train_nerf
 from viewimag.synthesis import Scene, Synthesizer, make_synthesizer
 from viewimag.synthesis.base import SynthesisConfig
 from viewimag.synthesis.metrics import psnr, ssim
-from viewimag.synthesis.nerf import NerfConfig, ViewNeRF, load_model, ray_box
+from viewimag.synthesis.nerf import Latent, NerfConfig, PixelEncoder, ViewNeRF, load_model, ray_box
 
 FREE = [Viewpoint("a", None, (-0.15, -0.2, 1.0), 1.5, 120.0, -30.0),
         Viewpoint("b", None, (-0.1, -0.2, 1.0), 1.4, 230.0, -50.0)]
@@ -130,6 +130,54 @@ def test_volume_rendering_integral_by_hand():
     color, trans = ViewNeRF._segment(t, sigma, rgb, torch.tensor([2.0]))
     assert float(trans) == pytest.approx(math.exp(-1.4), rel=1e-5)
     np.testing.assert_allclose(color[0].numpy(), (1 - math.exp(-1.4)) * np.array([0.2, 0.5, 0.9]), rtol=1e-5)
+
+
+def test_pixel_features_read_the_input_view_where_a_point_projects():
+    # Channel 0 of the feature map holds each pixel's column, channel 1 its row. A point placed at
+    # depth t on the ray through pixel (col, row) (rays_through, the inverse of the projection) must
+    # read back (col, row) and its camera depth; a second camera that has the point behind it is ignored.
+    model = ViewNeRF(NerfConfig(pixel_channels=2, plane_res=16, room_res=(8, 8, 4)), 64)
+    seeing = free_c2w((-0.1, -0.2, 1.0), 1.5, 180.0, -30.0)
+    away = free_c2w((-0.1, -0.2, 1.0), 1.5, 180.0, -30.0)
+    away[:3, 3] -= 3.0 * away[:3, 2]  # moved 3 m forward: the point is behind this camera
+    c2w = torch.tensor(np.stack([seeing, away]), dtype=torch.float32)[None]
+    K = torch.tensor(intrinsics(45, 64, 64), dtype=torch.float32).expand(1, 2, 3, 3)
+    rows, cols = torch.meshgrid(torch.arange(64.0), torch.arange(64.0), indexing="ij")
+    pixels = torch.stack([cols, rows]).expand(1, 2, 2, 64, 64)
+    latent = Latent(torch.zeros(1, 3, 8, 16, 16), pixels, torch.linalg.inv(c2w), K,
+                    torch.ones(1, 2, dtype=torch.bool), (64, 64))
+    col, row = torch.tensor([[10.0, 50.0, 31.0]]), torch.tensor([[40.0, 5.0, 20.0]])
+    o, d = rays_through(c2w[:, 0], K[:, 0], col + 0.5, row + 0.5)
+    t = torch.tensor([[1.2, 1.6, 2.0]])
+    feats = model.pixel_features(latent, o + d * t[..., None])
+    depth = t * (d @ -c2w[0, 0, :3, 2])
+    torch.testing.assert_close(feats, torch.stack([col, row, depth - 1.5], -1), atol=1e-3, rtol=0)
+
+
+def test_the_pixel_encoder_is_full_resolution_and_sees_far_context():
+    torch.manual_seed(0)
+    enc = PixelEncoder(8).double()
+    x = torch.rand(1, 3, 64, 64, dtype=torch.float64)
+    with torch.no_grad():
+        y = enc(x)
+        assert y.shape == (1, 8, 64, 64)
+        x[..., 0, 0] += 10.0  # one corner pixel reaches 40 pixels away in x and y, not the far corner
+        change = (enc(x) - y).abs().amax(1)[0]
+    assert change[40, 40] > 1e-9 and change[63, 63] == 0
+
+
+def test_absent_input_views_change_nothing():
+    # A batch padded with absent views (mask False, random pixels) encodes exactly as the views present.
+    torch.manual_seed(0)
+    model = ViewNeRF(NerfConfig(plane_res=16, room_res=(8, 8, 4), pixel_channels=4), 64).eval()
+    images = torch.randint(0, 255, (1, 3, 64, 64, 3), dtype=torch.uint8)
+    c2w = torch.tensor(np.stack([free_c2w((0, 0, 1), 1.5, a, -30) for a in (0, 90, 180)]), dtype=torch.float32)[None]
+    K = torch.tensor(intrinsics(45, 64, 64), dtype=torch.float32).expand(1, 3, 3, 3)
+    padded = model.encode(images, c2w, K, torch.tensor([[True, False, True]]))
+    present = model.encode(images[:, [0, 2]], c2w[:, [0, 2]], K[:, [0, 2]])
+    torch.testing.assert_close(padded.planes, present.planes)
+    x = torch.rand(1, 50, 3) * 0.4 + torch.tensor([-0.2, -0.2, 0.8])
+    torch.testing.assert_close(model.pixel_features(padded, x), model.pixel_features(present, x))
 
 
 def test_occupancy_skipping_changes_nothing_but_speed():

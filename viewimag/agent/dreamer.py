@@ -3,7 +3,6 @@ update, and acting from observations (real or imagined views) with an RSSM state
 
 from __future__ import annotations
 
-import contextlib
 import time
 from dataclasses import dataclass, field
 from typing import NamedTuple
@@ -16,6 +15,7 @@ from viewimag.agent.actor_critic import ActorCritic, BehaviorConfig
 from viewimag.agent.rssm import State
 from viewimag.agent.viewpoint import ViewpointConfig, ViewpointPolicy
 from viewimag.agent.world_model import WorldModel, WorldModelConfig
+from viewimag.device import autocast, resolve_device
 from viewimag.errors import UserError
 
 
@@ -33,19 +33,7 @@ class AgentConfig:
         if self.precision not in ("fp32", "bf16"):
             raise UserError(f"agent.precision={self.precision}: expected fp32 or bf16")
         self.viewpoint.validate()
-        resolve_device(self.device)
-
-
-def resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        device = torch.device(name)
-    except RuntimeError as e:
-        raise UserError(f"agent.device={name}: {e}") from None
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise UserError(f"agent.device={name}: CUDA is not available on this machine")
-    return device
+        resolve_device(self.device, "agent.device")
 
 
 class Carry(NamedTuple):
@@ -61,7 +49,7 @@ class Dreamer(nn.Module):
         super().__init__()
         cfg.validate()
         self.cfg, self.action_dim = cfg, action_dim
-        self.device = resolve_device(cfg.device)
+        self.device = resolve_device(cfg.device, "agent.device")
         self.wm = WorldModel(views, action_dim, cfg.model)
         self.ac = ActorCritic(self.wm.rssm.feat_dim, action_dim, cfg.behavior, cfg.adam_eps)
         self.model_opt = torch.optim.Adam(self.wm.parameters(), cfg.model.lr, eps=cfg.adam_eps)
@@ -78,9 +66,7 @@ class Dreamer(nn.Module):
         return opts
 
     def autocast(self):
-        if self.cfg.precision == "bf16":
-            return torch.autocast(self.device.type, dtype=torch.bfloat16)
-        return contextlib.nullcontext()
+        return autocast(self.device, self.cfg.precision)
 
     def to_device(self, batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
         return {k: torch.as_tensor(v, device=self.device) for k, v in batch.items()}

@@ -1,7 +1,8 @@
 """Synthesis benchmark: our NeRF renderer beside the textbook renderer of the same network.
 
 Prints milliseconds per 64×64 view for one view and for the 22 candidates of one state batched,
-PSNR against the true images of held-out states (from the real view alone), and peak memory.
+PSNR against the true images of held-out states (from the real view alone), and peak memory; our
+renderer in fp32 and under bf16 autocast.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ def main(args: argparse.Namespace) -> None:
     if not args.checkpoint or not args.data:
         raise UserError("bench nerf needs --checkpoint (nerf.pt) and --data (a held-out dataset)")
     synth = NerfSynthesizer(SynthesisConfig("nerf", args.checkpoint))
+    synth_bf16 = NerfSynthesizer(SynthesisConfig("nerf", args.checkpoint, {"precision": "bf16"}))
     model, size = synth.model, synth.meta.image_size
     with MultiViewDataset(args.data) as data:
         names = data.viewpoint_names
@@ -51,8 +53,11 @@ def main(args: argparse.Namespace) -> None:
         return Scene(torch.from_numpy(images[None, real:real + 1]), torch.from_numpy(c2w[None, real:real + 1]).float(),
                      torch.from_numpy(K[None, real:real + 1]).float())
 
-    def ours(state, views):
+    def ours(state, views, synth=synth):
         return synth.synthesize(scene(*state), views)[0].float() / 255
+
+    def ours_bf16(state, views):
+        return ours(state, views, synth_bf16)
 
     @torch.no_grad()
     def naive(state, views):
@@ -66,7 +71,7 @@ def main(args: argparse.Namespace) -> None:
         return out.view(len(views), size, size, 3).clamp(0, 1)
 
     rows = []
-    for name, render in (("ours", ours), ("naive 64+128", naive)):
+    for name, render in (("ours", ours), ("ours, bf16", ours_bf16), ("naive 64+128", naive)):
         render(states[0], vps[:1])  # warm up (and build the candidate set's cached rays)
         render(states[0], vps)
         _peak_reset()
@@ -79,7 +84,7 @@ def main(args: argparse.Namespace) -> None:
         all22 = 1000 * (time.perf_counter() - start) / len(states)
         true = torch.stack([torch.from_numpy(s[0][targets]).float() / 255 for s in states])
         rows.append((name, one, all22, psnr(torch.stack(preds), true), _peak_mib()))
-    (_, o1, o22, opsnr, _), (_, n1, n22, npsnr, _) = rows
+    (_, o1, o22, opsnr, _), (_, b1, b22, bpsnr, _), (_, n1, n22, npsnr, _) = rows
     print(f"\nNeRF synthesis, {size}x{size}, from the real view alone, {len(states)} held-out states")
     print(f"{'renderer':<14} {'ms (1 view)':>12} {'ms/view (22 batched)':>21} {'s (22 views)':>13} {'PSNR':>7} "
           f"{'peak RSS MiB':>13}")
@@ -89,3 +94,5 @@ def main(args: argparse.Namespace) -> None:
     print(f"\nspeed-up: {n1 / o1:.1f}x (1 view), {n22 / o22:.1f}x (22 views) (goal >= 5x); "
           f"PSNR {opsnr - npsnr:+.2f} dB "
           f"(goal >= 0); 22 views in {o22 / 1000:.2f} s (goal <= 1 s)")
+    print(f"bf16 autocast (synthesis.options.precision=bf16): {o22 / b22:.2f}x the fp32 speed for 22 views, "
+          f"PSNR {bpsnr - opsnr:+.3f} dB; 22 views in {b22 / 1000:.2f} s")

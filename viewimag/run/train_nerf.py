@@ -2,9 +2,9 @@
 
 Each sample is one time step: a random number of its views (1..max_input_views; the real view
 alone with probability ``real_only``, as at run time) goes through the encoder, and rays of other
-views of the same step are rendered and compared with the true pixels (photometric loss). Half
-of the rays are drawn where the image differs from that viewpoint's mean image: the arm and the
-door, which a blurry mean scene would get wrong.
+views of the same step are rendered and compared with the true pixels (photometric loss). Three
+quarters of the rays (``moving_rays``) are drawn where the image differs from that viewpoint's
+mean image: the arm and the door, which a blurry mean scene would get wrong.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from viewimag.device import autocast, resolve_device
 from viewimag.envs.cameras import rays_through
 from viewimag.envs.dataset import MultiViewDataset
 from viewimag.envs.tasks import ROOM, task_spec
@@ -30,17 +31,19 @@ from viewimag.synthesis.nerf import NerfCheckpoint, NerfConfig, ViewNeRF, full_i
 
 @dataclass
 class NerfTrainConfig:
-    iterations: int = 3500
+    iterations: int = 8000
     batch_states: int = 8
     target_views: int = 4
     rays_per_view: int = 96
     max_input_views: int = 3
     real_view: str = "front"  # the view the agent gets at run time
     real_only: float = 0.5  # probability that the real view alone is the input
-    moving_rays: float = 0.5  # fraction of rays drawn on moving pixels
+    moving_rays: float = 0.75  # fraction of rays drawn on moving pixels
     lr: float = 2e-3
     lr_final: float = 2e-4
     room_lr_scale: float = 50.0  # the room grid's learning rate relative to lr (grids learn fast)
+    precision: str = "bf16"  # bf16 autocast of the networks (1.4x here with AMX), compositing in fp32; or fp32
+    device: str = "auto"  # auto (CUDA when present), cpu, cuda, cuda:1 ...
     seed: int = 0
     log_every: int = 50
     image_every: int = 500
@@ -54,7 +57,7 @@ PRESETS = {
     # The paper-size model for a GPU: finer tri-planes, a wider MLP, more samples and rays.
     "paper-gpu": NerfTrainConfig(
         iterations=100_000, batch_states=32, target_views=8, rays_per_view=256, lr=5e-4, lr_final=5e-5,
-        model=NerfConfig(latent_dim=512, plane_res=64, plane_channels=32, hidden=128, workspace_samples=64,
+        model=NerfConfig(latent_dim=512, plane_res=64, plane_channels=32, hidden=256, workspace_samples=64,
                          room_samples=48, room_res=(192, 224, 112)),
     ),
 }
@@ -120,12 +123,13 @@ def _save(path: Path, blob: dict) -> None:
 def _image_grid(model: ViewNeRF, data: StepData, step: int, real: int, views: list[int]) -> np.ndarray:
     """Rows: true views, then views imagined from the real view alone. (H·2, W·len(views), 3) uint8."""
     H, W = data.images.shape[2:4]
+    dev = next(model.parameters()).device
     with torch.no_grad():
-        latent = model.encode(data.images[step, None, None, real], data.c2w[step, None, None, real],
-                              data.K[step, None, None, real])
-        o, d = full_image_rays(data.c2w[step, views], data.K[step, views], H, W)
+        latent = model.encode(data.images[step, None, None, real].to(dev), data.c2w[step, None, None, real].to(dev),
+                              data.K[step, None, None, real].to(dev))
+        o, d = full_image_rays(data.c2w[step, views].to(dev), data.K[step, views].to(dev), H, W)
         pred = model.render(latent, o.reshape(1, -1, 3), d.reshape(1, -1, 3))
-    pred = (pred.view(len(views), H, W, 3).clamp(0, 1) * 255).byte()
+    pred = (pred.view(len(views), H, W, 3).clamp(0, 1) * 255).byte().cpu()
     true = data.images[step, views]
     return torch.cat([torch.cat(list(true), 1), torch.cat(list(pred), 1)], 0).numpy()
 
@@ -152,8 +156,10 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
                 raise UserError(f"{eval_data}: its viewpoints differ from {data_path}'s")
             held = StepData(ev)
 
+    device = resolve_device(cfg.device)
+    autocast(device, cfg.precision)  # checks the setting before any work
     torch.manual_seed(cfg.seed)
-    model = ViewNeRF(cfg.model, meta.image_size)
+    model = ViewNeRF(cfg.model, meta.image_size).to(device)
     grid = [model.room, model.beyond]
     rest = [p for p in model.parameters() if all(p is not g for g in grid)]
     opt = torch.optim.Adam([{"params": rest, "scale": 1.0}, {"params": grid, "scale": cfg.room_lr_scale}], lr=cfg.lr)
@@ -161,8 +167,8 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
     start = 0
     out_dir.mkdir(parents=True, exist_ok=True)
     if ckpt_path.exists():
-        blob = torch.load(ckpt_path, weights_only=False)
-        if blob["train_config"] != dataclasses.asdict(cfg):
+        blob = torch.load(ckpt_path, map_location=device, weights_only=False)
+        if {**blob["train_config"], "device": cfg.device} != dataclasses.asdict(cfg):
             raise UserError(f"{ckpt_path}: was trained with another config; resume with the same settings")
         model.load_state_dict(blob["model"])
         opt.load_state_dict(blob["optimizer"])
@@ -190,9 +196,10 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
         lr = cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1 + math.cos(math.pi * frac))
         for group in opt.param_groups:
             group["lr"] = lr * group["scale"]
-        imgs, c2w, K, mask, o, d, rgb = _sample(steps, cfg, gen)
-        pred = model.render(model.encode(imgs, c2w, K, mask), o, d, jitter=True)
-        loss = torch.nn.functional.mse_loss(pred, rgb)
+        imgs, c2w, K, mask, o, d, rgb = (t.to(device) for t in _sample(steps, cfg, gen))
+        with autocast(device, cfg.precision):
+            pred = model.render(model.encode(imgs, c2w, K, mask), o, d, jitter=True)
+        loss = torch.nn.functional.mse_loss(pred.float(), rgb)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)

@@ -6,16 +6,18 @@ latent z per time step.
 
 Decoder f(z, x, d) → (c, σ): z is decoded once per time step into three axis-aligned feature
 planes over the workspace box (a tri-plane); a point's features are read from the planes, and
-(optionally, ``pixel_channels``) from the input views' feature maps where the point projects,
-and a small MLP with positional encodings of x and d gives colour and density. The static room (floor,
-walls, robot pedestal) is a learned dense grid that does not depend on z.
+(optionally, ``pixel_channels``) from the input views' full-resolution U-Net feature maps where
+the point projects, with its depth in that camera; a small MLP with positional encodings of x
+and d gives colour and density. The static room (floor, walls, robot pedestal) is a learned
+dense grid that does not depend on z.
 
 Rendering evaluates the volume-rendering integral C(r) = Σ T_i (1 − exp(−σ_i δ_i)) c_i with
 stratified samples clipped to the workspace box (where the MLP runs) plus stratified samples of
 the cheap room grid. Decoding z once and reusing it for every ray and every candidate viewpoint
-is what makes imagining all N candidates affordable. ``render_naive`` is the textbook renderer
-of the same network (64 coarse + 128 importance samples along the whole ray, the field evaluated
-at every one of them) that the speed benchmark compares against.
+is what makes imagining all N candidates affordable. Under bf16 autocast the networks run in
+bf16, the projection onto the input views and the compositing in fp32. ``render_naive`` is the
+textbook renderer of the same network (64 coarse + 128 importance samples along the whole ray,
+the field evaluated at every one of them) that the speed benchmark compares against.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from viewimag.device import autocast
 from viewimag.envs.cameras import Viewpoint, free_c2w, intrinsics, rays_through
 from viewimag.errors import UserError
 from viewimag.synthesis.base import Scene, Synthesizer, register
@@ -44,7 +47,7 @@ class NerfConfig:
     encoder_depth: int = 32
     plane_res: int = 32
     plane_channels: int = 16
-    hidden: int = 64
+    hidden: int = 128
     pos_freqs: int = 4
     dir_freqs: int = 2
     workspace_samples: int = 32
@@ -116,11 +119,10 @@ class Encoder(nn.Module):
 
     def forward(self, images: torch.Tensor, cams: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """images (B, V, 3, H, W) in [0, 1], cams (B, V, 16), mask (B, V) of views present → (B, latent)."""
-        B, V = images.shape[:2]
-        feats = self.cnn(images.flatten(0, 1) - 0.5)
-        e = self.fuse(torch.cat([feats, self.camera(cams.flatten(0, 1))], -1)).view(B, V, -1)
-        w = mask.to(e.dtype)[..., None]
-        return (e * w).sum(1) / w.sum(1).clamp(min=1.0)
+        feats = self.cnn(images[mask] - 0.5)  # the views present only
+        e = self.fuse(torch.cat([feats, self.camera(cams[mask])], -1))
+        pooled = e.new_zeros(*mask.shape, e.shape[-1]).index_put((mask,), e).sum(1)
+        return pooled / mask.sum(1, keepdim=True).clamp(min=1).to(e.dtype)
 
 
 class PlaneDecoder(nn.Module):
@@ -143,6 +145,31 @@ class PlaneDecoder(nn.Module):
         return self.up(x).view(-1, 3, self.channels, self.res, self.res)
 
 
+class PixelEncoder(nn.Module):
+    """A small U-Net: per-pixel features at full resolution, each with a receptive field of about
+    80 pixels (an arm link's depth is read from its context, not from a 3x3 patch)."""
+
+    def __init__(self, channels: int):
+        super().__init__()
+        widths = (16, 32, 64, 96, 128)  # 64, 32, 16, 8, 4 pixels
+        self.down = nn.ModuleList([nn.Conv2d(3, widths[0], 3, 1, 1)] +
+                                  [nn.Conv2d(a, b, 4, 2, 1) for a, b in zip(widths, widths[1:], strict=False)])
+        outs = (channels, *widths[1:-1])  # each up level's output width
+        self.up = nn.ModuleList([nn.Conv2d(widths[i] + (widths[i + 1] if i == len(outs) - 1 else outs[i + 1]),
+                                           outs[i], 3, 1, 1) for i in range(len(outs))])
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        skips = []
+        for conv in self.down:
+            x = F.relu(conv(x))
+            skips.append(x)
+        x = skips.pop()
+        for i in reversed(range(len(self.up))):
+            x = self.up[i](torch.cat([F.interpolate(x, scale_factor=2.0, mode="nearest"), skips[i]], 1))
+            x = F.relu(x) if i else x
+        return x
+
+
 class ViewNeRF(nn.Module):
     def __init__(self, cfg: NerfConfig, image_size: int):
         super().__init__()
@@ -150,9 +177,8 @@ class ViewNeRF(nn.Module):
         self.encoder = Encoder(cfg, image_size)
         self.planes = PlaneDecoder(cfg)
         c = cfg.pixel_channels
-        self.pixel_cnn = nn.Sequential(nn.Conv2d(3, c, 3, 1, 1), nn.ReLU(), nn.Conv2d(c, c, 4, 2, 1), nn.ReLU(),
-                                       nn.Conv2d(c, c, 3, 1, 1)) if c else None
-        in_dim = 3 * cfg.plane_channels + c + 3 * (1 + 2 * cfg.pos_freqs)
+        self.pixel_cnn = PixelEncoder(c) if c else None
+        in_dim = 3 * cfg.plane_channels + (c + 1 if c else 0) + 3 * (1 + 2 * cfg.pos_freqs)
         self.trunk = nn.Sequential(nn.Linear(in_dim, cfg.hidden), nn.ReLU(), nn.Linear(cfg.hidden, cfg.hidden),
                                    nn.ReLU())
         self.sigma = nn.Linear(cfg.hidden, 1)
@@ -168,8 +194,10 @@ class ViewNeRF(nn.Module):
 
     # -- fields -----------------------------------------------------------------------------
     def pixel_features(self, latent: Latent, x: torch.Tensor) -> torch.Tensor:
-        """(B, P, C'): the input views' features where x projects, averaged over the views that see it."""
-        xc = x[:, None] @ latent.w2c[..., :3, :3].transpose(-1, -2) + latent.w2c[..., None, :3, 3]  # (B, V, P, 3)
+        """(B, P, C' + 1): the input views' features where x projects, and x's depth in that camera
+        (metres − 1.5), averaged over the views that see it."""
+        with torch.autocast(x.device.type, enabled=False):  # pixel coordinates need fp32, not bf16
+            xc = x[:, None] @ latent.w2c[..., :3, :3].transpose(-1, -2) + latent.w2c[..., None, :3, 3]  # (B, V, P, 3)
         depth = -xc[..., 2]
         K, (H, W) = latent.K, latent.size
         u = K[..., 0, 0, None] * xc[..., 0] / depth.clamp(min=1e-4) + K[..., 0, 2, None]
@@ -179,6 +207,7 @@ class ViewNeRF(nn.Module):
         B, V = latent.pixels.shape[:2]
         f = F.grid_sample(latent.pixels.flatten(0, 1), grid.flatten(0, 1)[:, None], align_corners=False)
         f = f[:, :, 0].view(B, V, -1, x.shape[1]).permute(0, 1, 3, 2)  # (B, V, P, C')
+        f = torch.cat([f, depth[..., None] - 1.5], -1)
         w = seen[..., None].to(f.dtype)
         return (f * w).sum(1) / w.sum(1).clamp(min=1.0)
 
@@ -192,8 +221,8 @@ class ViewNeRF(nn.Module):
         if latent.pixels is not None:
             feats.append(self.pixel_features(latent, x))
         h = self.trunk(torch.cat([*feats, positional_encoding(u, self.cfg.pos_freqs)], -1))
-        sigma = F.softplus(self.sigma(h)[..., 0] - 1.0) * inside
-        rgb = torch.sigmoid(self.color(torch.cat([h, positional_encoding(d, self.cfg.dir_freqs)], -1)))
+        sigma = F.softplus(self.sigma(h)[..., 0].float() - 1.0) * inside  # compositing runs in fp32
+        rgb = torch.sigmoid(self.color(torch.cat([h, positional_encoding(d, self.cfg.dir_freqs)], -1)).float())
         return sigma, rgb
 
     def room_field(self, x: torch.Tensor):
@@ -218,8 +247,8 @@ class ViewNeRF(nn.Module):
         z = self.encoder(imgs, camera_features(c2w, K, H, W), mask)
         pixels = None
         if self.pixel_cnn is not None:
-            pixels = self.pixel_cnn(imgs.flatten(0, 1) - 0.5)
-            pixels = pixels.view(B, V, *pixels.shape[1:])
+            present = self.pixel_cnn(imgs[mask] - 0.5)
+            pixels = present.new_zeros(B, V, *present.shape[1:]).index_put((mask,), present)
         return Latent(self.planes(z), pixels, torch.linalg.inv(c2w), K, mask, (H, W))
 
     # -- rendering ---------------------------------------------------------------------------
@@ -406,6 +435,8 @@ class NerfSynthesizer(Synthesizer):
         self._known = {v.name: (c, k) for v, c, k in zip(self.meta.viewpoints, self.meta.c2w, self.meta.K,
                                                        strict=True)}
         self.chunk = int(config.options.get("chunk", 16384))  # rays per forward pass
+        self.precision = str(config.options.get("precision", "fp32"))  # bf16: autocast the networks
+        autocast(self.device, self.precision)  # checks the option
         self._rays: dict[tuple[Viewpoint, ...], tuple] = {}  # target set → rays and their room segments
 
     def check(self, task: str, targets: list[Viewpoint]) -> None:
@@ -454,16 +485,18 @@ class NerfSynthesizer(Synthesizer):
         size = self.meta.image_size
         if tuple(scene.images.shape[2:4]) != (size, size):
             raise ValueError(f"the NeRF was trained on {size}x{size} images, got {tuple(scene.images.shape[2:4])}")
-        latent = self.model.encode(scene.images.to(self.device), scene.c2w.to(self.device), scene.K.to(self.device))
         o, d, room = self.rays(targets)
-        B, N = latent.planes.shape[0], len(targets)
-        occ = self.model.occupancy(latent)
         out = []
-        for i in range(0, o.shape[1], self.chunk):
-            c = slice(i, i + self.chunk)
-            segs = {k: v[:, c].expand(B, *v[:, c].shape[1:]) for k, v in room.items()}
-            out.append(self.model.render(latent, o[:, c].expand(B, -1, -1), d[:, c].expand(B, -1, -1),
-                                         occupancy=occ, room=segs))
+        with autocast(self.device, self.precision):
+            latent = self.model.encode(scene.images.to(self.device), scene.c2w.to(self.device),
+                                       scene.K.to(self.device))
+            B, N = latent.planes.shape[0], len(targets)
+            occ = self.model.occupancy(latent)
+            for i in range(0, o.shape[1], self.chunk):
+                c = slice(i, i + self.chunk)
+                segs = {k: v[:, c].expand(B, *v[:, c].shape[1:]) for k, v in room.items()}
+                out.append(self.model.render(latent, o[:, c].expand(B, -1, -1), d[:, c].expand(B, -1, -1),
+                                             occupancy=occ, room=segs))
         return (torch.cat(out, 1).view(B, N, size, size, 3).clamp(0, 1) * 255 + 0.5).to(torch.uint8)
 
     def rays(self, targets: list[Viewpoint]):
