@@ -228,11 +228,28 @@ def test_nerf_learns_and_checkpoints(small_data, tmp_path):
         assert imagined.shape == (2, 3, 64, 64, 3)
         true = torch.from_numpy(g["images"][:2]).float() / 255
         assert psnr(imagined.float() / 255, true) > psnr(torch.full_like(true, 0.5), true) + 3
+        # bf16 autocast (the default) changes the image by rounding only: compositing runs in fp32.
+        fp32 = make_synthesizer(SynthesisConfig("nerf", str(out / "nerf.pt"), {"precision": "fp32"}))
+        assert (fp32.synthesize(scene, data.viewpoints).float() - imagined.float()).abs().mean() < 2.0
     with pytest.warns(UserWarning, match="outside the range the NeRF was trained on"):
         synth.synthesize(scene, [Viewpoint("far", None, (-0.1, -0.2, 1.0), 3.0, 100.0, 20.0)])
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         synth.synthesize(scene, FREE[:1])
+
+
+def test_bad_training_settings_fail_before_any_work(small_data, tmp_path):
+    cfg = tiny_config(5)
+    cfg.precision = "fp16"
+    with pytest.raises(UserError, match="precision=fp16: expected fp32 or bf16"):
+        train_nerf(str(small_data), str(tmp_path / "run"), cfg)
+    cfg = tiny_config(5)
+    cfg.device = "tpu"
+    with pytest.raises(UserError, match="device=tpu"):
+        train_nerf(str(small_data), str(tmp_path / "run"), cfg)
+    assert not (tmp_path / "run").exists()
+    with pytest.raises(UserError, match="precision=fp8"):
+        make_synthesizer(SynthesisConfig("nerf", "unused.pt", {"precision": "fp8"}))
 
 
 def test_interrupted_training_resumes(small_data, tmp_path):
@@ -248,6 +265,7 @@ def test_interrupted_training_resumes(small_data, tmp_path):
     with pytest.raises(UserError, match="another config"):
         train_nerf(str(small_data), str(out), other, resume=True)
     logs = []
+    cfg.device = "cpu"  # the device may change on resume (auto before)
     train_nerf(str(small_data), str(out), cfg, resume=True, log=logs.append)
     assert "resuming at iteration 20" in logs[0]
 

@@ -2,7 +2,7 @@
 
 Prints milliseconds per 64×64 view for one view and for the 22 candidates of one state batched,
 PSNR against the true images of held-out states (from the real view alone), and peak memory; our
-renderer in fp32 and under bf16 autocast.
+renderer in fp32 and under bf16 autocast (the default), the naive one in fp32.
 """
 
 from __future__ import annotations
@@ -34,8 +34,8 @@ def _peak_mib() -> float:
 def main(args: argparse.Namespace) -> None:
     if not args.checkpoint or not args.data:
         raise UserError("bench nerf needs --checkpoint (nerf.pt) and --data (a held-out dataset)")
-    synth = NerfSynthesizer(SynthesisConfig("nerf", args.checkpoint))
-    synth_bf16 = NerfSynthesizer(SynthesisConfig("nerf", args.checkpoint, {"precision": "bf16"}))
+    synth = NerfSynthesizer(SynthesisConfig("nerf", args.checkpoint, {"precision": "fp32"}))
+    synth_bf16 = NerfSynthesizer(SynthesisConfig("nerf", args.checkpoint))  # the default: bf16 autocast
     model, size = synth.model, synth.meta.image_size
     with MultiViewDataset(args.data) as data:
         names = data.viewpoint_names
@@ -71,7 +71,7 @@ def main(args: argparse.Namespace) -> None:
         return out.view(len(views), size, size, 3).clamp(0, 1)
 
     rows = []
-    for name, render in (("ours", ours), ("ours, bf16", ours_bf16), ("naive 64+128", naive)):
+    for name, render in (("ours, fp32", ours), ("ours, bf16", ours_bf16), ("naive, fp32", naive)):
         render(states[0], vps[:1])  # warm up (and build the candidate set's cached rays)
         render(states[0], vps)
         _peak_reset()
@@ -91,8 +91,8 @@ def main(args: argparse.Namespace) -> None:
     for name, one, all22, p, mem in rows:
         per_view = all22 / len(vps)
         print(f"{name:<14} {one:>12.1f} {per_view:>21.1f} {all22 / 1000:>13.2f} {p:>7.2f} {mem:>13.0f}")
-    print(f"\nspeed-up: {n1 / o1:.1f}x (1 view), {n22 / o22:.1f}x (22 views) (goal >= 5x); "
-          f"PSNR {opsnr - npsnr:+.2f} dB "
-          f"(goal >= 0); 22 views in {o22 / 1000:.2f} s (goal <= 1 s)")
-    print(f"bf16 autocast (synthesis.options.precision=bf16): {o22 / b22:.2f}x the fp32 speed for 22 views, "
-          f"PSNR {bpsnr - opsnr:+.3f} dB; 22 views in {b22 / 1000:.2f} s")
+    print(f"\nspeed-up of the renderer (both fp32): {n1 / o1:.1f}x (1 view), {n22 / o22:.1f}x (22 views) "
+          f"(goal >= 5x); PSNR {opsnr - npsnr:+.2f} dB (goal >= 0)")
+    print(f"bf16 autocast (the default; synthesis.options.precision=fp32 turns it off): {o22 / b22:.2f}x the fp32 "
+          f"speed, PSNR {bpsnr - opsnr:+.3f} dB; 22 views in {b22 / 1000:.2f} s (goal <= 1 s), "
+          f"{o22 / 1000:.2f} s in fp32")

@@ -136,6 +136,8 @@ def _image_grid(model: ViewNeRF, data: StepData, step: int, real: int, views: li
 
 def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = False, eval_data: str | None = None,
                log=print) -> Path:
+    device = resolve_device(cfg.device)
+    autocast(device, cfg.precision)  # checks the setting before any work
     out_dir = Path(out)
     ckpt_path, final_path = out_dir / "checkpoint.pt", out_dir / "nerf.pt"
     if final_path.exists():
@@ -156,8 +158,6 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
                 raise UserError(f"{eval_data}: its viewpoints differ from {data_path}'s")
             held = StepData(ev)
 
-    device = resolve_device(cfg.device)
-    autocast(device, cfg.precision)  # checks the setting before any work
     torch.manual_seed(cfg.seed)
     model = ViewNeRF(cfg.model, meta.image_size).to(device)
     grid = [model.room, model.beyond]

@@ -431,12 +431,12 @@ class NerfSynthesizer(Synthesizer):
         super().__init__(config, device)
         if not config.checkpoint:
             raise UserError("the nerf synthesizer needs a checkpoint (synthesis.checkpoint=PATH)")
+        self.precision = str(config.options.get("precision", "bf16"))  # fp32 for CPUs without bf16 units
+        autocast(self.device, self.precision)  # checks the option
         self.model, self.meta = load_model(config.checkpoint, self.device)
         self._known = {v.name: (c, k) for v, c, k in zip(self.meta.viewpoints, self.meta.c2w, self.meta.K,
                                                        strict=True)}
         self.chunk = int(config.options.get("chunk", 16384))  # rays per forward pass
-        self.precision = str(config.options.get("precision", "fp32"))  # bf16: autocast the networks
-        autocast(self.device, self.precision)  # checks the option
         self._rays: dict[tuple[Viewpoint, ...], tuple] = {}  # target set → rays and their room segments
 
     def check(self, task: str, targets: list[Viewpoint]) -> None:
