@@ -281,5 +281,5 @@ def test_bad_checkpoints(small_data, tmp_path):
     blob = torch.load(out / "nerf.pt", weights_only=False)
     blob["meta"]["config"]["hidden"] = 48
     torch.save(blob, tmp_path / "other.pt")
-    with pytest.raises(UserError, match="weights do not fit this architecture"):
+    with pytest.raises(UserError, match=r"weights do not fit this architecture \(size mismatch for .*retrained"):
         load_model(tmp_path / "other.pt")

@@ -417,8 +417,10 @@ def load_model(path: str | Path, device: torch.device | str = "cpu") -> tuple[Vi
     try:
         model.load_state_dict(blob["model"])
     except RuntimeError as e:
-        first = str(e).strip().splitlines()
-        raise UserError(f"{path}: weights do not fit this architecture ({first[0] if first else e})") from None
+        detail = next((line.strip() for line in str(e).splitlines()[1:] if line.strip()), str(e))
+        detail = detail if len(detail) <= 160 else detail[:157] + "..."
+        raise UserError(f"{path}: weights do not fit this architecture ({detail}); a NeRF trained by another "
+                        "version of viewimag must be retrained") from None
     model.eval()
     return model, meta
 
