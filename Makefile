@@ -10,7 +10,7 @@ setup: .venv/.setup-done
 .venv/.setup-done: scripts/setup.sh pyproject.toml constraints.txt
 	bash scripts/setup.sh
 
-# The main job at a small built-in default on Lift (about 10 minutes on two cores): collect a
+# The main job at a small built-in default on Lift (about 30 minutes on two cores): collect a
 # multi-view dataset, train a small NeRF, train vi-learn-3 briefly, write the pictures to demo/.
 DEMO_ENV := --task Lift --views front,3 --horizon 100
 demo: setup $(DEMO)/vi/returns.png
