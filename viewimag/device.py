@@ -20,8 +20,13 @@ def resolve_device(name: str, key: str = "device") -> torch.device:
     return device
 
 
+def check_precision(precision: str, key: str = "precision") -> str:
+    if precision not in ("fp32", "bf16"):
+        raise UserError(f"{key}={precision}: expected fp32 or bf16")
+    return precision
+
+
 def autocast(device: torch.device, precision: str):
     """bf16 autocast for ``precision == "bf16"`` (CPUs with AMX and CUDA GPUs gain from it), else a no-op."""
-    if precision not in ("fp32", "bf16"):
-        raise UserError(f"precision={precision}: expected fp32 or bf16")
+    check_precision(precision)
     return torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16")

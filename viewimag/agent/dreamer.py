@@ -15,8 +15,7 @@ from viewimag.agent.actor_critic import ActorCritic, BehaviorConfig
 from viewimag.agent.rssm import State
 from viewimag.agent.viewpoint import ViewpointConfig, ViewpointPolicy
 from viewimag.agent.world_model import WorldModel, WorldModelConfig
-from viewimag.device import autocast, resolve_device
-from viewimag.errors import UserError
+from viewimag.device import autocast, check_precision, resolve_device
 
 
 @dataclass
@@ -30,8 +29,7 @@ class AgentConfig:
     device: str = "auto"  # auto (CUDA when present), cpu, cuda, cuda:1 ...
 
     def validate(self) -> None:
-        if self.precision not in ("fp32", "bf16"):
-            raise UserError(f"agent.precision={self.precision}: expected fp32 or bf16")
+        check_precision(self.precision, "agent.precision")
         self.viewpoint.validate()
         resolve_device(self.device, "agent.device")
 

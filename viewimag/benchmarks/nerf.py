@@ -53,11 +53,8 @@ def main(args: argparse.Namespace) -> None:
         return Scene(torch.from_numpy(images[None, real:real + 1]), torch.from_numpy(c2w[None, real:real + 1]).float(),
                      torch.from_numpy(K[None, real:real + 1]).float())
 
-    def ours(state, views, synth=synth):
-        return synth.synthesize(scene(*state), views)[0].float() / 255
-
-    def ours_bf16(state, views):
-        return ours(state, views, synth_bf16)
+    def ours(synth):
+        return lambda state, views: synth.synthesize(scene(*state), views)[0].float() / 255
 
     @torch.no_grad()
     def naive(state, views):
@@ -71,7 +68,7 @@ def main(args: argparse.Namespace) -> None:
         return out.view(len(views), size, size, 3).clamp(0, 1)
 
     rows = []
-    for name, render in (("ours, fp32", ours), ("ours, bf16", ours_bf16), ("naive, fp32", naive)):
+    for name, render in (("ours, fp32", ours(synth)), ("ours, bf16", ours(synth_bf16)), ("naive, fp32", naive)):
         render(states[0], vps[:1])  # warm up (and build the candidate set's cached rays)
         render(states[0], vps)
         _peak_reset()

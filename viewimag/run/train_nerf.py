@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from viewimag.device import autocast, resolve_device
+from viewimag.device import autocast, check_precision, resolve_device
 from viewimag.envs.cameras import rays_through
 from viewimag.envs.dataset import MultiViewDataset
 from viewimag.envs.tasks import ROOM, task_spec
@@ -136,8 +136,8 @@ def _image_grid(model: ViewNeRF, data: StepData, step: int, real: int, views: li
 
 def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = False, eval_data: str | None = None,
                log=print) -> Path:
-    device = resolve_device(cfg.device)
-    autocast(device, cfg.precision)  # checks the setting before any work
+    device = resolve_device(cfg.device)  # both settings are checked before any work
+    check_precision(cfg.precision)
     out_dir = Path(out)
     ckpt_path, final_path = out_dir / "checkpoint.pt", out_dir / "nerf.pt"
     if final_path.exists():

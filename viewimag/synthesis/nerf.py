@@ -33,7 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from viewimag.device import autocast
+from viewimag.device import autocast, check_precision
 from viewimag.envs.cameras import Viewpoint, free_c2w, intrinsics, rays_through
 from viewimag.errors import UserError
 from viewimag.synthesis.base import Scene, Synthesizer, register
@@ -87,6 +87,12 @@ def stratified(near: torch.Tensor, far: torch.Tensor, n: int, jitter: bool) -> t
     return near[..., None] + (far - near)[..., None] * u
 
 
+def scatter_views(present: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Per-view outputs computed on the views present (``x[mask]``) back to (B, V, …), zero elsewhere:
+    the networks never run on padding."""
+    return present.new_zeros(*mask.shape, *present.shape[1:]).index_put((mask,), present)
+
+
 class Latent(NamedTuple):
     """One step's encoding: the tri-plane decoded from z, and the input views' pixel features."""
 
@@ -119,10 +125,8 @@ class Encoder(nn.Module):
 
     def forward(self, images: torch.Tensor, cams: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """images (B, V, 3, H, W) in [0, 1], cams (B, V, 16), mask (B, V) of views present → (B, latent)."""
-        feats = self.cnn(images[mask] - 0.5)  # the views present only
-        e = self.fuse(torch.cat([feats, self.camera(cams[mask])], -1))
-        pooled = e.new_zeros(*mask.shape, e.shape[-1]).index_put((mask,), e).sum(1)
-        return pooled / mask.sum(1, keepdim=True).clamp(min=1).to(e.dtype)
+        e = self.fuse(torch.cat([self.cnn(images[mask] - 0.5), self.camera(cams[mask])], -1))
+        return scatter_views(e, mask).sum(1) / mask.sum(1, keepdim=True).clamp(min=1).to(e.dtype)
 
 
 class PlaneDecoder(nn.Module):
@@ -240,15 +244,14 @@ class ViewNeRF(nn.Module):
         """uint8 or float images (B, V, H, W, 3) with their cameras → the steps' :class:`Latent`."""
         imgs = images.permute(0, 1, 4, 2, 3)
         imgs = imgs.float() / 255.0 if imgs.dtype == torch.uint8 else imgs
-        B, V, _, H, W = imgs.shape
+        H, W = imgs.shape[-2:]
         if mask is None:
             mask = torch.ones(images.shape[:2], dtype=torch.bool, device=images.device)
         c2w, K = c2w.float(), K.float()
         z = self.encoder(imgs, camera_features(c2w, K, H, W), mask)
         pixels = None
         if self.pixel_cnn is not None:
-            present = self.pixel_cnn(imgs[mask] - 0.5)
-            pixels = present.new_zeros(B, V, *present.shape[1:]).index_put((mask,), present)
+            pixels = scatter_views(self.pixel_cnn(imgs[mask] - 0.5), mask)
         return Latent(self.planes(z), pixels, torch.linalg.inv(c2w), K, mask, (H, W))
 
     # -- rendering ---------------------------------------------------------------------------
@@ -433,8 +436,8 @@ class NerfSynthesizer(Synthesizer):
         super().__init__(config, device)
         if not config.checkpoint:
             raise UserError("the nerf synthesizer needs a checkpoint (synthesis.checkpoint=PATH)")
-        self.precision = str(config.options.get("precision", "bf16"))  # fp32 for CPUs without bf16 units
-        autocast(self.device, self.precision)  # checks the option
+        # fp32 for CPUs without bf16 units
+        self.precision = check_precision(str(config.options.get("precision", "bf16")), "synthesis.options.precision")
         self.model, self.meta = load_model(config.checkpoint, self.device)
         self._known = {v.name: (c, k) for v, c, k in zip(self.meta.viewpoints, self.meta.c2w, self.meta.K,
                                                        strict=True)}
