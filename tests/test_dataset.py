@@ -1,5 +1,6 @@
 """The multi-view dataset: the file contract, exact re-rendering, validation, interruption and resume."""
 
+import json
 import os
 import shutil
 import signal
@@ -153,6 +154,24 @@ def test_resume_adds_episodes_to_a_finished_file(tmp_path, views_file, dataset):
         assert len(grown) == 3
         np.testing.assert_array_equal(grown.episode(1).images, orig.episode(1).images)
     assert os.listdir(tmp_path) == ["grow.h5"]
+
+
+def test_resume_of_a_file_collected_before_settings_were_added(tmp_path, views_file, dataset):
+    """A file written before an env setting existed was collected at that setting's default: it can
+    grow at the default, not with the setting changed."""
+    out = tmp_path / "old.h5"
+    shutil.copy(dataset, out)
+    with h5py.File(out, "a") as f:
+        old = json.loads(f.attrs["env_config"])
+        del old["hand_box"], old["door_occlusion"]
+        f.attrs["env_config"] = json.dumps(old)
+    with pytest.raises(UserError, match="env_config="):
+        collect(env_config(views_file, hand_box=True), CollectConfig(str(out), episodes=3, workers=1, seed=7,
+                                                                      resume=True), log=lambda _: None)
+    collect(env_config(views_file), CollectConfig(str(out), episodes=3, workers=1, seed=7, resume=True),
+            log=lambda _: None)
+    with MultiViewDataset(out) as grown:
+        assert len(grown) == 3
 
 
 def test_workers_die_with_a_killed_collection(tmp_path, views_file):

@@ -129,6 +129,8 @@ def _done_episodes(path: Path, expected: dict) -> set[int]:
             attrs = ds.read_attrs(f)
             for key, value in json.loads(json.dumps(expected)).items():
                 have = attrs.get(key)
+                if key == "env_config" and isinstance(have, dict):  # settings added since then had their defaults
+                    have = {**json.loads(json.dumps(asdict(EnvConfig()))), **have}
                 if have != value:
                     raise UserError(f"{path}: was collected with {key}={have!r}, this run has {value!r}; "
                                     "use the same settings to resume, or another --out")
