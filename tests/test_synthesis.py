@@ -13,7 +13,7 @@ from viewimag.envs.dataset import MultiViewDataset
 from viewimag.envs.tasks import EnvConfig
 from viewimag.errors import UserError
 from viewimag.run.collect import CollectConfig, collect
-from viewimag.run.train_nerf import preset, train_nerf
+from viewimag.run.train_nerf import StepData, preset, train_nerf
 from viewimag.synthesis import Scene, Synthesizer, make_synthesizer
 from viewimag.synthesis.base import SynthesisConfig
 from viewimag.synthesis.metrics import psnr, ssim
@@ -101,6 +101,18 @@ def test_eval_table_against_exact_and_trivial_synthesizers(small_data):
         in nerf_eval.table(mirror)
     still = {"viewpoints": {"b": dict(mirror["viewpoints"]["a"], psnr_moving=None, mean_psnr_moving=None)}}
     assert nerf_eval.table(still).splitlines()[-1] == "nothing moves in 1 viewpoint(s), left out of the gain: b"
+
+
+def test_training_data_in_memory(small_data):
+    """Every step of every episode, its cameras per view, and the per-viewpoint mean image (summed
+    episode by episode) equal to the mean over all images computed at once."""
+    with MultiViewDataset(small_data) as data:
+        steps = StepData(data)
+        images = np.concatenate([data.group(e)["images"][()] for e in range(len(data))])
+        c2w = data.episode(1).c2w
+    np.testing.assert_array_equal(steps.images.numpy(), images)
+    np.testing.assert_allclose(steps.c2w[-1].numpy(), c2w, atol=1e-6)
+    np.testing.assert_allclose(steps.mean.numpy(), images.astype(np.float64).mean(0), atol=1e-4)
 
 
 def test_torch_rays_match_numpy_rays():

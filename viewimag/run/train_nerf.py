@@ -74,16 +74,18 @@ class StepData:
 
     def __init__(self, data: MultiViewDataset):
         images, c2w, K = [], [], []
+        total = 0.0
         for i in range(len(data)):
             g = data.group(i)
             images.append(g["images"][()])
+            total = total + images[-1].sum(0, dtype=np.float64)  # the mean without a float copy of every image
             c2w.append(np.broadcast_to(g["c2w"][()], (len(images[-1]), *g["c2w"].shape)))
             K.append(np.broadcast_to(g["intrinsics"][()], (len(images[-1]), *g["intrinsics"].shape)))
         self.images = torch.from_numpy(np.concatenate(images))
         self.c2w = torch.from_numpy(np.concatenate(c2w)).float()
         self.K = torch.from_numpy(np.concatenate(K)).float()
         self.names = data.viewpoint_names
-        self.mean = self.images.float().mean(0)  # (V, H, W, 3) per-viewpoint mean image
+        self.mean = torch.from_numpy(total / len(self.images)).float()  # (V, H, W, 3) per-viewpoint mean image
 
 
 def _sample(data: StepData, cfg: NerfTrainConfig, gen: torch.Generator):
