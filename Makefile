@@ -3,7 +3,7 @@
 VENV := .venv/bin
 DEMO := demo
 
-.PHONY: setup demo test test-all bench lint clean cpu-occluded fig1-door-cpu
+.PHONY: setup demo test test-all bench lint clean cpu-occluded fig1-door-cpu nerf-door-cpu
 
 setup: .venv/.setup-done
 
@@ -57,6 +57,33 @@ fig1-door-cpu: setup
 	cp $(FIG1)/door-vi-learn-22-cpu/seed0/saliency.png results/fig1-door-cpu/saliency_vi-learn-22_vs_single-front_seed0.png
 	$(VENV)/viewimag report --runs $(FIG1)
 	scripts/keep-results.sh results/fig1-door-cpu $(FIG1)
+
+# Issue 3's protocol on Door (about 45 min of collection and an hour of training on two cores; every
+# step resumes or is skipped when done): 40 random-policy episodes, the cpu-preset NeRF, its held-out
+# evaluation from the front view, Figure 2 (left) and the renderer benchmark, under results/nerf-door-cpu/.
+DOOR_ENV := --task Door --views front,22
+NERF := results/nerf-door-cpu
+nerf-door-cpu: $(NERF)/eval.json $(NERF)/fig2_left.png
+	$(VENV)/viewimag bench nerf --checkpoint runs/nerf-door40/nerf.pt --data data/door_eval.h5 > $(NERF)/bench.txt
+	cat $(NERF)/bench.txt
+
+data/door_train40.h5: | setup
+	$(VENV)/viewimag collect $(DOOR_ENV) --episodes 40 --out $@ --resume
+
+data/door_eval.h5: | setup
+	$(VENV)/viewimag collect $(DOOR_ENV) --episodes 3 --seed 1000 --out $@ --resume
+
+runs/nerf-door40/nerf.pt: data/door_train40.h5 data/door_eval.h5
+	$(VENV)/viewimag train-nerf --data $< --eval-data data/door_eval.h5 --out runs/nerf-door40 --preset cpu --resume
+
+$(NERF)/eval.json: runs/nerf-door40/nerf.pt
+	mkdir -p $(@D)
+	$(VENV)/viewimag eval-nerf --checkpoint $< --data data/door_eval.h5 --out $@ --stride 10 > $(NERF)/eval.txt
+	cat $(NERF)/eval.txt
+	install -m644 runs/nerf-door40/config.json runs/nerf-door40/metrics.jsonl $(@D)
+
+$(NERF)/fig2_left.png: runs/nerf-door40/nerf.pt
+	$(VENV)/viewimag nerf-figure --checkpoint $< --data data/door_eval.h5 --out $@
 
 data/liftoccluded.h5: | setup
 	$(VENV)/viewimag collect $(OCC_ENV) --episodes 40 --out $@ --resume
