@@ -144,19 +144,6 @@ def test_volume_rendering_integral_by_hand():
     np.testing.assert_allclose(color[0].numpy(), (1 - math.exp(-1.4)) * np.array([0.2, 0.5, 0.9]), rtol=1e-5)
 
 
-def test_room_total_variation_by_hand():
-    """A ramp of slope a along x: every x-neighbour differs by a, y- and z-neighbours not at all."""
-    model = ViewNeRF(NerfConfig(room_res=(5, 4, 3)), 64)
-    with torch.no_grad():
-        model.room.copy_((0.3 * torch.arange(5.0)).expand_as(model.room))
-    assert model.room_tv().item() == pytest.approx(0.09)
-    with torch.no_grad():
-        model.room[0, 1, 2, 3, 4] += 1.0  # a corner cell of one channel: one difference per axis changes
-    # differences per axis (channels x z x y x x, one fewer along that axis): x 192, y 180, z 160
-    expected = 0.09 + (1.3**2 - 0.3**2) / 192 + 1.0 / 180 + 1.0 / 160
-    assert model.room_tv().item() == pytest.approx(expected, rel=1e-5)
-
-
 def test_pixel_features_read_the_input_view_where_a_point_projects():
     # Channel 0 of the feature map holds each pixel's column, channel 1 its row. A point placed at
     # depth t on the ray through pixel (col, row) (rays_through, the inverse of the projection) must

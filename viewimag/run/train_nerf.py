@@ -42,7 +42,6 @@ class NerfTrainConfig:
     lr: float = 2e-3
     lr_final: float = 2e-4
     room_lr_scale: float = 50.0  # the room grid's learning rate relative to lr (grids learn fast)
-    room_tv: float = 0.0  # weight of the room grid's total variation (smooths cells few rays constrain)
     precision: str = "bf16"  # bf16 autocast of the networks (1.4x here with AMX), compositing in fp32; or fp32
     device: str = "auto"  # auto (CUDA when present), cpu, cuda, cuda:1 ...
     seed: int = 0
@@ -204,7 +203,7 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
             pred = model.render(model.encode(imgs, c2w, K, mask), o, d, jitter=True)
         loss = torch.nn.functional.mse_loss(pred.float(), rgb)
         opt.zero_grad(set_to_none=True)
-        (loss + cfg.room_tv * model.room_tv() if cfg.room_tv else loss).backward()
+        loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         opt.step()
         loss_sum, n = loss_sum + loss.item(), n + 1

@@ -238,10 +238,6 @@ class ViewNeRF(nn.Module):
         outside = ((x < self.workspace_lo) | (x > self.workspace_hi)).any(-1)
         return F.softplus(g[0]) * 10.0 * outside, torch.sigmoid(g[1:]).permute(1, 2, 0)
 
-    def room_tv(self) -> torch.Tensor:
-        """Total variation of the room grid: the mean squared difference of neighbouring cells."""
-        return sum(self.room.diff(dim=k).pow(2).mean() for k in (2, 3, 4))
-
     # -- encoding ---------------------------------------------------------------------------
     def encode(self, images: torch.Tensor, c2w: torch.Tensor, K: torch.Tensor,
                mask: torch.Tensor | None = None) -> Latent:
