@@ -63,7 +63,7 @@ fig1-door-cpu: setup
 # evaluation from the front view, Figure 2 (left) and the renderer benchmark, under results/nerf-door-cpu/.
 DOOR_ENV := --task Door --views front,22
 NERF := results/nerf-door-cpu
-nerf-door-cpu: $(NERF)/eval.json $(NERF)/fig2_left.png
+nerf-door-cpu: setup $(NERF)/eval.json $(NERF)/fig2_left.png
 	$(VENV)/viewimag bench nerf --checkpoint runs/nerf-door40/nerf.pt --data data/door_eval.h5 > $(NERF)/bench.txt
 	cat $(NERF)/bench.txt
 

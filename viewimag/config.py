@@ -116,3 +116,8 @@ def from_dict(cls, values: dict):
             value = tuple(tuple(v) if isinstance(v, list) else v for v in value)
         kwargs[f.name] = value
     return cls(**kwargs)
+
+
+def with_added_defaults(saved: dict, now: dict, defaults: dict) -> dict:
+    """A saved flat config with the keys it lacks (added to the dataclass since) at their defaults."""
+    return {k: saved.get(k, defaults.get(k)) for k in set(saved) | set(now)}

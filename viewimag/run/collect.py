@@ -21,6 +21,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from viewimag.config import flat, with_added_defaults
 from viewimag.envs import dataset as ds
 from viewimag.envs.cameras import CONVENTION
 from viewimag.envs.policies import POLICIES, make_policy
@@ -129,8 +130,8 @@ def _done_episodes(path: Path, expected: dict) -> set[int]:
             attrs = ds.read_attrs(f)
             for key, value in json.loads(json.dumps(expected)).items():
                 have = attrs.get(key)
-                if key == "env_config" and isinstance(have, dict):  # settings added since then had their defaults
-                    have = {**json.loads(json.dumps(asdict(EnvConfig()))), **have}
+                if key == "env_config" and isinstance(have, dict):
+                    have, value = with_added_defaults(flat(have), flat(value), flat(EnvConfig())), flat(value)
                 if have != value:
                     raise UserError(f"{path}: was collected with {key}={have!r}, this run has {value!r}; "
                                     "use the same settings to resume, or another --out")
