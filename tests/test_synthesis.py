@@ -220,6 +220,26 @@ def test_metrics_by_hand():
     assert ssim(x, torch.rand(2, 32, 32, 3)) < 0.2
 
 
+def test_ssim_matches_scipy_gaussian_filter():
+    """SSIM on textured images against the same formula with scipy's 2-D Gaussian filter in float64."""
+    from scipy.ndimage import gaussian_filter
+
+    gen = torch.Generator().manual_seed(0)
+    x = torch.rand(3, 24, 20, 3, generator=gen)
+    y = (x + 0.5 * torch.rand(3, 24, 20, 3, generator=gen)).clamp(0, 1)
+
+    def blur(a):  # per image and channel, σ 1.5 truncated at radius 5 (11 taps), mirrored edges as torch's reflect
+        return gaussian_filter(a, sigma=(0, 1.5, 1.5, 0), truncate=5 / 1.5, mode="mirror")
+
+    a, b = x.double().numpy(), y.double().numpy()
+    mx, my = blur(a), blur(b)
+    vx, vy, cxy = blur(a * a) - mx**2, blur(b * b) - my**2, blur(a * b) - mx * my
+    c1, c2 = 0.01**2, 0.03**2
+    ref = ((2 * mx * my + c1) * (2 * cxy + c2)) / ((mx**2 + my**2 + c1) * (vx + vy + c2))
+    assert 0.3 < ref.mean() < 0.95  # neither identical nor unrelated images
+    assert ssim(x, y) == pytest.approx(float(ref.mean()), abs=1e-5)
+
+
 def test_nerf_learns_and_checkpoints(small_data, tmp_path):
     out = tmp_path / "run"
     logs = []

@@ -15,13 +15,13 @@ def psnr(pred: torch.Tensor, true: torch.Tensor, mask: torch.Tensor | None = Non
 
 def ssim(pred: torch.Tensor, true: torch.Tensor) -> float:
     """Mean SSIM (Gaussian window 11, σ 1.5; Wang et al. 2004) of images (N, H, W, 3) in [0, 1]."""
-    g = torch.exp(-((torch.arange(11, dtype=torch.float64) - 5) ** 2) / (2 * 1.5**2))
+    g = torch.exp(-((torch.arange(11, dtype=torch.float32) - 5) ** 2) / (2 * 1.5**2))
     g = g / g.sum()
-    win = (g[:, None] * g[None]).expand(3, 1, 11, 11)
-    x, y = pred.permute(0, 3, 1, 2).double(), true.permute(0, 3, 1, 2).double()
+    rows, cols = g.view(1, 1, 11, 1).expand(3, 1, 11, 1), g.view(1, 1, 1, 11).expand(3, 1, 1, 11)
+    x, y = pred.permute(0, 3, 1, 2).float(), true.permute(0, 3, 1, 2).float()
 
-    def blur(t):
-        return F.conv2d(F.pad(t, (5, 5, 5, 5), mode="reflect"), win, groups=3)
+    def blur(t):  # the 2-D Gaussian is separable: a column pass then a row pass
+        return F.conv2d(F.conv2d(F.pad(t, (5, 5, 5, 5), mode="reflect"), rows, groups=3), cols, groups=3)
 
     mx, my = blur(x), blur(y)
     vx, vy, cxy = blur(x * x) - mx**2, blur(y * y) - my**2, blur(x * y) - mx * my
