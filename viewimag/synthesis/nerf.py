@@ -219,15 +219,19 @@ class ViewNeRF(nn.Module):
         """x and d (B, P, 3) → σ (B, P), rgb (B, P, 3) of the scenes ``latent`` encodes; zero outside the box."""
         u = (x - self.workspace_lo) / (self.workspace_hi - self.workspace_lo) * 2 - 1
         inside = (u.abs() <= 1).all(-1)
-        pairs = (u[..., [0, 1]], u[..., [0, 2]], u[..., [1, 2]])
-        feats = [F.grid_sample(latent.planes[:, i], p[:, None], align_corners=False)[:, :, 0].transpose(1, 2)
-                 for i, p in enumerate(pairs)]
+        B, P = x.shape[:2]
+        pairs = torch.stack([u[..., [0, 1]], u[..., [0, 2]], u[..., [1, 2]]], 1)  # (B, 3, P, 2): xy, xz, yz
+        planes = F.grid_sample(latent.planes.flatten(0, 1), pairs.flatten(0, 1)[:, None], align_corners=False)
+        feats = [planes.view(B, -1, P).transpose(1, 2)]  # (B, P, 3·C), one sampling pass for the three planes
         if latent.pixels is not None:
             feats.append(self.pixel_features(latent, x))
-        h = self.trunk(torch.cat([*feats, positional_encoding(u, self.cfg.pos_freqs)], -1))
+        # Inputs are joined in the networks' dtype (bf16 under autocast): joining fp32 with bf16 would
+        # promote to fp32 and cost a second copy back.
+        dt = torch.get_autocast_dtype(x.device.type) if torch.is_autocast_enabled(x.device.type) else x.dtype
+        h = self.trunk(torch.cat([f.to(dt) for f in (*feats, positional_encoding(u, self.cfg.pos_freqs))], -1))
         sigma = F.softplus(self.sigma(h)[..., 0].float() - 1.0) * inside  # compositing runs in fp32
-        rgb = torch.sigmoid(self.color(torch.cat([h, positional_encoding(d, self.cfg.dir_freqs)], -1)).float())
-        return sigma, rgb
+        rgb = self.color(torch.cat([h.to(dt), positional_encoding(d, self.cfg.dir_freqs).to(dt)], -1))
+        return sigma, torch.sigmoid(rgb.float())
 
     def room_field(self, x: torch.Tensor):
         """x (B, P, 3) → σ (B, P), rgb (B, P, 3) of the static room; zero inside the workspace box."""
