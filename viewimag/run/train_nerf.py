@@ -31,13 +31,13 @@ from viewimag.synthesis.nerf import NerfCheckpoint, NerfConfig, ViewNeRF, full_i
 
 @dataclass
 class NerfTrainConfig:
-    iterations: int = 8000
+    iterations: int = 11000
     batch_states: int = 8
     target_views: int = 4
     rays_per_view: int = 96
     max_input_views: int = 3
     real_view: str = "front"  # the view the agent gets at run time
-    real_only: float = 0.5  # probability that the real view alone is the input
+    real_only: float = 0.75  # probability that the real view alone is the input
     moving_rays: float = 0.75  # fraction of rays drawn on moving pixels
     lr: float = 2e-3
     lr_final: float = 2e-4
