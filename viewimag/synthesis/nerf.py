@@ -299,9 +299,9 @@ class ViewNeRF(nn.Module):
         """(B, res, res, res) bool: cells of the workspace box where the field may have density.
 
         The density at cell centres is thresholded and dilated by one cell, so that thin parts
-        between centres are kept; rendering then skips the MLP in empty cells. σ > 2 keeps 23% of the
-        cells of the Door NeRF (σ > 0.5: 49%) and changes held-out PSNR by 0.03 dB (39.7 dB from the
-        dense render).
+        between centres are kept; rendering then skips the MLP in empty cells. σ > 2 keeps 18% of the
+        cells of the cpu-preset Door NeRF (σ > 0.5: 28%); on the previous one it kept 23% (σ > 0.5:
+        49%) and changed held-out PSNR by 0.03 dB (39.7 dB from the dense render).
         """
         B = latent.planes.shape[0]
         c = (torch.arange(res, dtype=torch.float32, device=latent.planes.device) + 0.5) / res
