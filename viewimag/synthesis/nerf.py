@@ -231,11 +231,11 @@ class ViewNeRF(nn.Module):
         h = self.trunk(torch.cat([f.to(dt) for f in (*feats, positional_encoding(u, self.cfg.pos_freqs))], -1))
         sigma = F.softplus(self.sigma(h)[..., 0].float() - 1.0) * inside  # compositing runs in fp32
         # The colour head's first layer on [h, PE(d)], as two products: the gradient then flows to h alone
-        # (a 143-wide input gradient took more time than the rest of the MLP).
+        # (the gradient of the joined input took more time than the rest of the MLP).
         first, hidden = self.color[0], h.shape[-1]
         c = F.linear(h, first.weight[:, :hidden], first.bias) + F.linear(
             positional_encoding(d, self.cfg.dir_freqs).to(dt), first.weight[:, hidden:])
-        return sigma, torch.sigmoid(self.color[2](F.relu(c)).float())
+        return sigma, torch.sigmoid(self.color[1:](c).float())
 
     def room_field(self, x: torch.Tensor):
         """x (B, P, 3) → σ (B, P), rgb (B, P, 3) of the static room; zero inside the workspace box."""
