@@ -42,6 +42,10 @@ class NerfTrainConfig:
     lr: float = 2e-3
     lr_final: float = 2e-4
     room_lr_scale: float = 50.0  # the room grid's learning rate relative to lr (grids learn fast)
+    # Weight of the room's opacity between the camera and the workspace box (mean over rays that enter
+    # the box). Nothing static stands there; without this the fast room grid learns a translucent
+    # copy of each viewpoint's mean image in front of the box, which the dynamic field cannot hide.
+    pre_box_opacity: float = 0.1
     precision: str = "bf16"  # bf16 autocast of the networks (1.4x here with AMX), compositing in fp32; or fp32
     device: str = "auto"  # auto (CUDA when present), cpu, cuda, cuda:1 ...
     seed: int = 0
@@ -186,7 +190,7 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
     metrics = (out_dir / "metrics.jsonl").open("a")
     real = steps.names.index(cfg.real_view) if cfg.real_view in steps.names else 0
     show = [i for i in range(len(steps.names)) if i != real][:: max(1, (len(steps.names) - 1) // 4)][:4]
-    t0, loss_sum, n = time.perf_counter(), 0.0, 0
+    t0, loss_sum, pre_sum, n = time.perf_counter(), 0.0, 0.0, 0
 
     def checkpoint(it: int) -> None:
         _save(ckpt_path, {"model": model.state_dict(), "optimizer": opt.state_dict(), "generator": gen.get_state(),
@@ -200,26 +204,29 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
             group["lr"] = lr * group["scale"]
         imgs, c2w, K, mask, o, d, rgb = (t.to(device) for t in _sample(steps, cfg, gen))
         with autocast(device, cfg.precision):
-            pred = model.render(model.encode(imgs, c2w, K, mask), o, d, jitter=True)
-        loss = torch.nn.functional.mse_loss(pred.float(), rgb)
+            room = model.room_segments(o, d, jitter=True)
+            pred = model.render(model.encode(imgs, c2w, K, mask), o, d, jitter=True, room=room)
+        mse = torch.nn.functional.mse_loss(pred.float(), rgb)
+        pre = (1 - room["t_pre"][room["hit"]]).mean()
         opt.zero_grad(set_to_none=True)
-        loss.backward()
+        (mse + cfg.pre_box_opacity * pre).backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         opt.step()
-        loss_sum, n = loss_sum + loss.item(), n + 1
+        loss_sum, pre_sum, n = loss_sum + mse.item(), pre_sum + pre.item(), n + 1
         done = it + 1
         if done % cfg.log_every == 0 or done == cfg.iterations:
-            mse = loss_sum / n
+            mean = loss_sum / n
             rate = (done - start) / (time.perf_counter() - t0)
-            row = {"iteration": done, "loss": mse, "psnr": -10 * math.log10(max(mse, 1e-10)),
-                   "lr": opt.param_groups[0]["lr"], "it_per_s": rate}
-            for key in ("loss", "psnr", "lr"):
+            row = {"iteration": done, "loss": mean, "psnr": -10 * math.log10(max(mean, 1e-10)),
+                   "pre_box_opacity": pre_sum / n, "lr": opt.param_groups[0]["lr"], "it_per_s": rate}
+            for key in ("loss", "psnr", "pre_box_opacity", "lr"):
                 writer.add_scalar(f"train/{key}", row[key], done)
             metrics.write(json.dumps(row) + "\n")
             metrics.flush()
-            log(f"  iteration {done}/{cfg.iterations}: loss {mse:.5f} (PSNR {row['psnr']:.2f} dB), "
-                f"{rate:.2f} it/s, ETA {(cfg.iterations - done) / rate / 60:.1f} min")
-            loss_sum, n = 0.0, 0
+            log(f"  iteration {done}/{cfg.iterations}: loss {mean:.5f} (PSNR {row['psnr']:.2f} dB), "
+                f"pre-box opacity {row['pre_box_opacity']:.3f}, {rate:.2f} it/s, "
+                f"ETA {(cfg.iterations - done) / rate / 60:.1f} min")
+            loss_sum, pre_sum, n = 0.0, 0.0, 0
         if done % cfg.image_every == 0 or done == cfg.iterations:
             source = held if held is not None else steps
             grid = _image_grid(model, source, len(source.images) // 2, real, show)

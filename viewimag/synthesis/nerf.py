@@ -199,21 +199,23 @@ class ViewNeRF(nn.Module):
     # -- fields -----------------------------------------------------------------------------
     def pixel_features(self, latent: Latent, x: torch.Tensor) -> torch.Tensor:
         """(B, P, C' + 1): the input views' features where x projects, and x's depth in that camera
-        (metres − 1.5), averaged over the views that see it."""
+        (metres − 1.5), averaged over the views that see it. Only the views present are sampled."""
+        b, _ = latent.mask.nonzero(as_tuple=True)  # (n,) the step of each present view
+        w2c, K = latent.w2c[latent.mask], latent.K[latent.mask]
         with torch.autocast(x.device.type, enabled=False):  # pixel coordinates need fp32, not bf16
-            xc = x[:, None] @ latent.w2c[..., :3, :3].transpose(-1, -2) + latent.w2c[..., None, :3, 3]  # (B, V, P, 3)
+            xc = x[b] @ w2c[:, :3, :3].transpose(-1, -2) + w2c[:, None, :3, 3]  # (n, P, 3)
         depth = -xc[..., 2]
-        K, (H, W) = latent.K, latent.size
-        u = K[..., 0, 0, None] * xc[..., 0] / depth.clamp(min=1e-4) + K[..., 0, 2, None]
-        v = K[..., 1, 2, None] - K[..., 1, 1, None] * xc[..., 1] / depth.clamp(min=1e-4)
-        grid = torch.stack([u / W * 2 - 1, v / H * 2 - 1], -1)  # (B, V, P, 2), pixel centres at +0.5
-        seen = (depth > 0) & (grid.abs() <= 1).all(-1) & latent.mask[..., None]
-        B, V = latent.pixels.shape[:2]
-        f = F.grid_sample(latent.pixels.flatten(0, 1), grid.flatten(0, 1)[:, None], align_corners=False)
-        f = f[:, :, 0].view(B, V, -1, x.shape[1]).permute(0, 1, 3, 2)  # (B, V, P, C')
-        f = torch.cat([f, depth[..., None] - 1.5], -1)
+        H, W = latent.size
+        u = K[:, 0, 0, None] * xc[..., 0] / depth.clamp(min=1e-4) + K[:, 0, 2, None]
+        v = K[:, 1, 2, None] - K[:, 1, 1, None] * xc[..., 1] / depth.clamp(min=1e-4)
+        grid = torch.stack([u / W * 2 - 1, v / H * 2 - 1], -1)  # (n, P, 2), pixel centres at +0.5
+        seen = (depth > 0) & (grid.abs() <= 1).all(-1)
+        f = F.grid_sample(latent.pixels[latent.mask], grid[:, None], align_corners=False)[:, :, 0].transpose(1, 2)
+        f = torch.cat([f, depth[..., None] - 1.5], -1)  # (n, P, C' + 1)
         w = seen[..., None].to(f.dtype)
-        return (f * w).sum(1) / w.sum(1).clamp(min=1.0)
+        B, P = x.shape[:2]
+        total = f.new_zeros(B, P, f.shape[-1]).index_add_(0, b, f * w)
+        return total / f.new_zeros(B, P, 1).index_add_(0, b, w).clamp(min=1.0)
 
     def workspace_field(self, latent: Latent, x: torch.Tensor, d: torch.Tensor):
         """x and d (B, P, 3) → σ (B, P), rgb (B, P, 3) of the scenes ``latent`` encodes; zero outside the box."""
