@@ -1,5 +1,6 @@
 """View synthesizers: the interface and registry, the oracle, and the NeRF's rendering and training."""
 
+import json
 import math
 import warnings
 
@@ -17,7 +18,8 @@ from viewimag.run.train_nerf import StepData, preset, train_nerf
 from viewimag.synthesis import Scene, Synthesizer, make_synthesizer
 from viewimag.synthesis.base import SynthesisConfig
 from viewimag.synthesis.metrics import psnr, ssim
-from viewimag.synthesis.nerf import Latent, NerfConfig, PixelEncoder, ViewNeRF, load_model, ray_box
+from viewimag.synthesis.nerf import (Latent, NerfConfig, PixelEncoder, ViewNeRF, full_image_rays, load_model,
+                                     ray_box)
 
 FREE = [Viewpoint("a", None, (-0.15, -0.2, 1.0), 1.5, 120.0, -30.0),
         Viewpoint("b", None, (-0.1, -0.2, 1.0), 1.4, 230.0, -50.0)]
@@ -210,6 +212,29 @@ def test_occupancy_skipping_changes_nothing_but_speed():
     torch.testing.assert_close(model.render(latent, o, d, occupancy=empty), model.render(latent, o, d))
 
 
+def test_the_pre_box_penalty_clears_the_room_in_front_of_the_box_only():
+    # A room filled with fog: minimising the penalty alone empties the room between the camera and
+    # the workspace box, and leaves the room behind the box (where walls and floor are) as it was.
+    model = ViewNeRF(NerfConfig(plane_res=16, room_res=(64, 64, 32)), 64)
+    with torch.no_grad():
+        model.room[:, 0] = 2.0  # density softplus(2)·10 = 21 per metre everywhere
+    c2w = torch.tensor(free_c2w((-0.15, -0.2, 1.0), 1.5, 120.0, -30.0), dtype=torch.float32)[None]
+    o, d = full_image_rays(c2w, torch.tensor(intrinsics(45, 16, 16), dtype=torch.float32)[None], 16, 16)
+    room = model.room_segments(o, d)
+    hit = room["hit"][0]
+    assert hit.float().mean() > 0.7 and model.pre_box_opacity(room).item() > 0.9
+    _, exit_ = ray_box(o, d, model.cfg.workspace)
+    behind = (o + d * (exit_ + 0.5)[..., None])[:, hit]  # half a metre behind the box
+    before = model.room_field(behind)[0].detach()
+    opt = torch.optim.Adam([model.room], lr=0.5)
+    for _ in range(60):
+        opt.zero_grad()
+        model.pre_box_opacity(model.room_segments(o, d)).backward()
+        opt.step()
+    assert model.pre_box_opacity(model.room_segments(o, d)).item() < 0.05
+    torch.testing.assert_close(model.room_field(behind)[0].detach(), before)
+
+
 def test_metrics_by_hand():
     a, b = torch.full((1, 16, 16, 3), 0.5), torch.full((1, 16, 16, 3), 0.6)
     assert psnr(a, b) == pytest.approx(20.0, abs=1e-4)
@@ -247,7 +272,9 @@ def test_nerf_learns_and_checkpoints(small_data, tmp_path):
     rows = [line for line in logs if "iteration" in line]
     first, last = (float(r.split("loss ")[1].split()[0]) for r in (rows[0], rows[-1]))
     assert last < 0.5 * first, (first, last)
-    assert (out / "metrics.jsonl").read_text().count("\n") == 12 and (out / "config.json").exists()
+    metrics = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert len(metrics) == 12 and (out / "config.json").exists()
+    assert all(0 <= m["pre_box_opacity"] <= 1 for m in metrics)
     assert any(p.name.startswith("events") for p in (out / "tb").iterdir())
     # A finished run is never overwritten.
     with pytest.raises(UserError, match="holds a finished run"):

@@ -31,7 +31,7 @@ from viewimag.synthesis.nerf import NerfCheckpoint, NerfConfig, ViewNeRF, full_i
 
 @dataclass
 class NerfTrainConfig:
-    iterations: int = 11000
+    iterations: int = 8000
     batch_states: int = 8
     target_views: int = 4
     rays_per_view: int = 96
@@ -56,7 +56,7 @@ class NerfTrainConfig:
 
 
 PRESETS = {
-    # Trains in under an hour on a 2-core CPU.
+    # Trains in under an hour on a 2-core CPU (58 min at 2.3 it/s).
     "cpu": NerfTrainConfig(),
     # The paper-size model for a GPU: finer tri-planes, a wider MLP, more samples and rays.
     "paper-gpu": NerfTrainConfig(
@@ -207,7 +207,7 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
             room = model.room_segments(o, d, jitter=True)
             pred = model.render(model.encode(imgs, c2w, K, mask), o, d, jitter=True, room=room)
         mse = torch.nn.functional.mse_loss(pred.float(), rgb)
-        pre = (1 - room["t_pre"][room["hit"]]).mean()
+        pre = model.pre_box_opacity(room)
         opt.zero_grad(set_to_none=True)
         (mse + cfg.pre_box_opacity * pre).backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)

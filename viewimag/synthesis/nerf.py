@@ -296,6 +296,12 @@ class ViewNeRF(nn.Module):
         return {"hit": hit, "near": w_near, "far": torch.where(hit, w_far, w_near), "c_pre": c_pre, "t_pre": t_pre,
                 "c_post": c_post}
 
+    @staticmethod
+    def pre_box_opacity(room: dict) -> torch.Tensor:
+        """Mean opacity of the room between the camera and the workspace box, over the rays of
+        :meth:`room_segments` that enter the box (a training penalty: nothing static stands there)."""
+        return (1 - room["t_pre"][room["hit"]]).mean()
+
     @torch.no_grad()
     def occupancy(self, latent: Latent, res: int = 32, threshold: float = 2.0) -> torch.Tensor:
         """(B, res, res, res) bool: cells of the workspace box where the field may have density.
