@@ -18,8 +18,7 @@ from viewimag.run.train_nerf import StepData, preset, train_nerf
 from viewimag.synthesis import Scene, Synthesizer, make_synthesizer
 from viewimag.synthesis.base import SynthesisConfig
 from viewimag.synthesis.metrics import psnr, ssim
-from viewimag.synthesis.nerf import (Latent, NerfConfig, PixelEncoder, ViewNeRF, full_image_rays, load_model,
-                                     ray_box)
+from viewimag.synthesis.nerf import Latent, NerfConfig, PixelEncoder, ViewNeRF, full_image_rays, load_model, ray_box
 
 FREE = [Viewpoint("a", None, (-0.15, -0.2, 1.0), 1.5, 120.0, -30.0),
         Viewpoint("b", None, (-0.1, -0.2, 1.0), 1.4, 230.0, -50.0)]

@@ -4,7 +4,9 @@ Each sample is one time step: a random number of its views (1..max_input_views; 
 alone with probability ``real_only``, as at run time) goes through the encoder, and rays of other
 views of the same step are rendered and compared with the true pixels (photometric loss). Three
 quarters of the rays (``moving_rays``) are drawn where the image differs from that viewpoint's
-mean image: the arm and the door, which a blurry mean scene would get wrong.
+mean image: the arm and the door, which a blurry mean scene would get wrong. The room's opacity
+between the camera and the workspace box, where nothing static stands, is logged, and can be
+penalised (``pre_box_opacity``, off by default).
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ from viewimag.synthesis.nerf import NerfCheckpoint, NerfConfig, ViewNeRF, full_i
 
 @dataclass
 class NerfTrainConfig:
-    iterations: int = 8000
+    iterations: int = 11000
     batch_states: int = 8
     target_views: int = 4
     rays_per_view: int = 96
@@ -42,10 +44,12 @@ class NerfTrainConfig:
     lr: float = 2e-3
     lr_final: float = 2e-4
     room_lr_scale: float = 50.0  # the room grid's learning rate relative to lr (grids learn fast)
-    # Weight of the room's opacity between the camera and the workspace box (mean over rays that enter
-    # the box). Nothing static stands there; without this the fast room grid learns a translucent
-    # copy of each viewpoint's mean image in front of the box, which the dynamic field cannot hide.
-    pre_box_opacity: float = 0.1
+    # Weight of a penalty on the room's opacity between the camera and the workspace box (mean over rays
+    # that enter the box; nothing static stands there). Without it the room grid learns a translucent
+    # copy of each viewpoint's mean image there (21-49% opacity on the Door views). 0.1 removed it and
+    # gained +0.12 dB at iteration 2,000, but with 8,000 iterations gave +3.05 dB against +3.29 for the
+    # 11,000-iteration preset without it (results/nerf-door-cpu-prebox/), so it is off by default.
+    pre_box_opacity: float = 0.0
     precision: str = "bf16"  # bf16 autocast of the networks (1.4x here with AMX), compositing in fp32; or fp32
     device: str = "auto"  # auto (CUDA when present), cpu, cuda, cuda:1 ...
     seed: int = 0
@@ -56,7 +60,7 @@ class NerfTrainConfig:
 
 
 PRESETS = {
-    # Trains in under an hour on a 2-core CPU (58 min at 2.3 it/s).
+    # Trains in 57 min at 3.2 it/s on a 2-core CPU (80 min at 2.3 it/s, as this machine ran on 2026-12-13).
     "cpu": NerfTrainConfig(),
     # The paper-size model for a GPU: finer tri-planes, a wider MLP, more samples and rays.
     "paper-gpu": NerfTrainConfig(
