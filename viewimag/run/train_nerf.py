@@ -213,10 +213,11 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
         mse = torch.nn.functional.mse_loss(pred.float(), rgb)
         pre = model.pre_box_opacity(room)
         opt.zero_grad(set_to_none=True)
-        (mse + cfg.pre_box_opacity * pre).backward()
+        (mse + cfg.pre_box_opacity * pre if cfg.pre_box_opacity else mse).backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         opt.step()
-        loss_sum, pre_sum, n = loss_sum + mse.item(), pre_sum + pre.item(), n + 1
+        mse_value, pre_value = torch.stack([mse.detach(), pre.detach().float()]).tolist()  # one device sync
+        loss_sum, pre_sum, n = loss_sum + mse_value, pre_sum + pre_value, n + 1
         done = it + 1
         if done % cfg.log_every == 0 or done == cfg.iterations:
             mean = loss_sum / n
