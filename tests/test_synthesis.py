@@ -14,7 +14,7 @@ from viewimag.envs.dataset import MultiViewDataset
 from viewimag.envs.tasks import EnvConfig
 from viewimag.errors import UserError
 from viewimag.run.collect import CollectConfig, collect
-from viewimag.run.train_nerf import StepData, _sample, preset, train_nerf
+from viewimag.run.train_nerf import StepData, preset, train_nerf
 from viewimag.synthesis import Scene, Synthesizer, make_synthesizer
 from viewimag.synthesis.base import SynthesisConfig
 from viewimag.synthesis.metrics import psnr, ssim
@@ -114,21 +114,6 @@ def test_training_data_in_memory(small_data):
     np.testing.assert_array_equal(steps.images.numpy(), images)
     np.testing.assert_allclose(steps.c2w[-1].numpy(), c2w, atol=1e-6)
     np.testing.assert_allclose(steps.mean.numpy(), images.astype(np.float64).mean(0), atol=1e-4)
-
-
-def test_target_views_follow_the_weights_and_never_repeat_an_input(small_data):
-    with MultiViewDataset(small_data) as data:
-        steps = StepData(data)
-    V, real = len(steps.names), steps.names.index("front")
-    cfg = tiny_config(1)
-    cfg.batch_states, cfg.target_views, cfg.real_only = 6000, 1, 1.0  # the real view alone in, one target out
-    weights = torch.arange(1.0, V + 1)
-    weights[real] = 100.0  # the most likely view, but it is the input
-    *_, targets = _sample(steps, cfg, torch.Generator().manual_seed(0), weights)
-    freq = torch.bincount(targets.flatten(), minlength=V).double() / targets.numel()
-    expected = weights.double().index_fill(0, torch.tensor([real]), 0.0)
-    assert freq[real] == 0
-    torch.testing.assert_close(freq, expected / expected.sum(), atol=0.02, rtol=0)
 
 
 def test_torch_rays_match_numpy_rays():
@@ -289,7 +274,6 @@ def test_nerf_learns_and_checkpoints(small_data, tmp_path):
     metrics = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert len(metrics) == 12 and (out / "config.json").exists()
     assert all(0 <= m["pre_box_opacity"] <= 1 for m in metrics)
-    assert metrics[-1]["view_gain_min"] > metrics[0]["view_gain_min"]  # the running gain over the mean image
     assert any(p.name.startswith("events") for p in (out / "tb").iterdir())
     # A finished run is never overwritten.
     with pytest.raises(UserError, match="holds a finished run"):

@@ -50,10 +50,6 @@ class NerfTrainConfig:
     # gained +0.12 dB at iteration 2,000, but with 8,000 iterations gave +3.05 dB against +3.29 for the
     # 11,000-iteration preset without it (results/nerf-door-cpu-prebox/), so it is off by default.
     pre_box_opacity: float = 0.0
-    # Target viewpoints are drawn with probability ∝ r_v^view_balance, r_v the running ratio of the NeRF's
-    # squared error to the mean image's on that viewpoint's rays (10^(-gain/10)): viewpoints where the NeRF
-    # gains least over the mean image get more rays. 0: uniform.
-    view_balance: float = 0.0
     precision: str = "bf16"  # bf16 autocast of the networks (1.4x here with AMX), compositing in fp32; or fp32
     device: str = "auto"  # auto (CUDA when present), cpu, cuda, cuda:1 ...
     seed: int = 0
@@ -100,10 +96,8 @@ class StepData:
         self.mean = torch.from_numpy(total / len(self.images)).float()  # (V, H, W, 3) per-viewpoint mean image
 
 
-def _sample(data: StepData, cfg: NerfTrainConfig, gen: torch.Generator, weights: torch.Tensor | None = None):
-    """One training batch: input views (with a mask), target rays, their true colours and the mean
-    image's there, and the target views (B, T). ``weights`` (V,): how likely each view is a target
-    (uniform if None)."""
+def _sample(data: StepData, cfg: NerfTrainConfig, gen: torch.Generator):
+    """One training batch: input views (with a mask), target rays and their true colours."""
     N, V, H, W, _ = data.images.shape
     B, P = cfg.batch_states, cfg.rays_per_view
     M, T = min(cfg.max_input_views, V), min(cfg.target_views, V)
@@ -116,11 +110,7 @@ def _sample(data: StepData, cfg: NerfTrainConfig, gen: torch.Generator, weights:
         alone = torch.rand(B, generator=gen) < cfg.real_only
         inputs[alone, 0], count[alone] = real, 1
     mask = torch.arange(M)[None] < count[:, None]
-    if weights is None:
-        targets = views[:, -T:]
-    else:
-        inputs_used = torch.zeros(B, V).scatter_add_(1, inputs, mask.float()) > 0  # a view may repeat in inputs
-        targets = torch.multinomial(weights.expand(B, V).masked_fill(inputs_used, 0.0), T, generator=gen)
+    targets = views[:, -T:]
     true = data.images[steps[:, None], targets].float() / 255.0  # (B, T, H, W, 3)
     moving = moving_mask(true, data.mean[targets] / 255.0).view(B * T, -1)
     k_moving = int(P * cfg.moving_rays)
@@ -129,11 +119,9 @@ def _sample(data: StepData, cfg: NerfTrainConfig, gen: torch.Generator, weights:
     pix = torch.cat([uniform, on_moving.view(B, T, -1)], -1)
     u, v = (pix % W).float() + 0.5, (pix // W).float() + 0.5
     o, d = rays_through(data.c2w[steps[:, None], targets], data.K[steps[:, None], targets], u, v)
-    index = pix[..., None].expand(-1, -1, -1, 3)
-    rgb = true.view(B, T, -1, 3).gather(2, index)
-    base = (data.mean[targets] / 255.0).view(B, T, -1, 3).gather(2, index)
+    rgb = true.view(B, T, -1, 3).gather(2, pix[..., None].expand(-1, -1, -1, 3))
     return (data.images[steps[:, None], inputs], data.c2w[steps[:, None], inputs], data.K[steps[:, None], inputs],
-            mask, o.reshape(B, -1, 3), d.reshape(B, -1, 3), rgb.reshape(B, -1, 3), base.reshape(B, -1, 3), targets)
+            mask, o.reshape(B, -1, 3), d.reshape(B, -1, 3), rgb.reshape(B, -1, 3))
 
 
 def _save(path: Path, blob: dict) -> None:
@@ -186,8 +174,6 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
     rest = [p for p in model.parameters() if all(p is not g for g in grid)]
     opt = torch.optim.Adam([{"params": rest, "scale": 1.0}, {"params": grid, "scale": cfg.room_lr_scale}], lr=cfg.lr)
     gen = torch.Generator().manual_seed(cfg.seed)
-    # Running squared error per viewpoint of the NeRF and of the mean image, on the rays drawn from it.
-    view_err = torch.ones(2, len(steps.names))
     start = 0
     out_dir.mkdir(parents=True, exist_ok=True)
     if ckpt_path.exists():
@@ -197,7 +183,6 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
         model.load_state_dict(blob["model"])
         opt.load_state_dict(blob["optimizer"])
         gen.set_state(blob["generator"])
-        view_err = blob["view_err"]
         torch.set_rng_state(blob["torch_rng"])
         start = blob["iteration"]
         log(f"train-nerf: resuming at iteration {start}")
@@ -213,7 +198,7 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
 
     def checkpoint(it: int) -> None:
         _save(ckpt_path, {"model": model.state_dict(), "optimizer": opt.state_dict(), "generator": gen.get_state(),
-                          "torch_rng": torch.get_rng_state(), "iteration": it, "view_err": view_err,
+                          "torch_rng": torch.get_rng_state(), "iteration": it,
                           "train_config": dataclasses.asdict(cfg), "meta": meta.to_dict()})
 
     for it in range(start, cfg.iterations):
@@ -221,9 +206,7 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
         lr = cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1 + math.cos(math.pi * frac))
         for group in opt.param_groups:
             group["lr"] = lr * group["scale"]
-        weights = (view_err[0] / view_err[1]) ** cfg.view_balance if cfg.view_balance else None
-        *batch, base, targets = _sample(steps, cfg, gen, weights)
-        imgs, c2w, K, mask, o, d, rgb = (t.to(device) for t in batch)
+        imgs, c2w, K, mask, o, d, rgb = (t.to(device) for t in _sample(steps, cfg, gen))
         with autocast(device, cfg.precision):
             room = model.room_segments(o, d, jitter=True)
             pred = model.render(model.encode(imgs, c2w, K, mask), o, d, jitter=True, room=room)
@@ -234,27 +217,19 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         opt.step()
         mse_value, pre_value = torch.stack([mse.detach(), pre.detach().float()]).tolist()  # one device sync
-        true = batch[6]
-        err = torch.stack([(pred.detach().float().cpu() - true) ** 2, (base - true) ** 2]).view(2, targets.numel(), -1)
-        total = torch.zeros_like(view_err).index_add_(1, targets.flatten(), err.mean(-1))
-        count = torch.zeros(len(steps.names)).index_add_(0, targets.flatten(), torch.ones(targets.numel()))
-        seen = count > 0
-        view_err[:, seen] = 0.98 * view_err[:, seen] + 0.02 * total[:, seen] / count[seen]
         loss_sum, pre_sum, n = loss_sum + mse_value, pre_sum + pre_value, n + 1
         done = it + 1
         if done % cfg.log_every == 0 or done == cfg.iterations:
             mean = loss_sum / n
             rate = (done - start) / (time.perf_counter() - t0)
             row = {"iteration": done, "loss": mean, "psnr": -10 * math.log10(max(mean, 1e-10)),
-                   "pre_box_opacity": pre_sum / n, "view_gain_min": -10 * math.log10((view_err[0] / view_err[1]).max()),
-                   "lr": opt.param_groups[0]["lr"], "it_per_s": rate}
-            for key in ("loss", "psnr", "pre_box_opacity", "view_gain_min", "lr"):
+                   "pre_box_opacity": pre_sum / n, "lr": opt.param_groups[0]["lr"], "it_per_s": rate}
+            for key in ("loss", "psnr", "pre_box_opacity", "lr"):
                 writer.add_scalar(f"train/{key}", row[key], done)
             metrics.write(json.dumps(row) + "\n")
             metrics.flush()
             log(f"  iteration {done}/{cfg.iterations}: loss {mean:.5f} (PSNR {row['psnr']:.2f} dB), "
-                f"pre-box opacity {row['pre_box_opacity']:.3f}, least viewpoint gain {row['view_gain_min']:+.2f} dB, "
-                f"{rate:.2f} it/s, "
+                f"pre-box opacity {row['pre_box_opacity']:.3f}, {rate:.2f} it/s, "
                 f"ETA {(cfg.iterations - done) / rate / 60:.1f} min")
             loss_sum, pre_sum, n = 0.0, 0.0, 0
         if done % cfg.image_every == 0 or done == cfg.iterations:
