@@ -305,6 +305,10 @@ def test_bad_training_settings_fail_before_any_work(small_data, tmp_path):
     cfg.device = "tpu"
     with pytest.raises(UserError, match="device=tpu"):
         train_nerf(str(small_data), str(tmp_path / "run"), cfg)
+    cfg = tiny_config(5)
+    cfg.model.plane_res = 48
+    with pytest.raises(UserError, match="plane_res must be a power of two from 8 up, got 48"):
+        train_nerf(str(small_data), str(tmp_path / "run"), cfg)
     assert not (tmp_path / "run").exists()
     with pytest.raises(UserError, match="precision=fp8"):
         make_synthesizer(SynthesisConfig("nerf", "unused.pt", {"precision": "fp8"}))

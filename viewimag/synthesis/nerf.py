@@ -134,6 +134,8 @@ class PlaneDecoder(nn.Module):
 
     def __init__(self, cfg: NerfConfig):
         super().__init__()
+        if cfg.plane_res < 8 or cfg.plane_res & (cfg.plane_res - 1):  # doubled from 4x4
+            raise UserError(f"model.plane_res must be a power of two from 8 up, got {cfg.plane_res}")
         self.channels, self.res = cfg.plane_channels, cfg.plane_res
         ups = int(math.log2(cfg.plane_res // 4))
         layers: list[nn.Module] = []
