@@ -302,7 +302,8 @@ class ViewNeRF(nn.Module):
     def pre_box_opacity(room: dict) -> torch.Tensor:
         """Mean opacity of the room between the camera and the workspace box, over the rays of
         :meth:`room_segments` that enter the box (a training penalty: nothing static stands there)."""
-        return (1 - room["t_pre"][room["hit"]]).mean()
+        hit = room["hit"]
+        return ((1 - room["t_pre"]) * hit).sum() / hit.sum()  # masked, not indexed: no device sync
 
     @torch.no_grad()
     def occupancy(self, latent: Latent, res: int = 32, threshold: float = 2.0) -> torch.Tensor:
