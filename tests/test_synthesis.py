@@ -14,7 +14,7 @@ from viewimag.envs.dataset import MultiViewDataset
 from viewimag.envs.tasks import EnvConfig
 from viewimag.errors import UserError
 from viewimag.run.collect import CollectConfig, collect
-from viewimag.run.train_nerf import StepData, preset, train_nerf
+from viewimag.run.train_nerf import StepData, preset, train_nerf, update_average
 from viewimag.synthesis import Scene, Synthesizer, make_synthesizer
 from viewimag.synthesis.base import SynthesisConfig
 from viewimag.synthesis.metrics import psnr, ssim
@@ -330,6 +330,41 @@ def test_interrupted_training_resumes(small_data, tmp_path):
     cfg.device = "cpu"  # the device may change on resume (auto before)
     train_nerf(str(small_data), str(out), cfg, resume=True, log=logs.append)
     assert "resuming at iteration 20" in logs[0]
+
+
+def test_weight_average_by_hand():
+    average, decay = [torch.zeros(2), torch.ones(3)], 0.9
+    for t in range(1, 6):
+        update_average(average, [torch.full((2,), float(t)), torch.full((3,), -float(t))], decay)
+    # a_T = d^T a_0 + (1 - d) Σ_t d^(T-t) p_t with p_t = t
+    by_hand = sum((1 - decay) * decay ** (5 - t) * t for t in range(1, 6))
+    assert average[0].tolist() == pytest.approx([by_hand] * 2)
+    assert average[1].tolist() == pytest.approx([decay**5 - by_hand] * 3)
+
+
+def test_weight_average_is_saved_and_survives_a_resume(small_data, tmp_path):
+    cfg = tiny_config(20)
+    cfg.ema, cfg.log_every, cfg.checkpoint_every = 0.8, 5, 10
+    train_nerf(str(small_data), str(tmp_path / "straight"), cfg)
+    last = torch.load(tmp_path / "straight" / "nerf_last.pt", weights_only=False)["model"]
+    final = torch.load(tmp_path / "straight" / "nerf.pt", weights_only=False)["model"]
+    ckpt = torch.load(tmp_path / "straight" / "checkpoint.pt", weights_only=False)
+    assert all(torch.equal(last[k], ckpt["model"][k]) and torch.equal(final[k], ckpt["average"][k]) for k in last)
+    assert max((final[k] - last[k]).abs().max() for k in last) > 1e-3  # the average is not the last weights
+    load_model(tmp_path / "straight" / "nerf.pt")
+
+    def killed_at_15(line):
+        if "iteration 15/" in line:
+            raise KeyboardInterrupt  # the checkpoint of iteration 10 is on disk
+    with pytest.raises(KeyboardInterrupt):
+        train_nerf(str(small_data), str(tmp_path / "resumed"), cfg, log=killed_at_15)
+    train_nerf(str(small_data), str(tmp_path / "resumed"), cfg, resume=True)
+    resumed = torch.load(tmp_path / "resumed" / "nerf.pt", weights_only=False)["model"]
+    assert max((resumed[k] - final[k]).abs().max() for k in final) < 1e-5
+    cfg.ema = 1.0
+    with pytest.raises(UserError, match=r"ema=1.0: the moving average's decay must lie in \[0, 1\)"):
+        train_nerf(str(small_data), str(tmp_path / "bad"), cfg)
+    assert not (tmp_path / "bad").exists()
 
 
 def test_bad_checkpoints(small_data, tmp_path):

@@ -6,7 +6,8 @@ views of the same step are rendered and compared with the true pixels (photometr
 quarters of the rays (``moving_rays``) are drawn where the image differs from that viewpoint's
 mean image: the arm and the door, which a blurry mean scene would get wrong. The room's opacity
 between the camera and the workspace box, where nothing static stands, is logged, and can be
-penalised (``pre_box_opacity``, off by default).
+penalised (``pre_box_opacity``, off by default). With ``ema`` > 0 an exponential moving average of
+the weights is kept beside them: ``nerf.pt`` then holds the average, ``nerf_last.pt`` the last weights.
 """
 
 from __future__ import annotations
@@ -50,6 +51,7 @@ class NerfTrainConfig:
     # gained +0.12 dB at iteration 2,000, but with 8,000 iterations gave +3.05 dB against +3.29 for the
     # 11,000-iteration preset without it (results/nerf-door-cpu-prebox/), so it is off by default.
     pre_box_opacity: float = 0.0
+    ema: float = 0.0  # decay per iteration of the weights' moving average (0: none; 0.998 averages ~500 iterations)
     precision: str = "bf16"  # bf16 autocast of the networks (1.4x here with AMX), compositing in fp32; or fp32
     device: str = "auto"  # auto (CUDA when present), cpu, cuda, cuda:1 ...
     seed: int = 0
@@ -124,6 +126,12 @@ def _sample(data: StepData, cfg: NerfTrainConfig, gen: torch.Generator):
             mask, o.reshape(B, -1, 3), d.reshape(B, -1, 3), rgb.reshape(B, -1, 3))
 
 
+@torch.no_grad()
+def update_average(average: list[torch.Tensor], weights: list[torch.Tensor], decay: float) -> None:
+    """average ← decay · average + (1 − decay) · weights, in place, for each pair of tensors."""
+    torch._foreach_lerp_(average, weights, 1.0 - decay)
+
+
 def _save(path: Path, blob: dict) -> None:
     tmp = path.with_name(path.name + ".tmp")
     torch.save(blob, tmp)
@@ -148,6 +156,8 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
                log=print) -> Path:
     device = resolve_device(cfg.device)  # both settings are checked before any work
     check_precision(cfg.precision)
+    if not 0.0 <= cfg.ema < 1.0:
+        raise UserError(f"ema={cfg.ema}: the moving average's decay must lie in [0, 1)")
     out_dir = Path(out)
     ckpt_path, final_path = out_dir / "checkpoint.pt", out_dir / "nerf.pt"
     if final_path.exists():
@@ -174,6 +184,8 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
     rest = [p for p in model.parameters() if all(p is not g for g in grid)]
     opt = torch.optim.Adam([{"params": rest, "scale": 1.0}, {"params": grid, "scale": cfg.room_lr_scale}], lr=cfg.lr)
     gen = torch.Generator().manual_seed(cfg.seed)
+    names, weights = zip(*((n, p) for n, p in model.named_parameters()), strict=True)
+    average = [w.detach().clone() for w in weights] if cfg.ema else None
     start = 0
     out_dir.mkdir(parents=True, exist_ok=True)
     if ckpt_path.exists():
@@ -184,6 +196,8 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
         opt.load_state_dict(blob["optimizer"])
         gen.set_state(blob["generator"])
         torch.set_rng_state(blob["torch_rng"])
+        if average is not None:
+            torch._foreach_copy_(average, [blob["average"][n] for n in names])
         start = blob["iteration"]
         log(f"train-nerf: resuming at iteration {start}")
     (out_dir / "config.json").write_text(json.dumps({"data": str(data_path), **dataclasses.asdict(cfg)}, indent=2))
@@ -196,10 +210,13 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
     show = [i for i in range(len(steps.names)) if i != real][:: max(1, (len(steps.names) - 1) // 4)][:4]
     t0, loss_sum, pre_sum, n = time.perf_counter(), 0.0, 0.0, 0
 
+    def averaged() -> dict | None:
+        return None if average is None else dict(zip(names, average, strict=True))
+
     def checkpoint(it: int) -> None:
         _save(ckpt_path, {"model": model.state_dict(), "optimizer": opt.state_dict(), "generator": gen.get_state(),
-                          "torch_rng": torch.get_rng_state(), "iteration": it,
-                          "train_config": dataclasses.asdict(cfg), "meta": meta.to_dict()})
+                          "torch_rng": torch.get_rng_state(), "iteration": it, "train_config": dataclasses.asdict(cfg),
+                          "meta": meta.to_dict(), "average": averaged()})
 
     for it in range(start, cfg.iterations):
         frac = it / max(1, cfg.iterations - 1)
@@ -216,6 +233,8 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
         (mse + cfg.pre_box_opacity * pre if cfg.pre_box_opacity else mse).backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         opt.step()
+        if average is not None:
+            update_average(average, list(weights), cfg.ema)
         mse_value, pre_value = torch.stack([mse.detach(), pre.detach().float()]).tolist()  # one device sync
         loss_sum, pre_sum, n = loss_sum + mse_value, pre_sum + pre_value, n + 1
         done = it + 1
@@ -239,7 +258,10 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
         if done % cfg.checkpoint_every == 0:
             checkpoint(done)
     checkpoint(cfg.iterations)
-    _save(final_path, {"model": model.state_dict(), "meta": meta.to_dict()})
+    if average is not None:
+        _save(out_dir / "nerf_last.pt", {"model": model.state_dict(), "meta": meta.to_dict()})
+    final = averaged() or model.state_dict()
+    _save(final_path, {"model": final, "meta": meta.to_dict()})
     writer.close()
     metrics.close()
     load_model(final_path)  # the saved model must load back
