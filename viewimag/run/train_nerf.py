@@ -6,8 +6,9 @@ views of the same step are rendered and compared with the true pixels (photometr
 quarters of the rays (``moving_rays``) are drawn where the image differs from that viewpoint's
 mean image: the arm and the door, which a blurry mean scene would get wrong. The room's opacity
 between the camera and the workspace box, where nothing static stands, is logged, and can be
-penalised (``pre_box_opacity``, off by default). With ``ema`` > 0 an exponential moving average of
-the weights is kept beside them: ``nerf.pt`` then holds the average, ``nerf_last.pt`` the last weights.
+penalised (``pre_box_opacity``, off by default). An exponential moving average of the weights
+(``ema``, on by default) is kept beside them: ``nerf.pt`` holds the average, ``nerf_last.pt`` the
+last weights.
 """
 
 from __future__ import annotations
@@ -51,7 +52,10 @@ class NerfTrainConfig:
     # gained +0.12 dB at iteration 2,000, but with 8,000 iterations gave +3.05 dB against +3.29 for the
     # 11,000-iteration preset without it (results/nerf-door-cpu-prebox/), so it is off by default.
     pre_box_opacity: float = 0.0
-    ema: float = 0.0  # decay per iteration of the weights' moving average (0: none; 0.998 averages ~500 iterations)
+    # Decay per iteration of the weights' moving average (0: none; 0.998 averages the last ~500 iterations,
+    # less early in a run). Seed 1 of this preset: +0.04 dB moving-pixel gain over its last weights (−0.03 to +0.15
+    # per viewpoint, 18 of 22 up; results/nerf-door-cpu-seed1/).
+    ema: float = 0.998
     precision: str = "bf16"  # bf16 autocast of the networks (1.4x here with AMX), compositing in fp32; or fp32
     device: str = "auto"  # auto (CUDA when present), cpu, cuda, cuda:1 ...
     seed: int = 0
@@ -62,7 +66,7 @@ class NerfTrainConfig:
 
 
 PRESETS = {
-    # Trains in 57 min at 3.2 it/s on a 2-core CPU (80 min at 2.3 it/s, as this machine ran on 2026-12-13).
+    # Trains in 57-59 min at 3.1-3.2 it/s on a 2-core CPU (80 min at 2.3 it/s, as this machine ran on 2026-12-13).
     "cpu": NerfTrainConfig(),
     # The paper-size model for a GPU: finer tri-planes, a wider MLP, more samples and rays.
     "paper-gpu": NerfTrainConfig(
@@ -234,7 +238,7 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         opt.step()
         if average is not None:
-            update_average(average, list(weights), cfg.ema)
+            update_average(average, list(weights), min(cfg.ema, (1 + it) / (10 + it)))  # short runs: recent weights
         mse_value, pre_value = torch.stack([mse.detach(), pre.detach().float()]).tolist()  # one device sync
         loss_sum, pre_sum, n = loss_sum + mse_value, pre_sum + pre_value, n + 1
         done = it + 1
