@@ -18,6 +18,7 @@ import json
 import math
 import os
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -131,7 +132,7 @@ def _sample(data: StepData, cfg: NerfTrainConfig, gen: torch.Generator):
 
 
 @torch.no_grad()
-def update_average(average: list[torch.Tensor], weights: list[torch.Tensor], decay: float) -> None:
+def update_average(average: list[torch.Tensor], weights: Sequence[torch.Tensor], decay: float) -> None:
     """average ← decay · average + (1 − decay) · weights, in place, for each pair of tensors."""
     torch._foreach_lerp_(average, weights, 1.0 - decay)
 
@@ -238,7 +239,7 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         opt.step()
         if average is not None:
-            update_average(average, list(weights), min(cfg.ema, (1 + it) / (10 + it)))  # short runs: recent weights
+            update_average(average, weights, min(cfg.ema, (1 + it) / (10 + it)))  # short runs: recent weights
         mse_value, pre_value = torch.stack([mse.detach(), pre.detach().float()]).tolist()  # one device sync
         loss_sum, pre_sum, n = loss_sum + mse_value, pre_sum + pre_value, n + 1
         done = it + 1
