@@ -104,6 +104,23 @@ def test_eval_table_against_exact_and_trivial_synthesizers(small_data):
     assert nerf_eval.table(still).splitlines()[-1] == "nothing moves in 1 viewpoint(s), left out of the gain: b"
 
 
+def test_eval_of_the_first_episodes_only(small_data):
+    """``episodes=1`` scores episode 0 alone: Mirror's PSNR there is the front view's against each target's,
+    computed by hand; more episodes than the dataset holds, or a stride of 0, is a clear error."""
+    with MultiViewDataset(small_data) as data:
+        first = torch.from_numpy(data.group(0)["images"][::2]).float() / 255
+        mean = np.zeros(data.group(0)["images"].shape[1:], np.uint8)
+        mirror = make_synthesizer(SynthesisConfig("test_synthesis:Mirror"))
+        one = nerf_eval.evaluate(mirror, data, mean, stride=2, log=len, episodes=1)
+        for bad in ({"episodes": 3}, {"episodes": 0}, {"stride": 0}):
+            with pytest.raises(UserError, match="cannot evaluate"):
+                nerf_eval.evaluate(mirror, data, mean, log=len, **{"stride": 2, **bad})
+    assert one["steps"] == len(first) and one["episodes"] == 1
+    for j, name in enumerate(("a", "b"), start=1):
+        mse = (first[:, 0] - first[:, j]).pow(2).mean()
+        assert one["viewpoints"][name]["psnr"] == pytest.approx(float(-10 * torch.log10(mse)), abs=1e-4)
+
+
 def test_training_data_in_memory(small_data):
     """Every step of every episode, its cameras per view, and the per-viewpoint mean image (summed
     episode by episode) equal to the mean over all images computed at once."""
@@ -324,12 +341,29 @@ def test_interrupted_training_resumes(small_data, tmp_path):
         train_nerf(str(small_data), str(out), cfg)
     other = tiny_config(30)
     other.checkpoint_every = 10
-    with pytest.raises(UserError, match="another config"):
+    with pytest.raises(UserError, match=r"another config: iterations \(run: 20, now: 30\); resume with its"):
         train_nerf(str(small_data), str(out), other, resume=True)
     logs = []
     cfg.device = "cpu"  # the device may change on resume (auto before)
     train_nerf(str(small_data), str(out), cfg, resume=True, log=logs.append)
     assert "resuming at iteration 20" in logs[0]
+
+
+def test_a_checkpoint_from_before_the_weight_average_resumes(small_data, tmp_path):
+    """A checkpoint whose config lacks a setting added since (``ema``) resumes at that setting's default;
+    the average, which it does not hold, starts from the weights at resume."""
+    out, cfg = tmp_path / "run", tiny_config(10)
+    cfg.checkpoint_every = 5
+    train_nerf(str(small_data), str(out), cfg)
+    (out / "nerf.pt").unlink()
+    blob = torch.load(out / "checkpoint.pt", weights_only=False)
+    del blob["train_config"]["ema"], blob["average"]
+    blob["iteration"] = 5  # rewind, so that the resumed run trains and averages
+    torch.save(blob, out / "checkpoint.pt")
+    logs = []
+    train_nerf(str(small_data), str(out), cfg, resume=True, log=logs.append)
+    assert "has no moving average" in logs[0] and "resuming at iteration 5" in logs[1]
+    assert load_model(out / "nerf.pt")[0] is not None
 
 
 def test_weight_average_by_hand():

@@ -107,7 +107,8 @@ def cmd_eval_nerf(args: argparse.Namespace) -> None:
 
     synth, meta = _synthesizer(args)
     with _eval_data(args, meta) as data:
-        results = nerf_eval.evaluate(synth, data, meta.mean_images, args.real_view, args.stride)
+        results = nerf_eval.evaluate(synth, data, meta.mean_images, args.real_view, args.stride,
+                                     episodes=args.episodes)
     results.update(checkpoint=args.checkpoint, data=args.data, synthesizer=args.synthesizer)
     print(nerf_eval.table(results))
     print(nerf_eval.write(results, args.out))
@@ -382,6 +383,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--out", required=True, help=".json results" if name == "eval-nerf" else ".png or .pdf")
         if name == "eval-nerf":
             p.add_argument("--stride", type=int, default=5, help="evaluate every k-th step")
+            p.add_argument("--episodes", type=int, help="evaluate the first N episodes (default: all)")
         else:
             p.add_argument("--views", help="four viewpoint names (default: spread over the set)")
         p.set_defaults(func=func)

@@ -121,3 +121,11 @@ def from_dict(cls, values: dict):
 def with_added_defaults(saved: dict, now: dict, defaults: dict) -> dict:
     """A saved flat config with the keys it lacks (added to the dataclass since) at their defaults."""
     return {k: saved.get(k, defaults.get(k)) for k in set(saved) | set(now)}
+
+
+def config_changes(saved: dict, now: dict, defaults: dict, allowed: tuple[str, ...] = ()) -> str:
+    """The settings (flat configs) a run would change on resuming, as "key (run: a, now: b), ..."; "" if none.
+    Keys the saved config lacks count at their defaults; ``allowed`` keys may change."""
+    saved = with_added_defaults(saved, now, defaults)
+    changed = [k for k in sorted(saved) if saved[k] != now.get(k) and k not in allowed]
+    return ", ".join(f"{k} (run: {saved.get(k)!r}, now: {now.get(k)!r})" for k in changed[:6])

@@ -22,15 +22,20 @@ from viewimag.synthesis.metrics import moving_mask, psnr, ssim
 
 
 def evaluate(synth: Synthesizer, data: MultiViewDataset, mean_images: np.ndarray, real_view: str = "front",
-             stride: int = 5, log=print) -> dict:
-    """Scores per viewpoint (every viewpoint of ``data`` but the real one) of ``synth`` and the baselines."""
+             stride: int = 5, log=print, episodes: int | None = None) -> dict:
+    """Scores per viewpoint (every viewpoint of ``data`` but the real one) of ``synth`` and the baselines,
+    on the first ``episodes`` episodes (all by default; a few training episodes give the generalisation gap)."""
     if real_view not in data.viewpoint_names:
         raise UserError(f"{data.path}: has no '{real_view}' view to imagine from; views: {data.viewpoint_names}")
+    episodes = len(data) if episodes is None else episodes
+    if not 1 <= episodes <= len(data) or stride < 1:
+        raise UserError(f"{data.path}: cannot evaluate {episodes} episode(s) every {stride} step(s); it has "
+                        f"{len(data)} episodes, and the stride must be at least 1")
     real = data.viewpoint_names.index(real_view)
     targets = [i for i in range(len(data.viewpoint_names)) if i != real]
     target_vps = [data.viewpoints[i] for i in targets]
     preds, trues, inputs = [], [], []
-    for e in range(len(data)):
+    for e in range(episodes):
         g = data.group(e)
         images = torch.from_numpy(g["images"][::stride])
         c2w = torch.from_numpy(g["c2w"][()]).float()[None, real:real + 1].expand(len(images), -1, -1, -1)
@@ -42,7 +47,7 @@ def evaluate(synth: Synthesizer, data: MultiViewDataset, mean_images: np.ndarray
             preds.append(synth.synthesize(part, target_vps).cpu())
         trues.append(images[:, targets])
         inputs.append(images[:, real])
-        log(f"  episode {e + 1}/{len(data)}: {len(images)} steps")
+        log(f"  episode {e + 1}/{episodes}: {len(images)} steps")
     pred = torch.cat(preds).float() / 255
     true = torch.cat(trues).float() / 255
     real_img = torch.cat(inputs).float() / 255
@@ -59,7 +64,7 @@ def evaluate(synth: Synthesizer, data: MultiViewDataset, mean_images: np.ndarray
             "input_psnr": psnr(real_img, t), "input_ssim": ssim(real_img, t),
             "moving_fraction": float(mask.float().mean()),
         }
-    return {"steps": len(pred), "real_view": real_view, "viewpoints": rows}
+    return {"steps": len(pred), "episodes": episodes, "real_view": real_view, "viewpoints": rows}
 
 
 def table(results: dict) -> str:

@@ -26,7 +26,7 @@ import yaml
 from viewimag.agent.dreamer import AgentConfig, Dreamer
 from viewimag.analysis.curves import filmstrip, return_curve
 from viewimag.analysis.views import label_frames
-from viewimag.config import apply_overrides, flat, from_dict, with_added_defaults
+from viewimag.config import apply_overrides, config_changes, flat, from_dict
 from viewimag.envs.policies import POLICIES, expert_class, make_policy
 from viewimag.envs.tasks import EnvConfig, ViewEnv, resolve_views
 from viewimag.errors import UserError
@@ -284,11 +284,8 @@ def check_resumable(run: Path, cfg: TrainConfig) -> None:
         saved = flat(yaml.safe_load(path.read_text()))
     except yaml.YAMLError as e:
         raise UserError(f"{path}: unreadable ({e})") from None
-    now = flat(cfg)
-    saved = with_added_defaults(saved, now, flat(TrainConfig()))
-    changed = [k for k in sorted(saved) if saved[k] != now.get(k) and k not in RESUMABLE_CHANGES]
-    if changed:
-        diffs = ", ".join(f"{k} (run: {saved.get(k)!r}, now: {now.get(k)!r})" for k in changed[:6])
+    diffs = config_changes(saved, flat(cfg), flat(TrainConfig()), RESUMABLE_CHANGES)
+    if diffs:
         raise UserError(f"{run} holds a run with another config: {diffs}; resume it with its own config "
                         "or choose another --run directory")
 

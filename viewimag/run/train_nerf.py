@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from viewimag.config import config_changes, flat
 from viewimag.device import autocast, check_precision, resolve_device
 from viewimag.envs.cameras import rays_through
 from viewimag.envs.dataset import MultiViewDataset
@@ -195,14 +196,17 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
     out_dir.mkdir(parents=True, exist_ok=True)
     if ckpt_path.exists():
         blob = torch.load(ckpt_path, map_location=device, weights_only=False)
-        if {**blob["train_config"], "device": cfg.device} != dataclasses.asdict(cfg):
-            raise UserError(f"{ckpt_path}: was trained with another config; resume with the same settings")
+        diffs = config_changes(flat(blob["train_config"]), flat(cfg), flat(NerfTrainConfig()), ("device",))
+        if diffs:
+            raise UserError(f"{ckpt_path}: was trained with another config: {diffs}; resume with its settings")
         model.load_state_dict(blob["model"])
         opt.load_state_dict(blob["optimizer"])
         gen.set_state(blob["generator"])
         torch.set_rng_state(blob["torch_rng"])
-        if average is not None:
+        if average is not None and blob.get("average") is not None:
             torch._foreach_copy_(average, [blob["average"][n] for n in names])
+        elif average is not None:  # a checkpoint from before the average existed
+            log(f"train-nerf: {ckpt_path.name} has no moving average; it starts from the weights at resume")
         start = blob["iteration"]
         log(f"train-nerf: resuming at iteration {start}")
     (out_dir / "config.json").write_text(json.dumps({"data": str(data_path), **dataclasses.asdict(cfg)}, indent=2))
