@@ -313,6 +313,41 @@ def test_nerf_learns_and_checkpoints(small_data, tmp_path):
         synth.synthesize(scene, FREE[:1])
 
 
+def test_heldout_curve_scores_as_eval_nerf_does(small_data, tmp_path):
+    """The held-out gain logged at the last iteration, on every step of the eval data, equals eval-nerf's on
+    the saved model (computed through the synthesizer, 8 steps at a time)."""
+    cfg = tiny_config(20)
+    cfg.eval_every, cfg.eval_states = 10, 10**6
+    logs = []
+    train_nerf(str(small_data), str(tmp_path / "run"), cfg, eval_data=str(small_data), log=logs.append)
+    curve = [json.loads(r) for r in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    curve = [r for r in curve if "heldout_gain_mean" in r]
+    assert [r["iteration"] for r in curve] == [10, 20]
+    synth = make_synthesizer(SynthesisConfig("nerf", str(tmp_path / "run" / "nerf.pt")))
+    with MultiViewDataset(small_data) as data:
+        ref = nerf_eval.evaluate(synth, data, synth.meta.mean_images, stride=1, log=len)
+    gains = [r["psnr_moving"] - r["mean_psnr_moving"] for r in ref["viewpoints"].values()]
+    assert curve[-1]["heldout_gain_mean"] == pytest.approx(np.mean(gains), abs=0.02)
+    assert curve[-1]["heldout_gain_min"] == pytest.approx(min(gains), abs=0.02)
+    assert sum(f"held-out ({ref['steps']} steps)" in line for line in logs) == 2
+
+
+def test_weight_decay_shrinks_the_networks_not_the_room_grid(small_data, tmp_path):
+    """One step with decoupled weight decay w differs from one without by exactly −lr·w·(initial weight)."""
+    runs = {}
+    for wd in (0.0, 0.5):
+        cfg = tiny_config(1)
+        cfg.weight_decay = wd
+        train_nerf(str(small_data), str(tmp_path / f"wd{wd}"), cfg)
+        runs[wd] = torch.load(tmp_path / f"wd{wd}" / "checkpoint.pt", weights_only=False)["model"]
+    torch.manual_seed(cfg.seed)
+    init = ViewNeRF(cfg.model, 64).state_dict()
+    for name in ("trunk.0.weight", "encoder.fuse.2.weight", "pixel_cnn.down.0.weight"):
+        torch.testing.assert_close(runs[0.5][name] - runs[0.0][name], -cfg.lr * 0.5 * init[name], atol=1e-6, rtol=0)
+        assert (init[name] != 0).float().mean() > 0.5
+    torch.testing.assert_close(runs[0.5]["room"], runs[0.0]["room"], atol=0, rtol=0)
+
+
 def test_bad_training_settings_fail_before_any_work(small_data, tmp_path):
     cfg = tiny_config(5)
     cfg.precision = "fp16"
@@ -326,6 +361,11 @@ def test_bad_training_settings_fail_before_any_work(small_data, tmp_path):
     cfg.model.plane_res = 48
     with pytest.raises(UserError, match="plane_res must be a power of two from 8 up, got 48"):
         train_nerf(str(small_data), str(tmp_path / "run"), cfg)
+    for key, value in (("weight_decay", -0.1), ("eval_every", -1), ("eval_states", 0)):
+        cfg = tiny_config(5)
+        setattr(cfg, key, value)
+        with pytest.raises(UserError, match=f"{key}={value}"):
+            train_nerf(str(small_data), str(tmp_path / "run"), cfg)
     assert not (tmp_path / "run").exists()
     with pytest.raises(UserError, match="precision=fp8"):
         make_synthesizer(SynthesisConfig("nerf", "unused.pt", {"precision": "fp8"}))

@@ -8,7 +8,9 @@ mean image: the arm and the door, which a blurry mean scene would get wrong. The
 between the camera and the workspace box, where nothing static stands, is logged, and can be
 penalised (``pre_box_opacity``, off by default). An exponential moving average of the weights
 (``ema``, on by default) is kept beside them: ``nerf.pt`` holds the average, ``nerf_last.pt`` the
-last weights.
+last weights. With ``--eval-data``, the moving-pixel gain over the mean image on a few held-out
+steps (from the real view alone, every other viewpoint) is logged every ``eval_every`` iterations:
+the curve shows whether held-out quality still rises or the model has begun to memorise.
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ from viewimag.envs.cameras import rays_through
 from viewimag.envs.dataset import MultiViewDataset
 from viewimag.envs.tasks import ROOM, task_spec
 from viewimag.errors import UserError
-from viewimag.synthesis.metrics import moving_mask
+from viewimag.synthesis.metrics import moving_gain, moving_mask, psnr
 from viewimag.synthesis.nerf import NerfCheckpoint, NerfConfig, ViewNeRF, full_image_rays, load_model
 
 
@@ -58,12 +60,16 @@ class NerfTrainConfig:
     # less early in a run). Seed 1 of this preset: +0.04 dB moving-pixel gain over its last weights (−0.03 to +0.15
     # per viewpoint, 18 of 22 up; results/nerf-door-cpu-seed1/).
     ema: float = 0.998
+    # Decoupled (AdamW) weight decay of the networks, not the room grid (0: plain Adam).
+    weight_decay: float = 0.0
     precision: str = "bf16"  # bf16 autocast of the networks (1.4x here with AMX), compositing in fp32; or fp32
     device: str = "auto"  # auto (CUDA when present), cpu, cuda, cuda:1 ...
     seed: int = 0
     log_every: int = 50
     image_every: int = 500
     checkpoint_every: int = 250
+    eval_every: int = 1000  # held-out gain every so many iterations (0: never; needs --eval-data)
+    eval_states: int = 12  # held-out steps it is measured on, spread evenly over the eval dataset
     model: NerfConfig = field(default_factory=NerfConfig)
 
 
@@ -158,12 +164,35 @@ def _image_grid(model: ViewNeRF, data: StepData, step: int, real: int, views: li
     return torch.cat([torch.cat(list(true), 1), torch.cat(list(pred), 1)], 0).numpy()
 
 
+@torch.no_grad()
+def heldout_scores(model: ViewNeRF, data: StepData, mean: torch.Tensor, real: int, states: torch.Tensor) -> dict:
+    """The moving-pixel gain over the mean image (uint8 (V, H, W, 3), as saved with the model; mean and weakest
+    over viewpoints, dB) and the overall PSNR of every viewpoint but ``real``, imagined from the real view alone
+    at ``states``, as eval-nerf scores them."""
+    H, W = data.images.shape[2:4]
+    dev = next(model.parameters()).device
+    targets = [i for i in range(data.images.shape[1]) if i != real]
+    o, d = full_image_rays(data.c2w[0, targets].to(dev), data.K[0, targets].to(dev), H, W)
+    o, d = o.reshape(1, -1, 3), d.reshape(1, -1, 3)
+    latent = model.encode(*(t[states, real:real + 1].to(dev) for t in (data.images, data.c2w, data.K)))
+    pred = model.render_views(latent, o, d, model.room_segments(o, d)).view(len(states), len(targets), H, W, 3)
+    pred = (pred.clamp(0, 1).cpu() * 255 + 0.5).byte().float() / 255  # scored as the uint8 images eval-nerf sees
+    true = data.images[states][:, targets].float() / 255
+    gains = [moving_gain(pred[:, j], true[:, j], mean[i].float() / 255) for j, i in enumerate(targets)]
+    gains = [g for g in gains if g is not None] or [math.nan]  # nan: nothing moved in these steps
+    return {"heldout_gain_mean": float(np.mean(gains)), "heldout_gain_min": min(gains),
+            "heldout_psnr": psnr(pred, true)}
+
+
 def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = False, eval_data: str | None = None,
                log=print) -> Path:
     device = resolve_device(cfg.device)  # both settings are checked before any work
     check_precision(cfg.precision)
     if not 0.0 <= cfg.ema < 1.0:
         raise UserError(f"ema={cfg.ema}: the moving average's decay must lie in [0, 1)")
+    if cfg.weight_decay < 0 or cfg.eval_every < 0 or cfg.eval_states < 1:
+        raise UserError(f"weight_decay={cfg.weight_decay}, eval_every={cfg.eval_every}, eval_states={cfg.eval_states}: "
+                        "weight_decay and eval_every must be at least 0 and eval_states at least 1")
     out_dir = Path(out)
     ckpt_path, final_path = out_dir / "checkpoint.pt", out_dir / "nerf.pt"
     if final_path.exists():
@@ -188,7 +217,9 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
     model = ViewNeRF(cfg.model, meta.image_size).to(device)
     grid = [model.room, model.beyond]
     rest = [p for p in model.parameters() if all(p is not g for g in grid)]
-    opt = torch.optim.Adam([{"params": rest, "scale": 1.0}, {"params": grid, "scale": cfg.room_lr_scale}], lr=cfg.lr)
+    opt = torch.optim.Adam([{"params": rest, "scale": 1.0, "weight_decay": cfg.weight_decay},
+                            {"params": grid, "scale": cfg.room_lr_scale, "weight_decay": 0.0}], lr=cfg.lr,
+                           decoupled_weight_decay=True)
     gen = torch.Generator().manual_seed(cfg.seed)
     names, weights = zip(*((n, p) for n, p in model.named_parameters()), strict=True)
     average = [w.detach().clone() for w in weights] if cfg.ema else None
@@ -221,6 +252,11 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
 
     def averaged() -> dict | None:
         return None if average is None else dict(zip(names, average, strict=True))
+
+    probe = model if average is None else ViewNeRF(cfg.model, meta.image_size).to(device)  # scored as saved
+    if held is not None and cfg.eval_every:
+        saved_mean = torch.from_numpy(meta.mean_images)
+        probe_states = torch.linspace(0, len(held.images) - 1, min(cfg.eval_states, len(held.images))).round().long()
 
     def checkpoint(it: int) -> None:
         _save(ckpt_path, {"model": model.state_dict(), "optimizer": opt.state_dict(), "generator": gen.get_state(),
@@ -264,6 +300,18 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
             source = held if held is not None else steps
             grid = _image_grid(model, source, len(source.images) // 2, real, show)
             writer.add_image("views/true_vs_imagined", grid, done, dataformats="HWC")
+        if held is not None and cfg.eval_every and (done % cfg.eval_every == 0 or done == cfg.iterations):
+            if average is not None:
+                probe.load_state_dict(averaged())
+            with autocast(device, cfg.precision):
+                scores = heldout_scores(probe, held, saved_mean, real, probe_states)
+            for key, value in scores.items():
+                writer.add_scalar(f"heldout/{key.removeprefix('heldout_')}", value, done)
+            metrics.write(json.dumps({"iteration": done, **scores}) + "\n")
+            metrics.flush()
+            log(f"  held-out ({len(probe_states)} steps): moving-pixel gain over the mean image "
+                f"{scores['heldout_gain_mean']:+.2f} dB (weakest viewpoint {scores['heldout_gain_min']:+.2f}), "
+                f"PSNR {scores['heldout_psnr']:.2f} dB")
         if done % cfg.checkpoint_every == 0:
             checkpoint(done)
     checkpoint(cfg.iterations)

@@ -33,3 +33,10 @@ def ssim(pred: torch.Tensor, true: torch.Tensor) -> float:
 def moving_mask(true: torch.Tensor, mean: torch.Tensor, threshold: float = 0.05) -> torch.Tensor:
     """Pixels where the true image (…, H, W, 3) in [0, 1] differs from its viewpoint's mean image."""
     return (true - mean).abs().amax(-1) > threshold
+
+
+def moving_gain(pred: torch.Tensor, true: torch.Tensor, mean: torch.Tensor) -> float | None:
+    """Moving-pixel PSNR of ``pred`` minus that of the viewpoint's mean image (dB), over images (N, H, W, 3)
+    in [0, 1]; None where nothing moves."""
+    mask = moving_mask(true, mean.expand_as(true))
+    return psnr(pred, true, mask) - psnr(mean.expand_as(true), true, mask) if bool(mask.any()) else None

@@ -342,6 +342,21 @@ class ViewNeRF(nn.Module):
                                      room["far"])
         return room["c_pre"] + room["t_pre"][..., None] * (c_box + t_box[..., None] * room["c_post"])
 
+    @torch.no_grad()
+    def render_views(self, latent: Latent, o: torch.Tensor, d: torch.Tensor, room: dict,
+                     chunk: int = 16384) -> torch.Tensor:
+        """Colours (B, R, 3) of rays o, d (1, R, 3) shared by every step of ``latent`` (inference: empty
+        cells skipped, ``chunk`` rays per pass); ``room``: the rays' :meth:`room_segments`."""
+        B = latent.planes.shape[0]
+        occ = self.occupancy(latent)
+        out = []
+        for i in range(0, o.shape[1], chunk):
+            c = slice(i, i + chunk)
+            segs = {k: v[:, c].expand(B, *v[:, c].shape[1:]) for k, v in room.items()}
+            out.append(self.render(latent, o[:, c].expand(B, -1, -1), d[:, c].expand(B, -1, -1), occupancy=occ,
+                                   room=segs))
+        return torch.cat(out, 1)
+
     def _sparse_workspace(self, latent: Latent, occupancy, x, d):
         B, P = x.shape[:2]
         res = occupancy.shape[-1]
@@ -512,18 +527,12 @@ class NerfSynthesizer(Synthesizer):
         if tuple(scene.images.shape[2:4]) != (size, size):
             raise ValueError(f"the NeRF was trained on {size}x{size} images, got {tuple(scene.images.shape[2:4])}")
         o, d, room = self.rays(targets)
-        out = []
         with autocast(self.device, self.precision):
             latent = self.model.encode(scene.images.to(self.device), scene.c2w.to(self.device),
                                        scene.K.to(self.device))
-            B, N = latent.planes.shape[0], len(targets)
-            occ = self.model.occupancy(latent)
-            for i in range(0, o.shape[1], self.chunk):
-                c = slice(i, i + self.chunk)
-                segs = {k: v[:, c].expand(B, *v[:, c].shape[1:]) for k, v in room.items()}
-                out.append(self.model.render(latent, o[:, c].expand(B, -1, -1), d[:, c].expand(B, -1, -1),
-                                             occupancy=occ, room=segs))
-        return (torch.cat(out, 1).view(B, N, size, size, 3).clamp(0, 1) * 255 + 0.5).to(torch.uint8)
+            colours = self.model.render_views(latent, o, d, room, self.chunk)
+        B, N = latent.planes.shape[0], len(targets)
+        return (colours.view(B, N, size, size, 3).clamp(0, 1) * 255 + 0.5).to(torch.uint8)
 
     def rays(self, targets: list[Viewpoint]):
         """Rays through every pixel of the targets and their room segments, computed once per target set."""
