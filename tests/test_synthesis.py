@@ -330,6 +330,7 @@ def test_heldout_curve_scores_as_eval_nerf_does(small_data, tmp_path):
     assert curve[-1]["heldout_gain_mean"] == pytest.approx(np.mean(gains), abs=0.02)
     assert curve[-1]["heldout_gain_min"] == pytest.approx(min(gains), abs=0.02)
     assert sum(f"held-out ({ref['steps']} steps)" in line for line in logs) == 2
+    assert (tmp_path / "run" / "heldout.png").stat().st_size > 10_000
 
 
 def test_weight_decay_shrinks_the_networks_not_the_room_grid(small_data, tmp_path):

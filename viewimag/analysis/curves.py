@@ -39,6 +39,28 @@ def return_curve(metrics: list[dict], out: str | Path, title: str = "", prefill_
     return save(fig, out)
 
 
+def heldout_curve(runs: dict[str, list[dict]], out: str | Path, goal: float = 3.0) -> Path:
+    """The NeRF's held-out moving-pixel gain over the mean image against training iterations, one colour per
+    run ({label: metrics}): the mean over viewpoints (solid) and the weakest viewpoint (dashed), with the goal."""
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    for (label, metrics), color in zip(runs.items(), plt.rcParams["axes.prop_cycle"].by_key()["color"],
+                                       strict=False):
+        rows = [(m["iteration"], m["heldout_gain_mean"], m["heldout_gain_min"]) for m in metrics
+                if "heldout_gain_mean" in m]
+        if rows:
+            it, mean, low = np.array(rows).T
+            ax.plot(it, mean, "o-", color=color, label=f"{label}: mean over viewpoints")
+            ax.plot(it, low, "s--", color=color, alpha=0.7, label=f"{label}: weakest viewpoint")
+    ax.axhline(goal, color="gray", ls=":", label=f"goal (+{goal:g} dB on every viewpoint)")
+    ax.set_xlabel("training iteration")
+    ax.set_ylabel("held-out moving-pixel gain over the mean image (dB)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return save(fig, out)
+
+
 def filmstrip(true: np.ndarray, pred: np.ndarray, stride: int = 3) -> np.ndarray:
     """Rows of true, predicted and |error| frames for sequences (B, T, V, H, W, 3) uint8; the views
     of a step are stacked vertically. One (H', W', 3) uint8 picture."""

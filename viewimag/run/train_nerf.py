@@ -27,12 +27,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from viewimag.analysis.curves import heldout_curve
 from viewimag.config import config_changes, flat
 from viewimag.device import autocast, check_precision, resolve_device
 from viewimag.envs.cameras import rays_through
 from viewimag.envs.dataset import MultiViewDataset
 from viewimag.envs.tasks import ROOM, task_spec
 from viewimag.errors import UserError
+from viewimag.run.logger import read_metrics
 from viewimag.synthesis.metrics import moving_gain, moving_mask, psnr
 from viewimag.synthesis.nerf import NerfCheckpoint, NerfConfig, ViewNeRF, full_image_rays, load_model
 
@@ -321,6 +323,9 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
     _save(final_path, {"model": final, "meta": meta.to_dict()})
     writer.close()
     metrics.close()
+    if held is not None and cfg.eval_every:
+        curve = {out_dir.name: read_metrics(out_dir / "metrics.jsonl")}
+        log(f"train-nerf: wrote {heldout_curve(curve, out_dir / 'heldout.png')}")
     load_model(final_path)  # the saved model must load back
     log(f"train-nerf: wrote {final_path}")
     return final_path
