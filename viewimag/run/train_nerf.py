@@ -15,6 +15,7 @@ the curve shows whether held-out quality still rises or the model has begun to m
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import math
@@ -255,8 +256,8 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
     def averaged() -> dict | None:
         return None if average is None else dict(zip(names, average, strict=True))
 
-    probe = model if average is None else ViewNeRF(cfg.model, meta.image_size).to(device)  # scored as saved
     if held is not None and cfg.eval_every:
+        probe = model if average is None else copy.deepcopy(model)  # holds the average when scored (no RNG drawn)
         saved_mean = torch.from_numpy(meta.mean_images)
         probe_states = torch.linspace(0, len(held.images) - 1, min(cfg.eval_states, len(held.images))).round().long()
 
