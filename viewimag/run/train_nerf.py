@@ -37,7 +37,7 @@ from viewimag.envs.tasks import ROOM, task_spec
 from viewimag.errors import UserError
 from viewimag.run.logger import read_metrics
 from viewimag.synthesis.metrics import moving_gain, moving_mask, psnr
-from viewimag.synthesis.nerf import NerfCheckpoint, NerfConfig, ViewNeRF, full_image_rays, load_model
+from viewimag.synthesis.nerf import NerfCheckpoint, NerfConfig, ViewNeRF, full_image_rays, load_model, to_uint8
 
 
 @dataclass
@@ -179,7 +179,7 @@ def heldout_scores(model: ViewNeRF, data: StepData, mean: torch.Tensor, real: in
     o, d = o.reshape(1, -1, 3), d.reshape(1, -1, 3)
     latent = model.encode(*(t[states, real:real + 1].to(dev) for t in (data.images, data.c2w, data.K)))
     pred = model.render_views(latent, o, d, model.room_segments(o, d)).view(len(states), len(targets), H, W, 3)
-    pred = (pred.clamp(0, 1).cpu() * 255 + 0.5).byte().float() / 255  # scored as the uint8 images eval-nerf sees
+    pred = to_uint8(pred).cpu().float() / 255  # scored as the uint8 images eval-nerf sees
     true = data.images[states][:, targets].float() / 255
     gains = [moving_gain(pred[:, j], true[:, j], mean[i].float() / 255) for j, i in enumerate(targets)]
     gains = [g for g in gains if g is not None] or [math.nan]  # nan: nothing moved in these steps
@@ -256,7 +256,8 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
     def averaged() -> dict | None:
         return None if average is None else dict(zip(names, average, strict=True))
 
-    if held is not None and cfg.eval_every:
+    tracking = held is not None and cfg.eval_every > 0  # the held-out curve
+    if tracking:
         probe = model if average is None else copy.deepcopy(model)  # holds the average when scored (no RNG drawn)
         saved_mean = torch.from_numpy(meta.mean_images)
         probe_states = torch.linspace(0, len(held.images) - 1, min(cfg.eval_states, len(held.images))).round().long()
@@ -303,7 +304,7 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
             source = held if held is not None else steps
             grid = _image_grid(model, source, len(source.images) // 2, real, show)
             writer.add_image("views/true_vs_imagined", grid, done, dataformats="HWC")
-        if held is not None and cfg.eval_every and (done % cfg.eval_every == 0 or done == cfg.iterations):
+        if tracking and (done % cfg.eval_every == 0 or done == cfg.iterations):
             if average is not None:
                 probe.load_state_dict(averaged())
             with autocast(device, cfg.precision):
@@ -324,7 +325,7 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
     _save(final_path, {"model": final, "meta": meta.to_dict()})
     writer.close()
     metrics.close()
-    if held is not None and cfg.eval_every:
+    if tracking:
         curve = {out_dir.name: read_metrics(out_dir / "metrics.jsonl")}
         log(f"train-nerf: wrote {heldout_curve(curve, out_dir / 'heldout.png')}")
     load_model(final_path)  # the saved model must load back

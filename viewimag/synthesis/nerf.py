@@ -408,6 +408,11 @@ class ViewNeRF(nn.Module):
         return color + trans[..., None] * torch.sigmoid(self.beyond)
 
 
+def to_uint8(colours: torch.Tensor) -> torch.Tensor:
+    """Rendered colours in [0, 1] (any shape) as the uint8 images a synthesizer returns (rounded)."""
+    return (colours.clamp(0, 1) * 255 + 0.5).to(torch.uint8)
+
+
 def full_image_rays(c2w: torch.Tensor, K: torch.Tensor, height: int, width: int):
     """Rays through every pixel of each camera: c2w (N, 4, 4), K (N, 3, 3) → o, d (N, H·W, 3)."""
     v, u = torch.meshgrid(torch.arange(height, dtype=c2w.dtype) + 0.5, torch.arange(width, dtype=c2w.dtype) + 0.5,
@@ -532,7 +537,7 @@ class NerfSynthesizer(Synthesizer):
                                        scene.K.to(self.device))
             colours = self.model.render_views(latent, o, d, room, self.chunk)
         B, N = latent.planes.shape[0], len(targets)
-        return (colours.view(B, N, size, size, 3).clamp(0, 1) * 255 + 0.5).to(torch.uint8)
+        return to_uint8(colours.view(B, N, size, size, 3))
 
     def rays(self, targets: list[Viewpoint]):
         """Rays through every pixel of the targets and their room segments, computed once per target set."""
