@@ -99,6 +99,31 @@ def test_loader_rejects_truncated_foreign_and_mismatched_files(dataset, tmp_path
         MultiViewDataset(missing)
 
 
+def test_depth_of_named_viewpoints_is_recorded_and_checked(tmp_path, views_file, dataset):
+    """--depth side: each step's depth image of that viewpoint (metres along its optical axis, as MuJoCo renders
+    it from the saved state); the other fields as without depth; bad names and missing depth are clear errors."""
+    out = tmp_path / "depth.h5"
+    with pytest.raises(UserError, match=r"--depth names viewpoints \['top'\].*valid: left, side"):
+        collect(env_config(views_file), CollectConfig(str(out), episodes=1, workers=1, seed=7, depth="top"))
+    assert not out.exists()
+    collect(env_config(views_file), CollectConfig(str(out), episodes=1, workers=1, seed=7, depth="side"),
+            log=lambda _: None)
+    with MultiViewDataset(out) as data, MultiViewDataset(dataset) as plain:
+        assert data.depth_views == [1] and plain.depth_views == []
+        ep, ref = data.episode(0), plain.episode(0)
+        assert ep.depth.shape == (5, 1, 64, 64) and ep.depth.dtype == np.float16 and ref.depth is None
+        np.testing.assert_array_equal(ep.images, ref.images)
+        sim = StateRenderer(ep.model_xml, 64, 64)
+        sim.render(ep.states[3], data.viewpoints)  # sets the state
+        np.testing.assert_allclose(ep.depth[3, 0], sim.renderer.depth(sim.data, data.viewpoints[1]), rtol=1e-3)
+        sim.close()
+        assert 0.3 < ep.depth.min() and ep.depth.max() < 10
+    with h5py.File(out, "a") as f:
+        del f["episode_0"]["depth"]
+    with pytest.raises(UserError, match=r"episode_0: missing \['depth'\]"):
+        MultiViewDataset(out)
+
+
 def test_existing_output_needs_resume_and_matching_settings(dataset, views_file):
     before = dataset.read_bytes()
     with pytest.raises(UserError, match="exists; pass --resume"):

@@ -50,6 +50,17 @@ def small_data(tmp_path_factory):
     return out
 
 
+@pytest.fixture(scope="module")
+def depth_data(small_data, tmp_path_factory):
+    """One short episode of small_data's viewpoints with the front view's depth recorded."""
+    out = tmp_path_factory.mktemp("depthdata") / "door.h5"
+    with MultiViewDataset(small_data) as data:
+        views = data.env_config["views"]
+    collect(EnvConfig(task="Door", views=views, horizon=4), CollectConfig(str(out), episodes=1, workers=1,
+                                                                          depth="front"), log=lambda _: None)
+    return out
+
+
 def tiny_config(iterations):
     cfg = preset("cpu")
     cfg.iterations, cfg.batch_states, cfg.rays_per_view, cfg.log_every = iterations, 4, 64, 10
@@ -121,6 +132,39 @@ def test_eval_of_the_first_episodes_only(small_data):
         assert one["viewpoints"][name]["psnr"] == pytest.approx(float(-10 * torch.log10(mse)), abs=1e-4)
 
 
+def test_depth_targets_are_the_distances_mujoco_casts(depth_data):
+    """The training batch's true distance of each front-view ray equals MuJoCo's own ray cast (mj_ray) from
+    the camera along that ray in the recorded state; rays of viewpoints without depth have none."""
+    import mujoco
+
+    from viewimag.envs.render import VISUAL_GROUP, StateRenderer, set_state
+    from viewimag.run.train_nerf import _sample
+
+    with MultiViewDataset(depth_data) as data:
+        assert data.depth_views == [0]
+        steps = StepData(data, depth=True)
+        ep = data.episode(0)
+    for name in ("images", "c2w", "K", "depth"):  # the first step only
+        setattr(steps, name, getattr(steps, name)[:1])
+    cfg = tiny_config(1)
+    cfg.batch_states, cfg.target_views, cfg.rays_per_view = 1, 3, 200
+    *_, o, d, _, dist = _sample(steps, cfg, torch.Generator().manual_seed(0))
+    known = ~dist[0].isnan()
+    assert known.sum() == 200  # the front view's rays, and only them
+    sim = StateRenderer(ep.model_xml, 64, 64)
+    set_state(sim.model, sim.data, ep.states[0])
+    groups = np.zeros(6, np.uint8)
+    groups[VISUAL_GROUP] = 1
+    cast = []
+    for i in known.nonzero()[:, 0].tolist():
+        hit = np.zeros(1, np.int32)
+        cast.append(mujoco.mj_ray(sim.model, sim.data, o[0, i].double().numpy(), d[0, i].double().numpy(), groups,
+                                  1, -1, hit))
+    sim.close()
+    err = np.abs(np.array(cast) - dist[0, known].numpy())
+    assert np.median(err) < 0.005 and np.mean(err < 0.02) > 0.9, (np.median(err), np.mean(err < 0.02))
+
+
 def test_training_data_in_memory(small_data):
     """Every step of every episode, its cameras per view, and the per-viewpoint mean image (summed
     episode by episode) equal to the mean over all images computed at once."""
@@ -157,9 +201,46 @@ def test_volume_rendering_integral_by_hand():
     t = torch.linspace(0, 2.0, 51)[:-1][None]
     sigma = torch.full_like(t, 0.7)
     rgb = torch.tensor([0.2, 0.5, 0.9]).expand(1, 50, 3)
-    color, trans = ViewNeRF._segment(t, sigma, rgb, torch.tensor([2.0]))
+    color, trans, dist = ViewNeRF._segment(t, sigma, rgb, torch.tensor([2.0]))
     assert float(trans) == pytest.approx(math.exp(-1.4), rel=1e-5)
     np.testing.assert_allclose(color[0].numpy(), (1 - math.exp(-1.4)) * np.array([0.2, 0.5, 0.9]), rtol=1e-5)
+    # Σ wᵢtᵢ in closed form: wᵢ = exp(−σ·iδ)·(1 − exp(−σδ)) at tᵢ = iδ.
+    i, delta = np.arange(50), 0.04
+    weights = np.exp(-0.7 * i * delta) * (1 - math.exp(-0.7 * delta))
+    assert float(dist) == pytest.approx(float((weights * i * delta).sum()), rel=1e-5)
+
+
+def test_expected_depth_of_an_opaque_floor_and_an_opaque_box():
+    """Rays end where they first enter something opaque: a floor of the room grid (the distance to the
+    plane by hand, through an empty workspace box) or, once the box is opaque, the box's entry face."""
+    cfg = NerfConfig(latent_dim=16, encoder_depth=4, plane_res=8, plane_channels=4, hidden=16, pixel_channels=0,
+                     workspace_samples=64, room_samples=96, room_res=(24, 28, 64))
+    model = ViewNeRF(cfg, 64).eval()
+    floor = 0.4
+    (lo, hi), rz = cfg.room, cfg.room_res[2]
+    cell_z = lo[2] + torch.arange(rz) / (rz - 1) * (hi[2] - lo[2])
+    c2w = torch.from_numpy(free_c2w((-0.1, -0.2, 1.0), 1.6, 180.0, -40.0)).float()
+    o, d = full_image_rays(c2w[None], torch.from_numpy(intrinsics(60.0, 16, 16)).float()[None], 16, 16)
+    latent = model.encode(torch.zeros(1, 1, 64, 64, 3), c2w[None, None], torch.eye(3)[None, None])
+    with torch.no_grad():
+        model.room[0, 0] = torch.where(cell_z <= floor, 10.0, -20.0)[:, None, None]
+        for bias, where in ((-30.0, "floor"), (1e4, "box")):
+            model.sigma.bias.fill_(bias)
+            _, dist = model.render(latent, o, d, depth=True)
+            near, far = ray_box(o, d, cfg.workspace)
+            hit_box = far > near
+            if where == "floor":
+                expect = (o[..., 2] - floor) / -d[..., 2]
+                room_far = ray_box(o, d, cfg.room)[1]
+                down = (d[..., 2] < -0.05) & (expect < room_far - 0.1)  # the floor inside the room
+                step = (room_far - far.clamp(min=0)) / cfg.room_samples + (cell_z[1] - cell_z[0])
+                assert down.sum() > 100
+                err = (dist - expect)[down]
+                assert (err.abs() <= step[down]).all() and err.abs().median() < 0.05, err.abs().max()
+            else:
+                step = (far - near) / cfg.workspace_samples
+                assert hit_box.sum() > 50
+                torch.testing.assert_close(dist[hit_box], (near + step / 2)[hit_box], atol=1e-3, rtol=0)
 
 
 def test_pixel_features_read_the_input_view_where_a_point_projects():
@@ -349,6 +430,30 @@ def test_weight_decay_shrinks_the_networks_not_the_room_grid(small_data, tmp_pat
     torch.testing.assert_close(runs[0.5]["room"], runs[0.0]["room"], atol=0, rtol=0)
 
 
+def test_depth_supervision_puts_the_surfaces_where_the_simulator_has_them(depth_data, tmp_path):
+    """With depth_weight, the front view's expected ray distances (rendered from the front view alone) approach
+    the recorded ones far more than the photometric loss alone brings them; the error is logged."""
+    errors = {}
+    for weight in (0.0, 1.0):
+        cfg = tiny_config(60)
+        cfg.depth_weight = weight
+        train_nerf(str(depth_data), str(tmp_path / f"w{weight}"), cfg, log=lambda _: None)
+        model, _ = load_model(tmp_path / f"w{weight}" / "nerf.pt")
+        with MultiViewDataset(depth_data) as data:
+            steps = StepData(data, depth=True)
+        c2w, K = steps.c2w[:, 0], steps.K[:, 0]
+        o, d = full_image_rays(c2w, K, 64, 64)
+        with torch.no_grad():
+            latent = model.encode(steps.images[:, :1], steps.c2w[:, :1], steps.K[:, :1])
+            _, dist = model.render(latent, o, d, depth=True)
+        z = dist * (d * -c2w[:, None, :3, 2]).sum(-1)
+        errors[weight] = float((z - steps.depth[:, 0].reshape(len(z), -1).float()).abs().mean())
+    rows = [json.loads(line) for line in (tmp_path / "w1.0" / "metrics.jsonl").read_text().splitlines()]
+    assert rows[-1]["depth_l1"] < 0.5 * rows[0]["depth_l1"]
+    assert "depth_l1" not in json.loads((tmp_path / "w0.0" / "metrics.jsonl").read_text().splitlines()[0])
+    assert errors[1.0] < 0.75 * errors[0.0], errors
+
+
 def test_bad_training_settings_fail_before_any_work(small_data, tmp_path):
     cfg = tiny_config(5)
     cfg.precision = "fp16"
@@ -362,7 +467,11 @@ def test_bad_training_settings_fail_before_any_work(small_data, tmp_path):
     cfg.model.plane_res = 48
     with pytest.raises(UserError, match="plane_res must be a power of two from 8 up, got 48"):
         train_nerf(str(small_data), str(tmp_path / "run"), cfg)
-    for key, value in (("weight_decay", -0.1), ("eval_every", -1), ("eval_states", 0)):
+    cfg = tiny_config(5)
+    cfg.depth_weight = 0.1
+    with pytest.raises(UserError, match="depth_weight=0.1 needs depth images.*collect --depth front"):
+        train_nerf(str(small_data), str(tmp_path / "run"), cfg)
+    for key, value in (("weight_decay", -0.1), ("depth_weight", -1.0), ("eval_every", -1), ("eval_states", 0)):
         cfg = tiny_config(5)
         setattr(cfg, key, value)
         with pytest.raises(UserError, match=f"{key}={value}"):

@@ -37,7 +37,7 @@ def cmd_collect(args: argparse.Namespace) -> None:
 
     env_cfg = _env_config(args)
     cfg = CollectConfig(out=args.out, episodes=args.episodes, workers=args.workers, seed=args.seed,
-                        policy=args.policy, noise=args.noise, resume=args.resume)
+                        policy=args.policy, noise=args.noise, depth=args.depth, resume=args.resume)
     try:
         collect(env_cfg, cfg, log=lambda line: print(line, flush=True))
     except KeyboardInterrupt:
@@ -352,6 +352,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", default="random", help="random, expert (scripted: Lift, Door) or mixed (expert "
                    "with random actions mixed in; covers the whole task)")
     p.add_argument("--noise", type=float, default=0.1, help="std of the expert's action noise (default: 0.1)")
+    p.add_argument("--depth", default="", help="comma-separated viewpoints whose depth images are recorded too "
+                   "(e.g. front: train-nerf's depth_weight supervises with them)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted collection or add episodes")
     p.set_defaults(func=cmd_collect)
 

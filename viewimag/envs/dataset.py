@@ -2,12 +2,14 @@
 
 File attributes: ``format`` ("viewimag-multiview"), ``version``, ``task``, ``viewpoint_names``,
 ``viewpoints`` (JSON), ``image_size`` (H, W), ``camera_convention``, ``state_layout`` (JSON list of
-[component, size]), ``env_config`` (JSON), ``policy``, ``seed``, and for expert and mixed data ``noise``.
+[component, size]), ``env_config`` (JSON), ``policy``, ``seed``, for expert and mixed data ``noise``, and
+for data with depth ``depth_views`` (JSON list of the names of the viewpoints whose depth is recorded).
 
 One group ``episode_<k>`` per episode (T agent steps, V viewpoints, P proprio, S state size):
 ``images`` (T+1, V, H, W, 3) uint8 for observations 0..T, ``actions`` (T, A), ``rewards`` (T,),
 ``success`` (T,), ``proprio`` (T+1, P), ``states`` (T+1, S), ``c2w`` (V, 4, 4), ``intrinsics``
-(V, 3, 3); attributes ``model_xml`` and ``seed``.
+(V, 3, 3); with ``depth_views``, ``depth`` (T+1, D, H, W) float16, metres along each camera's optical
+axis, for the D viewpoints named there; attributes ``model_xml`` and ``seed``.
 """
 
 from __future__ import annotations
@@ -27,8 +29,8 @@ FORMAT = "viewimag-multiview"
 VERSION = 1
 FILE_ATTRS = ("format", "version", "task", "viewpoint_names", "viewpoints", "image_size",
               "camera_convention", "state_layout", "env_config", "policy", "seed")
-JSON_ATTRS = ("viewpoints", "state_layout", "env_config")
-OPTIONAL_ATTRS = ("noise",)  # the expert's action noise, for expert and mixed data
+JSON_ATTRS = ("viewpoints", "state_layout", "env_config", "depth_views")
+OPTIONAL_ATTRS = ("noise", "depth_views")
 EPISODE_FIELDS = ("images", "actions", "rewards", "success", "proprio", "states", "c2w", "intrinsics")
 
 
@@ -44,6 +46,7 @@ class Episode:
     intrinsics: np.ndarray
     model_xml: str
     seed: int
+    depth: np.ndarray | None = None
 
 
 def episode_key(k: int) -> str:
@@ -75,9 +78,9 @@ def write_episode_file(path: Path, k: int, episode: Episode, attrs: dict) -> Non
     with h5py.File(tmp, "w") as f:
         write_attrs(f, attrs)
         g = f.create_group(episode_key(k))
-        for name in EPISODE_FIELDS:
+        for name in EPISODE_FIELDS + (("depth",) if episode.depth is not None else ()):
             value = getattr(episode, name)
-            if name == "images":
+            if name in ("images", "depth"):
                 g.create_dataset(name, data=value, chunks=(1, *value.shape[1:]), compression="gzip", compression_opts=4)
             else:
                 g.create_dataset(name, data=value, compression="gzip" if value.ndim > 1 else None)
@@ -139,18 +142,26 @@ class MultiViewDataset:
         self.image_size = tuple(a["image_size"])
         self.state_layout = [(n, s) for n, s in a["state_layout"]]
         self.env_config = a["env_config"]
+        depth_names = [str(n) for n in a.get("depth_views", [])]
+        unknown = [n for n in depth_names if n not in self.viewpoint_names]
+        if unknown:
+            raise _fail(self.path, f"depth_views names viewpoints {unknown} that the dataset does not have")
+        self.depth_views = [self.viewpoint_names.index(n) for n in depth_names]  # indices into the viewpoints
         self.keys = sorted((k for k in self._file if k.startswith("episode_")), key=lambda k: int(k.split("_")[1]))
         if not self.keys:
             raise _fail(self.path, "contains no episodes")
         V, (H, W), S = len(self.viewpoint_names), self.image_size, sum(s for _, s in self.state_layout)
         for key in self.keys:
             g = self._file[key]
-            missing = [n for n in EPISODE_FIELDS if n not in g] + [n for n in ("model_xml", "seed") if n not in g.attrs]
+            fields = EPISODE_FIELDS + (("depth",) if self.depth_views else ())
+            missing = [n for n in fields if n not in g] + [n for n in ("model_xml", "seed") if n not in g.attrs]
             if missing:
                 raise _fail(self.path, f"{key}: missing {missing}")
             T = g["actions"].shape[0]
             expect = {"images": (T + 1, V, H, W, 3), "rewards": (T,), "success": (T,), "states": (T + 1, S),
                       "c2w": (V, 4, 4), "intrinsics": (V, 3, 3)}
+            if self.depth_views:
+                expect["depth"] = (T + 1, len(self.depth_views), H, W)
             for name, shape in expect.items():
                 if g[name].shape != shape:
                     raise _fail(self.path, f"{key}/{name} has shape {g[name].shape}, expected {shape} "
@@ -166,7 +177,7 @@ class MultiViewDataset:
     def episode(self, i: int) -> Episode:
         g = self._file[self.keys[i]]
         return Episode(**{n: g[n][()] for n in EPISODE_FIELDS}, model_xml=str(g.attrs["model_xml"]),
-                       seed=int(g.attrs["seed"]))
+                       seed=int(g.attrs["seed"]), depth=g["depth"][()] if self.depth_views else None)
 
     def group(self, i: int) -> h5py.Group:
         """Lazy access to one episode's datasets (images are read chunk by chunk)."""

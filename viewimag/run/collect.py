@@ -37,6 +37,7 @@ class CollectConfig:
     seed: int = 0
     policy: str = "random"  # random, expert (scripted, reads the simulator state) or mixed
     noise: float = 0.1  # std of the expert's action noise (mixed: the mean of its per-episode std)
+    depth: str = ""  # comma-separated names of the viewpoints whose depth images are recorded too
     resume: bool = False
 
     def validate(self) -> None:
@@ -55,11 +56,28 @@ def episode_seed(seed: int, k: int) -> int:
     return int(np.random.SeedSequence([seed, k]).generate_state(1)[0])
 
 
-def run_episode(env: ViewEnv, policy_name: str, seed: int, noise: float = 0.0) -> ds.Episode:
+def depth_names(cfg: CollectConfig, view_names: list[str]) -> list[str]:
+    """The viewpoints whose depth ``cfg`` records, checked against the collection's viewpoints."""
+    names = [n for n in cfg.depth.split(",") if n]
+    unknown = [n for n in names if n not in view_names]
+    if unknown:
+        raise UserError(f"--depth names viewpoints {unknown} that this collection does not render; "
+                        f"valid: {', '.join(view_names)}")
+    return names
+
+
+def run_episode(env: ViewEnv, policy_name: str, seed: int, noise: float = 0.0,
+                depth_views: list[int] = ()) -> ds.Episode:
+    """One episode; ``depth_views``: indices of the viewpoints whose depth is recorded too."""
     policy = make_policy(policy_name, env, np.random.default_rng(seed), noise)
     obs, _ = env.reset(seed=seed)
     c2w, K = env.cameras()
+
+    def depth() -> np.ndarray:
+        return np.stack([env.renderer.depth(env.data, env.viewpoints[i]) for i in depth_views]).astype(np.float16)
+
     images, proprio, states = [obs["images"]], [obs["proprio"]], [env.state()]
+    depths = [depth()] if depth_views else []
     actions, rewards, success = [], [], []
     truncated = False
     while not truncated:
@@ -68,25 +86,29 @@ def run_episode(env: ViewEnv, policy_name: str, seed: int, noise: float = 0.0) -
         images.append(obs["images"])
         proprio.append(obs["proprio"])
         states.append(env.state())
+        if depth_views:
+            depths.append(depth())
         actions.append(action)
         rewards.append(reward)
         success.append(info["success"])
     return ds.Episode(
         images=np.stack(images), actions=np.asarray(actions, np.float32), rewards=np.asarray(rewards, np.float32),
         success=np.asarray(success, bool), proprio=np.stack(proprio), states=np.stack(states),
-        c2w=c2w, intrinsics=K, model_xml=env.episode_xml(), seed=seed,
+        c2w=c2w, intrinsics=K, model_xml=env.episode_xml(), seed=seed, depth=np.stack(depths) if depths else None,
     )
 
 
 def file_attrs(env_cfg: EnvConfig, cfg: CollectConfig) -> dict:
     """The dataset's file attributes that do not need a live environment."""
     views = resolve_views(env_cfg.views, env_cfg.task)
+    names = [v.name for v in views]
+    depth = depth_names(cfg, names)
     return {
         "format": ds.FORMAT, "version": ds.VERSION, "task": env_cfg.task,
-        "viewpoint_names": [v.name for v in views], "viewpoints": [asdict(v) for v in views],
+        "viewpoint_names": names, "viewpoints": [asdict(v) for v in views],
         "image_size": [env_cfg.image_size, env_cfg.image_size], "camera_convention": CONVENTION,
         "env_config": asdict(env_cfg), "policy": cfg.policy, "seed": cfg.seed,
-    } | ({"noise": cfg.noise} if cfg.policy != "random" else {})
+    } | ({"noise": cfg.noise} if cfg.policy != "random" else {}) | ({"depth_views": depth} if depth else {})
 
 
 # -- worker side ---------------------------------------------------------------------------
@@ -110,13 +132,14 @@ def _init_worker(env_cfg: EnvConfig, cfg: CollectConfig, staging: str, threads: 
     os.environ.setdefault("LP_NUM_THREADS", str(threads))  # Mesa's rasterizer threads per worker
     env = ViewEnv(env_cfg)
     attrs = {**file_attrs(env_cfg, cfg), "state_layout": env.state_layout()}
-    _worker.update(env=env, cfg=cfg, staging=Path(staging), attrs=attrs)
+    depth = [attrs["viewpoint_names"].index(n) for n in attrs.get("depth_views", [])]
+    _worker.update(env=env, cfg=cfg, staging=Path(staging), attrs=attrs, depth=depth)
 
 
 def _collect_one(k: int) -> tuple[int, int, float, bool, float]:
     start = time.perf_counter()
     cfg = _worker["cfg"]
-    episode = run_episode(_worker["env"], cfg.policy, episode_seed(cfg.seed, k), cfg.noise)
+    episode = run_episode(_worker["env"], cfg.policy, episode_seed(cfg.seed, k), cfg.noise, _worker["depth"])
     ds.write_episode_file(_worker["staging"] / f"{ds.episode_key(k)}.h5", k, episode, _worker["attrs"])
     return k, len(episode.actions), float(episode.rewards.sum()), bool(episode.success.any()), \
         time.perf_counter() - start

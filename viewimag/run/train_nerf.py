@@ -65,6 +65,9 @@ class NerfTrainConfig:
     ema: float = 0.998
     # Decoupled (AdamW) weight decay of the networks, not the room grid (0: plain Adam).
     weight_decay: float = 0.0
+    # Weight of an L1 loss (per metre) between each ray's expected distance and the true one, on the target rays
+    # of the viewpoints whose depth the dataset records (viewimag collect --depth front); 0: off.
+    depth_weight: float = 0.0
     precision: str = "bf16"  # bf16 autocast of the networks (1.4x here with AMX), compositing in fp32; or fp32
     device: str = "auto"  # auto (CUDA when present), cpu, cuda, cuda:1 ...
     seed: int = 0
@@ -95,10 +98,12 @@ def preset(name: str) -> NerfTrainConfig:
 
 
 class StepData:
-    """All time steps of a dataset in memory: images (N, V, H, W, 3) uint8, cameras per view."""
+    """All time steps of a dataset in memory: images (N, V, H, W, 3) uint8, cameras per view, and the
+    recorded depth images (N, D, H, W) of the dataset's depth viewpoints (``depth_slot``: each viewpoint's
+    index among them, −1 for none) when ``depth``."""
 
-    def __init__(self, data: MultiViewDataset):
-        images, c2w, K = [], [], []
+    def __init__(self, data: MultiViewDataset, depth: bool = False):
+        images, c2w, K, depths = [], [], [], []
         total = 0.0
         for i in range(len(data)):
             g = data.group(i)
@@ -106,15 +111,21 @@ class StepData:
             total = total + images[-1].sum(0, dtype=np.float64)  # the mean without a float copy of every image
             c2w.append(np.broadcast_to(g["c2w"][()], (len(images[-1]), *g["c2w"].shape)))
             K.append(np.broadcast_to(g["intrinsics"][()], (len(images[-1]), *g["intrinsics"].shape)))
+            if depth:
+                depths.append(g["depth"][()])
         self.images = torch.from_numpy(np.concatenate(images))
         self.c2w = torch.from_numpy(np.concatenate(c2w)).float()
         self.K = torch.from_numpy(np.concatenate(K)).float()
         self.names = data.viewpoint_names
         self.mean = torch.from_numpy(total / len(self.images)).float()  # (V, H, W, 3) per-viewpoint mean image
+        self.depth = torch.from_numpy(np.concatenate(depths)) if depth else None
+        self.depth_slot = torch.full((len(self.names),), -1, dtype=torch.long)
+        self.depth_slot[data.depth_views] = torch.arange(len(data.depth_views))
 
 
 def _sample(data: StepData, cfg: NerfTrainConfig, gen: torch.Generator):
-    """One training batch: input views (with a mask), target rays and their true colours."""
+    """One training batch: input views (with a mask), target rays, their true colours and, with ``data.depth``,
+    their true distances (NaN on viewpoints without depth)."""
     N, V, H, W, _ = data.images.shape
     B, P = cfg.batch_states, cfg.rays_per_view
     M, T = min(cfg.max_input_views, V), min(cfg.target_views, V)
@@ -135,10 +146,17 @@ def _sample(data: StepData, cfg: NerfTrainConfig, gen: torch.Generator):
     on_moving = torch.multinomial(moving.float() + 1e-3, k_moving, True, generator=gen)
     pix = torch.cat([uniform, on_moving.view(B, T, -1)], -1)
     u, v = (pix % W).float() + 0.5, (pix // W).float() + 0.5
-    o, d = rays_through(data.c2w[steps[:, None], targets], data.K[steps[:, None], targets], u, v)
+    c2w = data.c2w[steps[:, None], targets]
+    o, d = rays_through(c2w, data.K[steps[:, None], targets], u, v)
     rgb = true.view(B, T, -1, 3).gather(2, pix[..., None].expand(-1, -1, -1, 3))
+    dist = None
+    if data.depth is not None:
+        slot = data.depth_slot[targets]
+        z = data.depth[steps[:, None], slot.clamp(min=0)].view(B, T, -1).gather(2, pix).float()  # along the axis
+        cos = (d * -c2w[:, :, None, :3, 2]).sum(-1)  # the camera looks along −z
+        dist = torch.where(slot[..., None] >= 0, z / cos, torch.nan).reshape(B, -1)
     return (data.images[steps[:, None], inputs], data.c2w[steps[:, None], inputs], data.K[steps[:, None], inputs],
-            mask, o.reshape(B, -1, 3), d.reshape(B, -1, 3), rgb.reshape(B, -1, 3))
+            mask, o.reshape(B, -1, 3), d.reshape(B, -1, 3), rgb.reshape(B, -1, 3), dist)
 
 
 @torch.no_grad()
@@ -193,9 +211,10 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
     check_precision(cfg.precision)
     if not 0.0 <= cfg.ema < 1.0:
         raise UserError(f"ema={cfg.ema}: the moving average's decay must lie in [0, 1)")
-    if cfg.weight_decay < 0 or cfg.eval_every < 0 or cfg.eval_states < 1:
-        raise UserError(f"weight_decay={cfg.weight_decay}, eval_every={cfg.eval_every}, eval_states={cfg.eval_states}: "
-                        "weight_decay and eval_every must be at least 0 and eval_states at least 1")
+    if cfg.weight_decay < 0 or cfg.depth_weight < 0 or cfg.eval_every < 0 or cfg.eval_states < 1:
+        raise UserError(f"weight_decay={cfg.weight_decay}, depth_weight={cfg.depth_weight}, "
+                        f"eval_every={cfg.eval_every}, eval_states={cfg.eval_states}: weight_decay, depth_weight and "
+                        "eval_every must be at least 0 and eval_states at least 1")
     out_dir = Path(out)
     ckpt_path, final_path = out_dir / "checkpoint.pt", out_dir / "nerf.pt"
     if final_path.exists():
@@ -205,7 +224,10 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
     with MultiViewDataset(data_path) as data:
         spec = task_spec(data.task)
         cfg.model.workspace, cfg.model.room = spec.workspace, ROOM
-        steps = StepData(data)
+        if cfg.depth_weight and not data.depth_views:
+            raise UserError(f"{data_path}: depth_weight={cfg.depth_weight} needs depth images, and this dataset has "
+                            "none; collect one with viewimag collect --depth front, or set depth_weight=0")
+        steps = StepData(data, depth=bool(cfg.depth_weight))
         first = data.episode(0)
         meta = NerfCheckpoint(cfg.model, data.image_size[0], data.task, data.viewpoints, first.c2w, first.intrinsics,
                               (steps.mean + 0.5).byte().numpy(), extra={"data": str(data_path)})
@@ -251,7 +273,7 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
     metrics = (out_dir / "metrics.jsonl").open("a")
     real = steps.names.index(cfg.real_view) if cfg.real_view in steps.names else 0
     show = [i for i in range(len(steps.names)) if i != real][:: max(1, (len(steps.names) - 1) // 4)][:4]
-    t0, loss_sum, pre_sum, n = time.perf_counter(), 0.0, 0.0, 0
+    t0, loss_sum, pre_sum, depth_sum, n = time.perf_counter(), 0.0, 0.0, 0.0, 0
 
     def averaged() -> dict | None:
         return None if average is None else dict(zip(names, average, strict=True))
@@ -272,34 +294,48 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
         lr = cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1 + math.cos(math.pi * frac))
         for group in opt.param_groups:
             group["lr"] = lr * group["scale"]
-        imgs, c2w, K, mask, o, d, rgb = (t.to(device) for t in _sample(steps, cfg, gen))
+        *batch, dist = _sample(steps, cfg, gen)
+        imgs, c2w, K, mask, o, d, rgb = (t.to(device) for t in batch)
         with autocast(device, cfg.precision):
             room = model.room_segments(o, d, jitter=True)
-            pred = model.render(model.encode(imgs, c2w, K, mask), o, d, jitter=True, room=room)
+            pred = model.render(model.encode(imgs, c2w, K, mask), o, d, jitter=True, room=room, depth=dist is not None)
+        if dist is not None:
+            pred, pred_dist = pred
+            dist = dist.to(device)
+            known = ~dist.isnan()
+            depth_l1 = ((pred_dist.float() - dist.nan_to_num()).abs() * known).sum() / known.sum().clamp(min=1)
+        else:
+            depth_l1 = torch.zeros((), device=device)
         mse = torch.nn.functional.mse_loss(pred.float(), rgb)
         pre = model.pre_box_opacity(room)
+        loss = mse + cfg.depth_weight * depth_l1  # depth_weight is 0 without depth
         opt.zero_grad(set_to_none=True)
-        (mse + cfg.pre_box_opacity * pre if cfg.pre_box_opacity else mse).backward()
+        (loss + cfg.pre_box_opacity * pre if cfg.pre_box_opacity else loss).backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         opt.step()
         if average is not None:
             update_average(average, weights, min(cfg.ema, (1 + it) / (10 + it)))  # short runs: recent weights
-        mse_value, pre_value = torch.stack([mse.detach(), pre.detach().float()]).tolist()  # one device sync
-        loss_sum, pre_sum, n = loss_sum + mse_value, pre_sum + pre_value, n + 1
+        mse_value, pre_value, depth_value = torch.stack([mse.detach(), pre.detach().float(),
+                                                         depth_l1.detach()]).tolist()  # one device sync
+        loss_sum, pre_sum, depth_sum, n = loss_sum + mse_value, pre_sum + pre_value, depth_sum + depth_value, n + 1
         done = it + 1
         if done % cfg.log_every == 0 or done == cfg.iterations:
             mean = loss_sum / n
             rate = (done - start) / (time.perf_counter() - t0)
             row = {"iteration": done, "loss": mean, "psnr": -10 * math.log10(max(mean, 1e-10)),
                    "pre_box_opacity": pre_sum / n, "lr": opt.param_groups[0]["lr"], "it_per_s": rate}
-            for key in ("loss", "psnr", "pre_box_opacity", "lr"):
-                writer.add_scalar(f"train/{key}", row[key], done)
+            if cfg.depth_weight:
+                row["depth_l1"] = depth_sum / n  # metres, on the rays with a recorded depth
+            for key in ("loss", "psnr", "pre_box_opacity", "lr", "depth_l1"):
+                if key in row:
+                    writer.add_scalar(f"train/{key}", row[key], done)
             metrics.write(json.dumps(row) + "\n")
             metrics.flush()
             log(f"  iteration {done}/{cfg.iterations}: loss {mean:.5f} (PSNR {row['psnr']:.2f} dB), "
-                f"pre-box opacity {row['pre_box_opacity']:.3f}, {rate:.2f} it/s, "
+                f"pre-box opacity {row['pre_box_opacity']:.3f}, "
+                + (f"depth error {row['depth_l1']:.3f} m, " if cfg.depth_weight else "") + f"{rate:.2f} it/s, "
                 f"ETA {(cfg.iterations - done) / rate / 60:.1f} min")
-            loss_sum, pre_sum, n = 0.0, 0.0, 0
+            loss_sum, pre_sum, depth_sum, n = 0.0, 0.0, 0.0, 0
         if done % cfg.image_every == 0 or done == cfg.iterations:
             source = held if held is not None else steps
             grid = _image_grid(model, source, len(source.images) // 2, real, show)

@@ -272,11 +272,13 @@ class ViewNeRF(nn.Module):
     # C = C_pre + T_pre · (C_box + T_box · C_post). The room segments do not depend on the state.
     @staticmethod
     def _segment(t: torch.Tensor, sigma: torch.Tensor, rgb: torch.Tensor, end: torch.Tensor):
-        """Colour and transmittance through one segment sampled at t (…, S) and ending at ``end``."""
+        """Colour, transmittance and Σ wᵢtᵢ (the expected ray distance's share) through one segment
+        sampled at t (…, S) and ending at ``end``."""
         delta = torch.cat([t[..., 1:] - t[..., :-1], end[..., None] - t[..., -1:]], -1).clamp(min=0)
         alpha = 1.0 - torch.exp(-sigma * delta)
         trans = torch.cumprod(torch.cat([torch.ones_like(alpha[..., :1]), 1.0 - alpha + 1e-10], -1), -1)
-        return ((alpha * trans[..., :-1])[..., None] * rgb).sum(-2), trans[..., -1]
+        w = alpha * trans[..., :-1]
+        return (w[..., None] * rgb).sum(-2), trans[..., -1], (w * t).sum(-1)
 
     def _room(self, o, d, near, far, jitter):
         t = stratified(near, far, self.cfg.room_samples, jitter)
@@ -292,11 +294,11 @@ class ViewNeRF(nn.Module):
         hit = w_far > w_near
         pre_end = torch.where(hit, w_near, r_far)
         post_start = torch.where(hit, w_far, r_far)
-        c_pre, t_pre = self._room(o, d, r_near, pre_end, jitter)
-        c_post, t_post = self._room(o, d, post_start, r_far, jitter)
+        c_pre, t_pre, d_pre = self._room(o, d, r_near, pre_end, jitter)
+        c_post, t_post, d_post = self._room(o, d, post_start, r_far, jitter)
         c_post = c_post + t_post[..., None] * torch.sigmoid(self.beyond)
         return {"hit": hit, "near": w_near, "far": torch.where(hit, w_far, w_near), "c_pre": c_pre, "t_pre": t_pre,
-                "c_post": c_post}
+                "c_post": c_post, "d_pre": d_pre, "d_post": d_post + t_post * r_far}
 
     @staticmethod
     def pre_box_opacity(room: dict) -> torch.Tensor:
@@ -323,11 +325,12 @@ class ViewNeRF(nn.Module):
         return F.max_pool3d(occ, 3, 1, 1)[:, 0] > 0
 
     def render(self, latent: Latent, o: torch.Tensor, d: torch.Tensor, jitter: bool = False,
-               occupancy: torch.Tensor | None = None, room: dict | None = None) -> torch.Tensor:
+               occupancy: torch.Tensor | None = None, room: dict | None = None, depth: bool = False):
         """Colours (B, R, 3) of rays o, d (B, R, 3) through the scenes that ``latent`` encodes.
 
         ``room``: this ray batch's :meth:`room_segments`, if cached. ``occupancy``: skip the MLP in
-        empty cells (inference).
+        empty cells (inference). ``depth``: also return the expected distance along each ray (B, R),
+        Σ wᵢtᵢ over all samples (rays that leave the room count as ending where they leave it).
         """
         room = self.room_segments(o, d, jitter) if room is None else room
         B, R = o.shape[:2]
@@ -338,9 +341,12 @@ class ViewNeRF(nn.Module):
             sigma, rgb = self.workspace_field(latent, x, dirs)
         else:
             sigma, rgb = self._sparse_workspace(latent, occupancy, x, dirs)
-        c_box, t_box = self._segment(t, sigma.view(B, R, -1) * room["hit"][..., None], rgb.view(B, R, -1, 3),
-                                     room["far"])
-        return room["c_pre"] + room["t_pre"][..., None] * (c_box + t_box[..., None] * room["c_post"])
+        c_box, t_box, d_box = self._segment(t, sigma.view(B, R, -1) * room["hit"][..., None], rgb.view(B, R, -1, 3),
+                                            room["far"])
+        colour = room["c_pre"] + room["t_pre"][..., None] * (c_box + t_box[..., None] * room["c_post"])
+        if not depth:
+            return colour
+        return colour, room["d_pre"] + room["t_pre"] * (d_box + t_box * room["d_post"])
 
     @torch.no_grad()
     def render_views(self, latent: Latent, o: torch.Tensor, d: torch.Tensor, room: dict,
@@ -404,7 +410,7 @@ class ViewNeRF(nn.Module):
         t = torch.cat([t_c, t_f], -1).sort(-1).values
         x = o[..., None, :] + d[..., None, :] * t[..., None]
         sigma, rgb = self._full_field(latent, x, d)
-        color, trans = self._segment(t, sigma, rgb, far)
+        color, trans, _ = self._segment(t, sigma, rgb, far)
         return color + trans[..., None] * torch.sigmoid(self.beyond)
 
 
