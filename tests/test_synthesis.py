@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from viewimag.analysis import nerf_eval
+from viewimag.device import resolve_precision
 from viewimag.envs.cameras import Viewpoint, free_c2w, intrinsics, pixel_rays, rays_through
 from viewimag.envs.dataset import MultiViewDataset
 from viewimag.envs.tasks import EnvConfig
@@ -370,7 +371,9 @@ def test_nerf_learns_and_checkpoints(small_data, tmp_path):
     first, last = (float(r.split("loss ")[1].split()[0]) for r in (rows[0], rows[-1]))
     assert last < 0.5 * first, (first, last)
     metrics = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
-    assert len(metrics) == 12 and (out / "config.json").exists()
+    assert len(metrics) == 12
+    # config.json records the precision that ran: auto resolved for this CPU.
+    assert json.loads((out / "config.json").read_text())["precision"] == resolve_precision("auto", torch.device("cpu"))
     assert all(0 <= m["pre_box_opacity"] <= 1 for m in metrics)
     assert any(p.name.startswith("events") for p in (out / "tb").iterdir())
     # A finished run is never overwritten.
@@ -457,7 +460,7 @@ def test_depth_supervision_puts_the_surfaces_where_the_simulator_has_them(depth_
 def test_bad_training_settings_fail_before_any_work(small_data, tmp_path):
     cfg = tiny_config(5)
     cfg.precision = "fp16"
-    with pytest.raises(UserError, match="precision=fp16: expected fp32 or bf16"):
+    with pytest.raises(UserError, match="precision=fp16: expected auto, fp32, bf16"):
         train_nerf(str(small_data), str(tmp_path / "run"), cfg)
     cfg = tiny_config(5)
     cfg.device = "tpu"

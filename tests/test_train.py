@@ -114,7 +114,7 @@ def test_eval_reports_return_and_success(straight_run, tmp_path):
 @pytest.mark.parametrize("extra,says", [
     (["agent.model.depth=3"], "unknown config key 'agent.model.depth'"),
     (["batch_size=many"], "batch_size=many: expected a value of type int"),
-    (["agent.precision=fp8"], "agent.precision=fp8: expected fp32 or bf16"),
+    (["agent.precision=fp8"], "agent.precision=fp8: expected auto, fp32, bf16"),
     (["batch_length=100"], "batch_length=100 is longer than an episode (21 steps)"),
     (["model_warmup=-1"], "model_warmup=-1: must be >= 0"),
 ])

@@ -1,6 +1,10 @@
-"""Where tensors live: CUDA when present, else the CPU, or what the user names."""
+"""Where tensors live (CUDA when present, else the CPU, or what the user names), and in what precision."""
 
 from __future__ import annotations
+
+import functools
+import warnings
+from pathlib import Path
 
 import torch
 
@@ -20,13 +24,47 @@ def resolve_device(name: str, key: str = "device") -> torch.device:
     return device
 
 
+PRECISIONS = ("auto", "fp32", "bf16")
+
+
+@functools.cache
+def _cpu_flags() -> frozenset[str]:
+    """The CPU's feature flags (Linux); empty where /proc/cpuinfo is absent."""
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return frozenset()
+    return frozenset(next((line.split(":", 1)[1].split() for line in lines if line.startswith("flags")), []))
+
+
+def native_bf16(device: torch.device) -> bool:
+    """Whether ``device`` computes bf16 in hardware: a CUDA GPU that supports it, or a CPU with AMX-BF16 or
+    AVX512-BF16. Elsewhere bf16 is emulated: NeRF training ran 8x slower than in fp32 on a Xeon without them."""
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    return device.type == "cpu" and bool(_cpu_flags() & {"amx_bf16", "avx512_bf16"})
+
+
 def check_precision(precision: str, key: str = "precision") -> str:
-    if precision not in ("fp32", "bf16"):
-        raise UserError(f"{key}={precision}: expected fp32 or bf16")
+    if precision not in PRECISIONS:
+        raise UserError(f"{key}={precision}: expected {', '.join(PRECISIONS)}")
+    return precision
+
+
+def resolve_precision(precision: str, device: torch.device, key: str = "precision") -> str:
+    """``auto`` → bf16 where ``device`` computes it in hardware, else fp32; fp32 and bf16 as given (bf16 without
+    hardware support with a warning)."""
+    check_precision(precision, key)
+    if precision == "auto":
+        return "bf16" if native_bf16(device) else "fp32"
+    if precision == "bf16" and not native_bf16(device):
+        warnings.warn(f"{key}=bf16: {device} has no bf16 units (AMX-BF16, AVX512-BF16 or a bf16 GPU), so bf16 is "
+                      "emulated and much slower than fp32; precision=auto chooses for you", stacklevel=2)
     return precision
 
 
 def autocast(device: torch.device, precision: str):
-    """bf16 autocast for ``precision == "bf16"`` (CPUs with AMX and CUDA GPUs gain from it), else a no-op."""
+    """bf16 autocast for ``precision`` bf16, or auto on a device with bf16 units; else a no-op."""
     check_precision(precision)
-    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16")
+    bf16 = precision == "bf16" or (precision == "auto" and native_bf16(device))
+    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16)

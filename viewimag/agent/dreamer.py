@@ -15,7 +15,7 @@ from viewimag.agent.actor_critic import ActorCritic, BehaviorConfig
 from viewimag.agent.rssm import State
 from viewimag.agent.viewpoint import ViewpointConfig, ViewpointPolicy
 from viewimag.agent.world_model import WorldModel, WorldModelConfig
-from viewimag.device import autocast, check_precision, resolve_device
+from viewimag.device import autocast, check_precision, resolve_device, resolve_precision
 
 
 @dataclass
@@ -24,7 +24,7 @@ class AgentConfig:
     behavior: BehaviorConfig = field(default_factory=BehaviorConfig)
     viewpoint: ViewpointConfig = field(default_factory=ViewpointConfig)
     expl_noise: float = 0.3  # std of the Gaussian noise added to actions while collecting
-    precision: str = "fp32"  # fp32 or bf16 (autocast; CPUs with AMX and CUDA GPUs gain from it)
+    precision: str = "fp32"  # fp32, bf16 (autocast; CPUs with AMX and CUDA GPUs gain from it) or auto (bf16 there)
     adam_eps: float = 1e-7
     device: str = "auto"  # auto (CUDA when present), cpu, cuda, cuda:1 ...
 
@@ -48,6 +48,7 @@ class Dreamer(nn.Module):
         cfg.validate()
         self.cfg, self.action_dim = cfg, action_dim
         self.device = resolve_device(cfg.device, "agent.device")
+        self.precision = resolve_precision(cfg.precision, self.device, "agent.precision")
         self.wm = WorldModel(views, action_dim, cfg.model)
         self.ac = ActorCritic(self.wm.rssm.feat_dim, action_dim, cfg.behavior, cfg.adam_eps)
         self.model_opt = torch.optim.Adam(self.wm.parameters(), cfg.model.lr, eps=cfg.adam_eps)
@@ -64,7 +65,7 @@ class Dreamer(nn.Module):
         return opts
 
     def autocast(self):
-        return autocast(self.device, self.cfg.precision)
+        return autocast(self.device, self.precision)
 
     def to_device(self, batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
         return {k: torch.as_tensor(v, device=self.device) for k, v in batch.items()}

@@ -30,7 +30,7 @@ import torch
 
 from viewimag.analysis.curves import heldout_curve
 from viewimag.config import config_changes, flat
-from viewimag.device import autocast, check_precision, resolve_device
+from viewimag.device import autocast, resolve_device, resolve_precision
 from viewimag.envs.cameras import rays_through
 from viewimag.envs.dataset import MultiViewDataset
 from viewimag.envs.tasks import ROOM, task_spec
@@ -68,7 +68,9 @@ class NerfTrainConfig:
     # Weight of an L1 loss (per metre) between each ray's expected distance and the true one, on the target rays
     # of the viewpoints whose depth the dataset records (viewimag collect --depth front); 0: off.
     depth_weight: float = 0.0
-    precision: str = "bf16"  # bf16 autocast of the networks (1.4x here with AMX), compositing in fp32; or fp32
+    # bf16 autocast of the networks, compositing in fp32 (1.4x with AMX; emulated bf16 without bf16 units is 8x
+    # slower than fp32); auto: bf16 where the device has bf16 units, else fp32.
+    precision: str = "auto"
     device: str = "auto"  # auto (CUDA when present), cpu, cuda, cuda:1 ...
     seed: int = 0
     log_every: int = 50
@@ -208,7 +210,7 @@ def heldout_scores(model: ViewNeRF, data: StepData, mean: torch.Tensor, real: in
 def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = False, eval_data: str | None = None,
                log=print) -> Path:
     device = resolve_device(cfg.device)  # both settings are checked before any work
-    check_precision(cfg.precision)
+    cfg.precision = resolve_precision(cfg.precision, device)  # config.json records what ran
     if not 0.0 <= cfg.ema < 1.0:
         raise UserError(f"ema={cfg.ema}: the moving average's decay must lie in [0, 1)")
     if cfg.weight_decay < 0 or cfg.depth_weight < 0 or cfg.eval_every < 0 or cfg.eval_states < 1:
@@ -252,7 +254,7 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
     out_dir.mkdir(parents=True, exist_ok=True)
     if ckpt_path.exists():
         blob = torch.load(ckpt_path, map_location=device, weights_only=False)
-        diffs = config_changes(flat(blob["train_config"]), flat(cfg), flat(NerfTrainConfig()), ("device",))
+        diffs = config_changes(flat(blob["train_config"]), flat(cfg), flat(NerfTrainConfig()), ("device", "precision"))
         if diffs:
             raise UserError(f"{ckpt_path}: was trained with another config: {diffs}; resume with its settings")
         model.load_state_dict(blob["model"])

@@ -33,7 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from viewimag.device import autocast, check_precision
+from viewimag.device import autocast, resolve_precision
 from viewimag.envs.cameras import Viewpoint, free_c2w, intrinsics, rays_through
 from viewimag.errors import UserError
 from viewimag.synthesis.base import Scene, Synthesizer, register
@@ -483,8 +483,8 @@ class NerfSynthesizer(Synthesizer):
         super().__init__(config, device)
         if not config.checkpoint:
             raise UserError("the nerf synthesizer needs a checkpoint (synthesis.checkpoint=PATH)")
-        # fp32 for CPUs without bf16 units
-        self.precision = check_precision(str(config.options.get("precision", "bf16")), "synthesis.options.precision")
+        self.precision = resolve_precision(str(config.options.get("precision", "auto")), self.device,
+                                           "synthesis.options.precision")
         self.model, self.meta = load_model(config.checkpoint, self.device)
         self._known = {v.name: (c, k) for v, c, k in zip(self.meta.viewpoints, self.meta.c2w, self.meta.K,
                                                        strict=True)}

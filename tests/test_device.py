@@ -1,0 +1,33 @@
+"""Devices and precision: auto chooses bf16 only where the hardware computes it."""
+
+import warnings
+
+import pytest
+import torch
+
+from viewimag import device as dev
+from viewimag.errors import UserError
+
+
+@pytest.mark.parametrize("flags, expect", [({"avx512f"}, "fp32"), ({"avx512f", "amx_bf16"}, "bf16"),
+                                           ({"avx512_bf16"}, "bf16"), (set(), "fp32")])
+def test_auto_precision_follows_the_cpu_flags(monkeypatch, flags, expect):
+    monkeypatch.setattr(dev, "_cpu_flags", lambda: frozenset(flags))
+    cpu = torch.device("cpu")
+    assert dev.resolve_precision("auto", cpu) == expect
+    assert dev.resolve_precision("fp32", cpu) == "fp32"
+    with dev.autocast(cpu, "auto"):
+        assert torch.is_autocast_enabled("cpu") == (expect == "bf16")
+        assert (torch.ones(2, 2) @ torch.ones(2, 2)).dtype == (torch.bfloat16 if expect == "bf16" else torch.float32)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert dev.resolve_precision("bf16", cpu, "agent.precision") == "bf16"
+    assert [str(w.message).startswith("agent.precision=bf16: cpu has no bf16 units") for w in caught] == \
+        ([True] if expect == "fp32" else [])
+
+
+def test_cpu_flags_are_read_from_this_machine():
+    text = open("/proc/cpuinfo").read()
+    assert dev._cpu_flags() and dev._cpu_flags() <= set(text.split())
+    with pytest.raises(UserError, match="precision=fp16: expected auto, fp32, bf16"):
+        dev.resolve_precision("fp16", torch.device("cpu"))
