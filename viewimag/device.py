@@ -39,7 +39,8 @@ def _cpu_flags() -> frozenset[str]:
 
 def native_bf16(device: torch.device) -> bool:
     """Whether ``device`` computes bf16 in hardware: a CUDA GPU that supports it, or a CPU with AMX-BF16 or
-    AVX512-BF16. Elsewhere bf16 is emulated: NeRF training ran 8x slower than in fp32 on a Xeon without them."""
+    AVX512-BF16. Elsewhere bf16 is emulated: a NeRF training iteration took 1.4x as long as in fp32 on a Xeon
+    without them."""
     if device.type == "cuda":
         return torch.cuda.is_bf16_supported()
     return device.type == "cpu" and bool(_cpu_flags() & {"amx_bf16", "avx512_bf16"})

@@ -68,7 +68,7 @@ class NerfTrainConfig:
     # Weight of an L1 loss (per metre) between each ray's expected distance and the true one, on the target rays
     # of the viewpoints whose depth the dataset records (viewimag collect --depth front); 0: off.
     depth_weight: float = 0.0
-    # bf16 autocast of the networks, compositing in fp32 (1.4x with AMX; emulated bf16 without bf16 units is 8x
+    # bf16 autocast of the networks, compositing in fp32 (1.4x faster with AMX; emulated, without bf16 units, 1.4x
     # slower than fp32); auto: bf16 where the device has bf16 units, else fp32.
     precision: str = "auto"
     device: str = "auto"  # auto (CUDA when present), cpu, cuda, cuda:1 ...
