@@ -56,16 +56,17 @@ def resolve_precision(precision: str, device: torch.device, key: str = "precisio
     """``auto`` → bf16 where ``device`` computes it in hardware, else fp32; fp32 and bf16 as given (bf16 without
     hardware support with a warning)."""
     check_precision(precision, key)
-    if precision == "auto":
-        return "bf16" if native_bf16(device) else "fp32"
     if precision == "bf16" and not native_bf16(device):
         warnings.warn(f"{key}=bf16: {device} has no bf16 units (AMX-BF16, AVX512-BF16 or a bf16 GPU), so bf16 is "
                       "emulated and much slower than fp32; precision=auto chooses for you", stacklevel=2)
-    return precision
+    return "bf16" if _uses_bf16(precision, device) else "fp32"
+
+
+def _uses_bf16(precision: str, device: torch.device) -> bool:
+    return precision == "bf16" or (precision == "auto" and native_bf16(device))
 
 
 def autocast(device: torch.device, precision: str):
     """bf16 autocast for ``precision`` bf16, or auto on a device with bf16 units; else a no-op."""
     check_precision(precision)
-    bf16 = precision == "bf16" or (precision == "auto" and native_bf16(device))
-    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16)
+    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=_uses_bf16(precision, device))
