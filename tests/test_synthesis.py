@@ -310,6 +310,25 @@ def test_occupancy_skipping_changes_nothing_but_speed():
     torch.testing.assert_close(model.render(latent, o, d, occupancy=empty), model.render(latent, o, d))
 
 
+def test_rendering_steps_and_rays_in_passes_changes_nothing():
+    # render_views draws one step and `chunk` rays per pass; each step's image is its own dense render.
+    torch.manual_seed(0)
+    model = ViewNeRF(NerfConfig(plane_res=16, room_res=(16, 16, 8), pixel_channels=4), 64).eval()
+    with torch.no_grad():
+        model.sigma.bias.fill_(3.0)  # a dense field: the occupancy grid keeps every cell the rays cross
+    c2w = torch.tensor(free_c2w((0, 0, 1), 1.5, 30, -30), dtype=torch.float32).expand(3, 1, 4, 4)
+    latent = model.encode(torch.randint(0, 255, (3, 1, 64, 64, 3), dtype=torch.uint8), c2w,
+                          torch.tensor(intrinsics(45, 64, 64), dtype=torch.float32).expand(3, 1, 3, 3))
+    latent = latent._replace(planes=latent.planes * torch.tensor([0.0, 30.0, -30.0]).view(3, 1, 1, 1, 1))
+    o = torch.tensor([[1.2, -0.2, 1.4]]).expand(1, 100, 3)
+    d = torch.nn.functional.normalize(torch.randn(1, 100, 3) * 0.2 + torch.tensor([-1.0, 0.0, -0.3]), dim=-1)
+    passes = model.render_views(latent, o, d, model.room_segments(o, d), chunk=30)  # 4 passes, the last short
+    with torch.no_grad():
+        dense = torch.cat([model.render(latent.select(b), o, d) for b in range(3)])
+    torch.testing.assert_close(passes, dense)
+    assert min((dense[a] - dense[b]).abs().max() for a, b in ((0, 1), (1, 2), (0, 2))) > 1e-3  # far above the tolerance
+
+
 def test_the_pre_box_penalty_clears_the_room_in_front_of_the_box_only():
     # A room filled with fog: minimising the penalty alone empties the room between the camera and
     # the workspace box, and leaves the room behind the box (where walls and floor are) as it was.

@@ -350,18 +350,20 @@ class ViewNeRF(nn.Module):
 
     @torch.no_grad()
     def render_views(self, latent: Latent, o: torch.Tensor, d: torch.Tensor, room: dict,
-                     chunk: int = 16384) -> torch.Tensor:
+                     chunk: int = 8192) -> torch.Tensor:
         """Colours (B, R, 3) of rays o, d (1, R, 3) shared by every step of ``latent`` (inference: empty
-        cells skipped, ``chunk`` rays per pass); ``room``: the rays' :meth:`room_segments`."""
-        B = latent.planes.shape[0]
-        occ = self.occupancy(latent)
+        cells skipped); ``room``: the rays' :meth:`room_segments`. One step and ``chunk`` rays per pass,
+        whatever B, so that a pass's tensors stay small: under glibc malloc (the agent's training loop)
+        passes of 16,384 rays of every step ran 1.4x slower, from page faults; under jemalloc, as fast."""
         out = []
-        for i in range(0, o.shape[1], chunk):
-            c = slice(i, i + chunk)
-            segs = {k: v[:, c].expand(B, *v[:, c].shape[1:]) for k, v in room.items()}
-            out.append(self.render(latent, o[:, c].expand(B, -1, -1), d[:, c].expand(B, -1, -1), occupancy=occ,
-                                   room=segs))
-        return torch.cat(out, 1)
+        for b in range(latent.planes.shape[0]):
+            step = latent.select(b)
+            occ = self.occupancy(step)
+            for i in range(0, o.shape[1], chunk):
+                c = slice(i, i + chunk)
+                segs = {k: v[:, c] for k, v in room.items()}
+                out.append(self.render(step, o[:, c], d[:, c], occupancy=occ, room=segs))
+        return torch.cat(out, 1).view(latent.planes.shape[0], o.shape[1], 3)
 
     def _sparse_workspace(self, latent: Latent, occupancy, x, d):
         B, P = x.shape[:2]
@@ -488,7 +490,7 @@ class NerfSynthesizer(Synthesizer):
         self.model, self.meta = load_model(config.checkpoint, self.device)
         self._known = {v.name: (c, k) for v, c, k in zip(self.meta.viewpoints, self.meta.c2w, self.meta.K,
                                                        strict=True)}
-        self.chunk = int(config.options.get("chunk", 16384))  # rays per forward pass
+        self.chunk = int(config.options.get("chunk", 8192))  # rays of one step per forward pass
         self._rays: dict[tuple[Viewpoint, ...], tuple] = {}  # target set → rays and their room segments
 
     def check(self, task: str, targets: list[Viewpoint]) -> None:
