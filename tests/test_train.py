@@ -43,6 +43,7 @@ def test_run_trains_tests_and_writes_its_artifacts(straight_run):
     run = straight_run
     for name in ("config.yaml", "checkpoint.pt", "metrics.jsonl", "returns.png"):
         assert (run / name).is_file(), name
+    assert (run / "config.yaml").read_text().startswith("# ran on cpu in fp32\n")  # as asked by TINY
     assert len(list((run / "episodes").glob("episode-*.npz"))) == 7
     assert sorted(p.name for p in (run / "videos").iterdir()) == ["test-00000080.gif", "test-00000160.gif",
                                                                   "test-00000240.gif"]

@@ -2,7 +2,8 @@
 
 Prints milliseconds per 64×64 view for one view and for the 22 candidates of one state batched,
 PSNR against the true images of held-out states (from the real view alone), and peak memory; our
-renderer in fp32 and under bf16 autocast (the default), the naive one in fp32.
+renderer in fp32 and, where ``precision=auto`` chooses it (a CPU or GPU with bf16 units), under bf16
+autocast; the naive one in fp32.
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ def main(args: argparse.Namespace) -> None:
     if not args.checkpoint or not args.data:
         raise UserError("bench nerf needs --checkpoint (nerf.pt) and --data (a held-out dataset)")
     synth = NerfSynthesizer(SynthesisConfig("nerf", args.checkpoint, {"precision": "fp32"}))
-    synth_bf16 = NerfSynthesizer(SynthesisConfig("nerf", args.checkpoint))  # the default: bf16 autocast
+    synth_auto = NerfSynthesizer(SynthesisConfig("nerf", args.checkpoint))  # the default, precision=auto
     model, size = synth.model, synth.meta.image_size
     with MultiViewDataset(args.data) as data:
         names = data.viewpoint_names
@@ -68,7 +69,10 @@ def main(args: argparse.Namespace) -> None:
         return out.view(len(views), size, size, 3).clamp(0, 1)
 
     rows = []
-    for name, render in (("ours, fp32", ours(synth)), ("ours, bf16", ours(synth_bf16)), ("naive, fp32", naive)):
+    renderers = [("ours, fp32", ours(synth)), ("naive, fp32", naive)]
+    if synth_auto.precision == "bf16":
+        renderers.insert(1, ("ours, bf16", ours(synth_auto)))
+    for name, render in renderers:
         render(states[0], vps[:1])  # warm up (and build the candidate set's cached rays)
         render(states[0], vps)
         _peak_reset()
@@ -81,7 +85,7 @@ def main(args: argparse.Namespace) -> None:
         all22 = 1000 * (time.perf_counter() - start) / len(states)
         true = torch.stack([torch.from_numpy(s[0][targets]).float() / 255 for s in states])
         rows.append((name, one, all22, psnr(torch.stack(preds), true), _peak_mib()))
-    (_, o1, o22, opsnr, _), (_, b1, b22, bpsnr, _), (_, n1, n22, npsnr, _) = rows
+    (_, o1, o22, opsnr, _), (_, n1, n22, npsnr, _) = rows[0], rows[-1]
     print(f"\nNeRF synthesis, {size}x{size}, from the real view alone, {len(states)} held-out states")
     print(f"{'renderer':<14} {'ms (1 view)':>12} {'ms/view (22 batched)':>21} {'s (22 views)':>13} {'PSNR':>7} "
           f"{'peak RSS MiB':>13}")
@@ -90,6 +94,10 @@ def main(args: argparse.Namespace) -> None:
         print(f"{name:<14} {one:>12.1f} {per_view:>21.1f} {all22 / 1000:>13.2f} {p:>7.2f} {mem:>13.0f}")
     print(f"\nspeed-up of the renderer (both fp32): {n1 / o1:.1f}x (1 view), {n22 / o22:.1f}x (22 views) "
           f"(goal >= 5x); PSNR {opsnr - npsnr:+.2f} dB (goal >= 0)")
-    print(f"bf16 autocast (the default where the CPU has bf16 units: precision=auto): {o22 / b22:.2f}x the fp32 "
-          f"speed, PSNR {bpsnr - opsnr:+.3f} dB; 22 views in {b22 / 1000:.2f} s (goal <= 1 s), "
-          f"{o22 / 1000:.2f} s in fp32")
+    if len(rows) == 3:
+        _, _, b22, bpsnr, _ = rows[1]
+        print(f"bf16 autocast (precision=auto on this CPU): {o22 / b22:.2f}x the fp32 speed, PSNR "
+              f"{bpsnr - opsnr:+.3f} dB; 22 views in {b22 / 1000:.2f} s (goal <= 1 s), {o22 / 1000:.2f} s in fp32")
+    else:
+        print(f"precision=auto runs fp32 here (no bf16 units: bf16 would be emulated, and slower); 22 views in "
+              f"{o22 / 1000:.2f} s (goal <= 1 s)")

@@ -336,12 +336,15 @@ class Run:
         self.dir.mkdir(parents=True, exist_ok=True)
         self.ckpt = self.dir / "checkpoint.pt"
         state = load_checkpoint(self.ckpt) if self.ckpt.exists() else None
-        (self.dir / "config.yaml").write_text(yaml.safe_dump(dataclasses.asdict(cfg), sort_keys=False))
 
         torch.manual_seed(cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
         self.env = ViewEnv(cfg.env)
         self.agent, self.imaginer = build_agent(cfg, self.env)
+        # The config keeps device and precision as asked (auto resolves anew wherever the run is loaded);
+        # the first line says what they resolved to here.
+        ran = f"# ran on {self.agent.device} in {self.agent.precision}\n"
+        (self.dir / "config.yaml").write_text(ran + yaml.safe_dump(dataclasses.asdict(cfg), sort_keys=False))
         self.replay = EpisodeReplay(self.dir / "episodes")
         self.counters = Counters()
         if state is not None:
