@@ -113,3 +113,28 @@ def test_the_panels_share_one_return_axis(tmp_path):
     # the axis spans the seeds' returns (1..110) with a margin, not the 2-seed band (t = 12.7: up to 168)
     half = stats.t.ppf(0.975, 1) * np.std([100, 110], ddof=1) / np.sqrt(2)
     assert 105 + half > 160 and hi < 125 and lo > -15
+
+
+def test_plot_compares_nerf_runs_held_out_curves(tmp_path):
+    def plant(name, curve):  # {iteration: (mean gain, weakest)}, among training rows that plot ignores
+        run = tmp_path / name
+        run.mkdir()
+        lines = [{"iteration": i, "loss": 0.1} for i in (50, 100)]
+        lines += [{"iteration": i, "heldout_gain_mean": m, "heldout_gain_min": w} for i, (m, w) in curve.items()]
+        (run / "metrics.jsonl").write_text("".join(json.dumps(m) + "\n" for m in lines))
+        return str(run)
+
+    a = plant("base", {250: (0.5, -0.3), 500: (1.0, 0.0)})
+    b = plant("variant", {250: (0.7, -0.1), 500: (0.9, 0.2), 750: (1.5, 0.6)})
+    r = viewimag("plot", "--runs", a, b, "--out", str(tmp_path / "ab"))
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "ab.png").stat().st_size > 0
+    lines = r.stdout.splitlines()
+    assert lines[3].split() == ["base", "500", "+1.00", "+0.00", "|"]
+    # Last scores at 750; against base at 250 and 500: (+0.2 - 0.1) / 2 = +0.05, ahead at one of the two.
+    assert lines[4].split("|")[0].split() == ["variant", "750", "+1.50", "+0.60"]
+    assert lines[4].split("|")[1].strip() == "+0.05 dB over 2 points, ahead at 1"
+    (tmp_path / "untracked").mkdir()
+    (tmp_path / "untracked" / "metrics.jsonl").write_text(json.dumps({"iteration": 50, "loss": 0.1}) + "\n")
+    r = viewimag("plot", "--runs", a, str(tmp_path / "untracked"))
+    assert r.returncode == 2 and "no held-out scores" in r.stderr

@@ -222,6 +222,8 @@ def cmd_plot(args: argparse.Namespace) -> None:
 
     from viewimag.analysis import results as res
 
+    if all((Path(d) / "metrics.jsonl").exists() and not (Path(d) / "sweep.json").exists() for d in args.runs):
+        return _plot_nerf_runs(args)
     sweeps = [res.load_sweep(d) for d in args.runs]
     if not any(s["curves"] for s in sweeps):
         raise UserError(f"no test returns yet in {', '.join(args.runs)}")
@@ -231,6 +233,25 @@ def cmd_plot(args: argparse.Namespace) -> None:
     for path in res.write_table(res.table(sweeps), out.parent / "results"):
         print(path)
     print((out.parent / "results.md").read_text())
+
+
+def _plot_nerf_runs(args: argparse.Namespace) -> None:
+    """train-nerf runs (with --eval-data) compared: their held-out curves in one figure, and a table."""
+    from pathlib import Path
+
+    from viewimag.analysis.curves import heldout_curve, heldout_rows, heldout_table
+    from viewimag.run.logger import read_metrics
+
+    runs = {}
+    for d in args.runs:
+        label = Path(d).name if Path(d).name not in runs else d
+        runs[label] = read_metrics(Path(d) / "metrics.jsonl")
+        if not heldout_rows(runs[label]):
+            raise UserError(f"{d}: no held-out scores in its metrics.jsonl (train-nerf --eval-data records them); "
+                            "plot takes sweep directories or train-nerf runs")
+    out = Path(args.out or Path(args.runs[0]) / "heldout_compare")
+    print(heldout_curve(runs, out.with_suffix(".png")))
+    print(heldout_table(runs))
 
 
 def _greedy_episode(run: str, seed: int):
@@ -434,9 +455,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help=".png or .pdf (default: <run>/saliency.png)")
     p.set_defaults(func=cmd_saliency)
 
-    p = sub.add_parser("plot", help="the paper's Figure 1 (one panel per sweep) and the results table")
-    p.add_argument("--runs", nargs="+", required=True, help="sweep directories (viewimag sweep --out)")
-    p.add_argument("--out", help="figure path without suffix (default: <first sweep>/figure1); .png and .pdf")
+    p = sub.add_parser("plot", help="the paper's Figure 1 (one panel per sweep) and the results table; or "
+                                    "train-nerf runs' held-out curves compared")
+    p.add_argument("--runs", nargs="+", required=True,
+                   help="sweep directories (viewimag sweep --out), or train-nerf run directories")
+    p.add_argument("--out", help="figure path without suffix (default: <first sweep>/figure1, or <first "
+                                 "run>/heldout_compare.png)")
     p.set_defaults(func=cmd_plot)
 
     p = sub.add_parser("report", help="one static HTML page: Figure 1, table, videos, saliency, viewpoint stats")

@@ -1,4 +1,4 @@
-"""Learning curves of one run, from its ``metrics.jsonl``."""
+"""Learning curves of runs, from their ``metrics.jsonl``."""
 
 from __future__ import annotations
 
@@ -46,10 +46,10 @@ def heldout_curve(runs: dict[str, list[dict]], out: str | Path, goal: float = 3.
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     for (label, metrics), color in zip(runs.items(), plt.rcParams["axes.prop_cycle"].by_key()["color"],
                                        strict=False):
-        rows = [(m["iteration"], m["heldout_gain_mean"], m["heldout_gain_min"]) for m in metrics
-                if "heldout_gain_mean" in m]
+        rows = heldout_rows(metrics)
         if rows:
-            it, mean, low = np.array(rows).T
+            it = np.array(sorted(rows))
+            mean, low = np.array([rows[i] for i in it]).T
             ax.plot(it, mean, "o-", color=color, label=f"{label}: mean over viewpoints")
             ax.plot(it, low, "s--", color=color, alpha=0.7, label=f"{label}: weakest viewpoint")
     ax.axhline(goal, color="gray", ls=":", label=f"goal (+{goal:g} dB on every viewpoint)")
@@ -60,6 +60,30 @@ def heldout_curve(runs: dict[str, list[dict]], out: str | Path, goal: float = 3.
     ax.legend(fontsize=8)
     fig.tight_layout()
     return save(fig, out)
+
+
+def heldout_rows(metrics: list[dict]) -> dict[int, tuple[float, float]]:
+    """{iteration: (mean gain, weakest viewpoint's gain)} of a NeRF run's held-out scores."""
+    return {m["iteration"]: (m["heldout_gain_mean"], m["heldout_gain_min"]) for m in metrics
+            if "heldout_gain_mean" in m}
+
+
+def heldout_table(runs: dict[str, list[dict]]) -> str:
+    """NeRF runs side by side: each run's last held-out scores, and its mean gain against the first run's
+    at the iterations both scored (an A/B at a glance: how far ahead, and at how many of the points)."""
+    rows = {label: heldout_rows(m) for label, m in runs.items()}
+    first = next(iter(rows.values()))
+    width = max(len(label) for label in rows)
+    lines = [f"{'run':<{width}} {'iteration':>9} {'mean gain':>9} {'weakest':>8} | vs {next(iter(rows))}",
+             "-" * (width + 40)]
+    for label, r in rows.items():
+        last = max(r)
+        common = sorted(set(r) & set(first))
+        diffs = [r[i][0] - first[i][0] for i in common]
+        versus = (f"{np.mean(diffs):+.2f} dB over {len(common)} points, ahead at {sum(d > 0 for d in diffs)}"
+                  if label != next(iter(rows)) and common else "")
+        lines.append(f"{label:<{width}} {last:>9} {r[last][0]:>+9.2f} {r[last][1]:>+8.2f} | {versus}")
+    return "\n".join(lines)
 
 
 def filmstrip(true: np.ndarray, pred: np.ndarray, stride: int = 3) -> np.ndarray:
