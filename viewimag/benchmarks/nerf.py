@@ -94,7 +94,7 @@ def main(args: argparse.Namespace) -> None:
         print(f"{name:<14} {one:>12.1f} {per_view:>21.1f} {all22 / 1000:>13.2f} {p:>7.2f} {mem:>13.0f}")
     print(f"\nspeed-up of the renderer (both fp32): {n1 / o1:.1f}x (1 view), {n22 / o22:.1f}x (22 views) "
           f"(goal >= 5x); PSNR {opsnr - npsnr:+.2f} dB (goal >= 0)")
-    if len(rows) == 3:
+    if synth_auto.precision == "bf16":
         _, _, b22, bpsnr, _ = rows[1]
         print(f"bf16 autocast (precision=auto on this CPU): {o22 / b22:.2f}x the fp32 speed, PSNR "
               f"{bpsnr - opsnr:+.3f} dB; 22 views in {b22 / 1000:.2f} s (goal <= 1 s), {o22 / 1000:.2f} s in fp32")

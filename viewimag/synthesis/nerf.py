@@ -39,6 +39,7 @@ from viewimag.errors import UserError
 from viewimag.synthesis.base import Scene, Synthesizer, register
 
 Box = tuple[tuple[float, float, float], tuple[float, float, float]]
+RENDER_CHUNK = 8192  # rays of one step per inference pass (see ViewNeRF.render_views)
 
 
 @dataclass
@@ -350,7 +351,7 @@ class ViewNeRF(nn.Module):
 
     @torch.no_grad()
     def render_views(self, latent: Latent, o: torch.Tensor, d: torch.Tensor, room: dict,
-                     chunk: int = 8192) -> torch.Tensor:
+                     chunk: int = RENDER_CHUNK) -> torch.Tensor:
         """Colours (B, R, 3) of rays o, d (1, R, 3) shared by every step of ``latent`` (inference: empty
         cells skipped); ``room``: the rays' :meth:`room_segments`. One step and ``chunk`` rays per pass,
         whatever B, so that a pass's tensors stay small: under glibc malloc (the agent's training loop)
@@ -490,7 +491,7 @@ class NerfSynthesizer(Synthesizer):
         self.model, self.meta = load_model(config.checkpoint, self.device)
         self._known = {v.name: (c, k) for v, c, k in zip(self.meta.viewpoints, self.meta.c2w, self.meta.K,
                                                        strict=True)}
-        self.chunk = int(config.options.get("chunk", 8192))  # rays of one step per forward pass
+        self.chunk = int(config.options.get("chunk", RENDER_CHUNK))
         self._rays: dict[tuple[Viewpoint, ...], tuple] = {}  # target set → rays and their room segments
 
     def check(self, task: str, targets: list[Viewpoint]) -> None:
