@@ -310,6 +310,59 @@ def test_occupancy_skipping_changes_nothing_but_speed():
     torch.testing.assert_close(model.render(latent, o, d, occupancy=empty), model.render(latent, o, d))
 
 
+def _mixed_field():
+    """A random NeRF whose workspace density varies a lot within the box, with rays through it."""
+    torch.manual_seed(0)
+    model = ViewNeRF(NerfConfig(plane_res=16, room_res=(16, 16, 8), pixel_channels=4), 64).eval()
+    c2w = torch.tensor(free_c2w((0, 0, 1), 1.5, 30, -30), dtype=torch.float32)[None, None]
+    latent = model.encode(torch.randint(0, 255, (1, 1, 64, 64, 3), dtype=torch.uint8), c2w,
+                          torch.tensor(intrinsics(45, 64, 64), dtype=torch.float32)[None, None])
+    latent = latent._replace(planes=latent.planes * 40.0)
+    o = torch.tensor([[1.2, -0.2, 1.4]]).expand(1, 256, 3)
+    d = torch.nn.functional.normalize(torch.randn(1, 256, 3) * 0.3 + torch.tensor([-1.0, 0.0, -0.3]), dim=-1)
+    return model, latent, o, d
+
+
+@torch.no_grad()
+def test_the_occupancy_grid_keeps_the_cells_with_density_above_the_threshold_at_a_corner():
+    model, latent, _, _ = _mixed_field()
+    res = 6
+    lo, hi = np.array(model.cfg.workspace[0]), np.array(model.cfg.workspace[1])
+    corners = np.array([[lo + np.array(ijk) / res * (hi - lo) for ijk in np.ndindex(res + 1, res + 1, res + 1)]])
+    _, sigma = model.workspace_density(latent, torch.tensor(corners, dtype=torch.float32))
+    sigma = sigma.view(res + 1, res + 1, res + 1).numpy()
+    threshold = float(np.median(sigma))
+    expected = np.zeros((res, res, res), bool)
+    for i, j, k in np.ndindex(res, res, res):  # a cell is kept where any of its 8 corners is dense
+        expected[i, j, k] = (sigma[i:i + 2, j:j + 2, k:k + 2] > threshold).any()
+    assert 0.1 < expected.mean() < 0.95  # both kinds of cell, or the test proves nothing
+    np.testing.assert_array_equal(model.occupancy(latent, res=res, threshold=threshold)[0].numpy(), expected)
+
+
+@torch.no_grad()
+def test_rendering_through_the_occupancy_grid_is_the_dense_render_with_empty_cells_cleared():
+    # The reference renders every sample, with σ set to zero by hand wherever x lies in a skipped cell.
+    model, latent, o, d = _mixed_field()
+    res = 8
+    x = model.workspace_lo + torch.rand(1, 4096, 3) * (model.workspace_hi - model.workspace_lo)
+    _, sigma = model.workspace_density(latent, x)
+    occ = model.occupancy(latent, res=res, threshold=float(sigma.median()))
+    assert 0.1 < occ.float().mean() < 0.9
+    field = model.workspace_field
+
+    def cleared(lat, x, dirs):
+        s, c = field(lat, x, dirs)
+        cell = ((x - model.workspace_lo) / (model.workspace_hi - model.workspace_lo) * res).floor().long().clamp(0, res - 1)
+        return s * occ[0][cell[..., 0], cell[..., 1], cell[..., 2]], c
+
+    sparse = model.render(latent, o, d, occupancy=occ)
+    model.workspace_field = cleared
+    reference = model.render(latent, o, d)
+    del model.workspace_field
+    torch.testing.assert_close(sparse, reference)
+    assert (sparse - model.render(latent, o, d)).abs().max() > 1e-2  # the skipped cells did hold density
+
+
 def test_rendering_steps_and_rays_in_passes_changes_nothing():
     # render_views draws one step and `chunk` rays per pass; each step's image is its own dense render.
     torch.manual_seed(0)
@@ -409,6 +462,15 @@ def test_nerf_learns_and_checkpoints(small_data, tmp_path):
         # bf16 autocast (the default) changes the image by rounding only: compositing runs in fp32.
         fp32 = make_synthesizer(SynthesisConfig("nerf", str(out / "nerf.pt"), {"precision": "fp32"}))
         assert (fp32.synthesize(scene, data.viewpoints).float() - imagined.float()).abs().mean() < 2.0
+        # Rays and room segments are computed once per viewpoint, whatever set it is asked for in.
+        fresh, calls = make_synthesizer(SynthesisConfig("nerf", str(out / "nerf.pt"), {"precision": "fp32"})), []
+        segments = fresh.model.room_segments
+        fresh.model.room_segments = lambda o, d: calls.append(o.shape[0]) or segments(o, d)
+        alone = [fresh.synthesize(scene, [vp]) for vp in data.viewpoints[::-1]]
+        together = fresh.synthesize(scene, data.viewpoints)
+        assert calls == [1] * len(data.viewpoints)
+        for i, image in enumerate(alone[::-1]):
+            torch.testing.assert_close(image[:, 0], together[:, i], rtol=0, atol=1)
     with pytest.warns(UserWarning, match="outside the range the NeRF was trained on"):
         synth.synthesize(scene, [Viewpoint("far", None, (-0.1, -0.2, 1.0), 3.0, 100.0, 20.0)])
     with warnings.catch_warnings():

@@ -40,6 +40,7 @@ from viewimag.synthesis.base import Scene, Synthesizer, register
 
 Box = tuple[tuple[float, float, float], tuple[float, float, float]]
 RENDER_CHUNK = 8192  # rays of one step per inference pass (see ViewNeRF.render_views)
+RAY_CACHE = 256  # viewpoints whose rays NerfSynthesizer keeps (0.3 MB each at 64x64)
 
 
 @dataclass
@@ -220,8 +221,8 @@ class ViewNeRF(nn.Module):
         total = f.new_zeros(B, P, f.shape[-1]).index_add_(0, b, f * w)
         return total / f.new_zeros(B, P, 1).index_add_(0, b, w).clamp(min=1.0)
 
-    def workspace_field(self, latent: Latent, x: torch.Tensor, d: torch.Tensor):
-        """x and d (B, P, 3) → σ (B, P), rgb (B, P, 3) of the scenes ``latent`` encodes; zero outside the box."""
+    def workspace_density(self, latent: Latent, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """x (B, P, 3) → the trunk's features h (B, P, hidden) and σ (B, P); σ is zero outside the box."""
         u = (x - self.workspace_lo) / (self.workspace_hi - self.workspace_lo) * 2 - 1
         inside = (u.abs() <= 1).all(-1)
         B, P = x.shape[:2]
@@ -234,12 +235,16 @@ class ViewNeRF(nn.Module):
         # promote to fp32 and cost a second copy back.
         dt = torch.get_autocast_dtype(x.device.type) if torch.is_autocast_enabled(x.device.type) else x.dtype
         h = self.trunk(torch.cat([f.to(dt) for f in (*feats, positional_encoding(u, self.cfg.pos_freqs))], -1))
-        sigma = F.softplus(self.sigma(h)[..., 0].float() - 1.0) * inside  # compositing runs in fp32
+        return h, F.softplus(self.sigma(h)[..., 0].float() - 1.0) * inside  # compositing runs in fp32
+
+    def workspace_field(self, latent: Latent, x: torch.Tensor, d: torch.Tensor):
+        """x and d (B, P, 3) → σ (B, P), rgb (B, P, 3) of the scenes ``latent`` encodes; zero outside the box."""
+        h, sigma = self.workspace_density(latent, x)
         # The colour head's first layer on [h, PE(d)], as two products: the gradient then flows to h alone
         # (the gradient of the joined input took more time than the rest of the MLP).
         first, hidden = self.color[0], h.shape[-1]
         c = F.linear(h, first.weight[:, :hidden], first.bias) + F.linear(
-            positional_encoding(d, self.cfg.dir_freqs).to(dt), first.weight[:, hidden:])
+            positional_encoding(d, self.cfg.dir_freqs).to(h.dtype), first.weight[:, hidden:])
         return sigma, torch.sigmoid(self.color[1:](c).float())
 
     def room_field(self, x: torch.Tensor):
@@ -312,18 +317,18 @@ class ViewNeRF(nn.Module):
     def occupancy(self, latent: Latent, res: int = 32, threshold: float = 2.0) -> torch.Tensor:
         """(B, res, res, res) bool: cells of the workspace box where the field may have density.
 
-        The density at cell centres is thresholded and dilated by one cell, so that thin parts
-        between centres are kept; rendering then skips the MLP in empty cells. σ > 2 keeps 18% of the
-        cells of the cpu-preset Door NeRF (σ > 0.5: 28%); on the previous one it kept 23% (σ > 0.5:
-        49%) and changed held-out PSNR by 0.03 dB (39.7 dB from the dense render).
+        A cell is kept where the density exceeds ``threshold`` at any of its eight corners; rendering
+        then skips the MLP in the other cells. On the 16-episode Door NeRF this keeps 9% of the cells and
+        renders held-out views within 0.02 dB of the dense render (thresholding the cell centres and
+        dilating by a cell kept 22%, twice the samples, for 0.002 dB).
         """
         B = latent.planes.shape[0]
-        c = (torch.arange(res, dtype=torch.float32, device=latent.planes.device) + 0.5) / res
+        c = torch.arange(res + 1, dtype=torch.float32, device=latent.planes.device) / res
         grid = torch.stack(torch.meshgrid(c, c, c, indexing="ij"), -1).view(1, -1, 3)
-        x = self.workspace_lo + grid * (self.workspace_hi - self.workspace_lo)
-        sigma, _ = self.workspace_field(latent, x.expand(B, -1, -1), torch.zeros_like(x).expand(B, -1, -1))
-        occ = (sigma > threshold).view(B, 1, res, res, res).float()
-        return F.max_pool3d(occ, 3, 1, 1)[:, 0] > 0
+        x = torch.minimum(self.workspace_lo + grid * (self.workspace_hi - self.workspace_lo), self.workspace_hi)
+        _, sigma = self.workspace_density(latent, x.expand(B, -1, -1))
+        corners = (sigma > threshold).view(B, 1, res + 1, res + 1, res + 1).float()
+        return F.max_pool3d(corners, 2, 1)[:, 0] > 0
 
     def render(self, latent: Latent, o: torch.Tensor, d: torch.Tensor, jitter: bool = False,
                occupancy: torch.Tensor | None = None, room: dict | None = None, depth: bool = False):
@@ -336,12 +341,11 @@ class ViewNeRF(nn.Module):
         room = self.room_segments(o, d, jitter) if room is None else room
         B, R = o.shape[:2]
         t = stratified(room["near"], room["far"], self.cfg.workspace_samples, jitter)
-        x = (o[..., None, :] + d[..., None, :] * t[..., None]).reshape(B, -1, 3)
-        dirs = d[..., None, :].expand(B, R, t.shape[-1], 3).reshape(B, -1, 3)
         if occupancy is None:
-            sigma, rgb = self.workspace_field(latent, x, dirs)
+            x = (o[..., None, :] + d[..., None, :] * t[..., None]).reshape(B, -1, 3)
+            sigma, rgb = self.workspace_field(latent, x, d[..., None, :].expand(B, R, t.shape[-1], 3).reshape(B, -1, 3))
         else:
-            sigma, rgb = self._sparse_workspace(latent, occupancy, x, dirs)
+            sigma, rgb = self._occupied_field(latent, occupancy, o, d, t, room["hit"])
         c_box, t_box, d_box = self._segment(t, sigma.view(B, R, -1) * room["hit"][..., None], rgb.view(B, R, -1, 3),
                                             room["far"])
         colour = room["c_pre"] + room["t_pre"][..., None] * (c_box + t_box[..., None] * room["c_post"])
@@ -366,19 +370,25 @@ class ViewNeRF(nn.Module):
                 out.append(self.render(step, o[:, c], d[:, c], occupancy=occ, room=segs))
         return torch.cat(out, 1).view(latent.planes.shape[0], o.shape[1], 3)
 
-    def _sparse_workspace(self, latent: Latent, occupancy, x, d):
-        B, P = x.shape[:2]
+    def _occupied_field(self, latent: Latent, occupancy: torch.Tensor, o, d, t, hit):
+        """σ (1, R·S) and rgb (1, R·S, 3) at samples t (1, R, S) of rays o, d (1, R, 3) through one step's
+        scene: the MLP runs only on samples in occupied cells of rays that enter the box, zero elsewhere."""
+        if o.shape[0] != 1:
+            raise ValueError(f"an occupancy grid renders one step at a time, got {o.shape[0]}")
+        R, S = t.shape[1:]
         res = occupancy.shape[-1]
-        u = (x - self.workspace_lo) / (self.workspace_hi - self.workspace_lo)
-        cell = (u * res).long().clamp(0, res - 1)
-        keep = occupancy[torch.arange(B, device=x.device)[:, None], cell[..., 0], cell[..., 1], cell[..., 2]]
-        sigma, rgb = x.new_zeros(B, P), x.new_zeros(B, P, 3)
-        for b in range(B):
-            idx = keep[b].nonzero()[:, 0]
-            if len(idx):
-                s, c = self.workspace_field(latent.select(b), x[b, idx][None], d[b, idx][None])
-                sigma[b, idx], rgb[b, idx] = s[0], c[0]
-        return sigma, rgb
+        scale = res / (self.workspace_hi - self.workspace_lo)
+        cell = (((o[0] - self.workspace_lo) * scale)[:, None] + (d[0] * scale)[:, None] * t[0, ..., None]).long()
+        cell = cell.clamp_(0, res - 1)  # (R, S, 3)
+        keep = occupancy.reshape(-1)[(cell[..., 0] * res + cell[..., 1]) * res + cell[..., 2]] & hit[0, :, None]
+        idx = keep.view(-1).nonzero()[:, 0]
+        sigma, rgb = o.new_zeros(R * S), o.new_zeros(R * S, 3)
+        if len(idx):
+            ray = idx // S
+            dirs = d[0, ray]
+            s, c = self.workspace_field(latent, (o[0, ray] + dirs * t.reshape(-1)[idx, None])[None], dirs[None])
+            sigma[idx], rgb[idx] = s[0], c[0]
+        return sigma[None], rgb[None]
 
     def _full_field(self, latent: Latent, x, d):
         B, R, S = x.shape[:3]
@@ -492,7 +502,7 @@ class NerfSynthesizer(Synthesizer):
         self._known = {v.name: (c, k) for v, c, k in zip(self.meta.viewpoints, self.meta.c2w, self.meta.K,
                                                        strict=True)}
         self.chunk = int(config.options.get("chunk", RENDER_CHUNK))
-        self._rays: dict[tuple[Viewpoint, ...], tuple] = {}  # target set → rays and their room segments
+        self._rays: dict[Viewpoint, tuple] = {}  # viewpoint → its rays and their room segments (see rays)
 
     def check(self, task: str, targets: list[Viewpoint]) -> None:
         path = self.config.checkpoint
@@ -549,12 +559,21 @@ class NerfSynthesizer(Synthesizer):
         return to_uint8(colours.view(B, N, size, size, 3))
 
     def rays(self, targets: list[Viewpoint]):
-        """Rays through every pixel of the targets and their room segments, computed once per target set."""
-        key = tuple(targets)
-        if key not in self._rays:
+        """Rays through every pixel of the targets (1, N·H·W, 3) and their room segments. Both depend on
+        the viewpoint alone: each is computed once (the agent asks for one view per step, a different
+        one each time, and for all N of the candidate set) and kept for up to ``RAY_CACHE`` viewpoints."""
+        new = [vp for vp in dict.fromkeys(targets) if vp not in self._rays]
+        if new:
             size = self.meta.image_size
-            c2w, K = self.target_cameras(targets)
+            c2w, K = self.target_cameras(new)
             o, d = full_image_rays(c2w, K, size, size)
-            o, d = o.reshape(1, -1, 3), d.reshape(1, -1, 3)
-            self._rays = {key: (o, d, self.model.room_segments(o, d))}  # keep the latest set only
-        return self._rays[key]
+            segs = self.model.room_segments(o, d)
+            for i, vp in enumerate(new):
+                self._rays[vp] = (o[i:i + 1], d[i:i + 1], {k: v[i:i + 1] for k, v in segs.items()})
+        parts = [self._rays[vp] for vp in targets]
+        for vp in list(self._rays)[:max(0, len(self._rays) - RAY_CACHE)]:  # the first computed go first
+            del self._rays[vp]
+        if len(parts) == 1:
+            return parts[0]
+        return (torch.cat([p[0] for p in parts], 1), torch.cat([p[1] for p in parts], 1),
+                {k: torch.cat([p[2][k] for p in parts], 1) for k in parts[0][2]})
