@@ -378,9 +378,9 @@ class ViewNeRF(nn.Module):
         R, S = t.shape[1:]
         res = occupancy.shape[-1]
         scale = res / (self.workspace_hi - self.workspace_lo)
-        cell = (((o[0] - self.workspace_lo) * scale)[:, None] + (d[0] * scale)[:, None] * t[0, ..., None]).long()
-        cell = cell.clamp_(0, res - 1)  # (R, S, 3)
-        keep = occupancy.reshape(-1)[(cell[..., 0] * res + cell[..., 1]) * res + cell[..., 2]] & hit[0, :, None]
+        cell = torch.addcmul(((o[0] - self.workspace_lo) * scale)[:, None], (d[0] * scale)[:, None], t[0, ..., None])
+        flat = cell.floor_().clamp_(0, res - 1) @ cell.new_tensor([res * res, res, 1])  # (R, S): exact integers
+        keep = occupancy.reshape(-1)[flat.long()] & hit[0, :, None]
         idx = keep.view(-1).nonzero()[:, 0]
         sigma, rgb = o.new_zeros(R * S), o.new_zeros(R * S, 3)
         if len(idx):
