@@ -352,7 +352,8 @@ def test_rendering_through_the_occupancy_grid_is_the_dense_render_with_empty_cel
 
     def cleared(lat, x, dirs):
         s, c = field(lat, x, dirs)
-        cell = ((x - model.workspace_lo) / (model.workspace_hi - model.workspace_lo) * res).floor().long().clamp(0, res - 1)
+        u = (x - model.workspace_lo) / (model.workspace_hi - model.workspace_lo)
+        cell = (u * res).floor().long().clamp(0, res - 1)
         return s * occ[0][cell[..., 0], cell[..., 1], cell[..., 2]], c
 
     sparse = model.render(latent, o, d, occupancy=occ)

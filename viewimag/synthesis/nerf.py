@@ -318,9 +318,9 @@ class ViewNeRF(nn.Module):
         """(B, res, res, res) bool: cells of the workspace box where the field may have density.
 
         A cell is kept where the density exceeds ``threshold`` at any of its eight corners; rendering
-        then skips the MLP in the other cells. On the 16-episode Door NeRF this keeps 9% of the cells and
-        renders held-out views within 0.02 dB of the dense render (thresholding the cell centres and
-        dilating by a cell kept 22%, twice the samples, for 0.002 dB).
+        then skips the MLP in the other cells. On the 16-episode Door NeRF this keeps 10-13% of the cells;
+        held-out PSNR is 0.01 dB (at most 0.03 per viewpoint) below that of the previous grid, which
+        thresholded cell centres and dilated by a cell: 22% of the cells, and rendering 1.7x slower.
         """
         B = latent.planes.shape[0]
         c = torch.arange(res + 1, dtype=torch.float32, device=latent.planes.device) / res
@@ -334,9 +334,10 @@ class ViewNeRF(nn.Module):
                occupancy: torch.Tensor | None = None, room: dict | None = None, depth: bool = False):
         """Colours (B, R, 3) of rays o, d (B, R, 3) through the scenes that ``latent`` encodes.
 
-        ``room``: this ray batch's :meth:`room_segments`, if cached. ``occupancy``: skip the MLP in
-        empty cells (inference). ``depth``: also return the expected distance along each ray (B, R),
-        Σ wᵢtᵢ over all samples (rays that leave the room count as ending where they leave it).
+        ``room``: this ray batch's :meth:`room_segments`, if cached. ``occupancy``: one step's
+        :meth:`occupancy` grid (B = 1): skip the MLP in its empty cells (inference). ``depth``: also
+        return the expected distance along each ray (B, R), Σ wᵢtᵢ over all samples (rays that leave
+        the room count as ending where they leave it).
         """
         room = self.room_segments(o, d, jitter) if room is None else room
         B, R = o.shape[:2]
