@@ -226,7 +226,7 @@ class ViewNeRF(nn.Module):
         u = (x - self.workspace_lo) / (self.workspace_hi - self.workspace_lo) * 2 - 1
         inside = (u.abs() <= 1).all(-1)
         B, P = x.shape[:2]
-        pairs = torch.stack([u[..., [0, 1]], u[..., [0, 2]], u[..., [1, 2]]], 1)  # (B, 3, P, 2): xy, xz, yz
+        pairs = torch.stack([u[..., 0:2], u[..., 0::2], u[..., 1:3]], 1)  # (B, 3, P, 2): xy, xz, yz
         planes = F.grid_sample(latent.planes.flatten(0, 1), pairs.flatten(0, 1)[:, None], align_corners=False)
         feats = [planes.view(B, -1, P).transpose(1, 2)]  # (B, P, 3·C), one sampling pass for the three planes
         if latent.pixels is not None:
