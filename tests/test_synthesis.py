@@ -16,10 +16,19 @@ from viewimag.envs.tasks import EnvConfig
 from viewimag.errors import UserError
 from viewimag.run.collect import CollectConfig, collect
 from viewimag.run.train_nerf import StepData, preset, train_nerf, update_average
-from viewimag.synthesis import Scene, Synthesizer, make_synthesizer
+from viewimag.synthesis import Scene, Synthesizer, make_synthesizer, nerf
 from viewimag.synthesis.base import SynthesisConfig
 from viewimag.synthesis.metrics import psnr, ssim
-from viewimag.synthesis.nerf import Latent, NerfConfig, PixelEncoder, ViewNeRF, full_image_rays, load_model, ray_box
+from viewimag.synthesis.nerf import (
+    Latent,
+    NerfConfig,
+    PixelEncoder,
+    ViewNeRF,
+    full_image_rays,
+    load_model,
+    ray_box,
+    stratified,
+)
 
 FREE = [Viewpoint("a", None, (-0.15, -0.2, 1.0), 1.5, 120.0, -30.0),
         Viewpoint("b", None, (-0.1, -0.2, 1.0), 1.4, 230.0, -50.0)]
@@ -350,18 +359,26 @@ def test_rendering_through_the_occupancy_grid_is_the_dense_render_with_empty_cel
     assert 0.1 < occ.float().mean() < 0.9
     field = model.workspace_field
 
+    def occupied(x):
+        cell = ((x - model.workspace_lo) / (model.workspace_hi - model.workspace_lo) * res).floor().long()
+        cell = cell.clamp(0, res - 1)
+        return occ[0][cell[..., 0], cell[..., 1], cell[..., 2]]
+
     def cleared(lat, x, dirs):
         s, c = field(lat, x, dirs)
-        u = (x - model.workspace_lo) / (model.workspace_hi - model.workspace_lo)
-        cell = (u * res).floor().long().clamp(0, res - 1)
-        return s * occ[0][cell[..., 0], cell[..., 1], cell[..., 2]], c
+        return s * occupied(x), c
 
-    sparse = model.render(latent, o, d, occupancy=occ)
+    sparse = model.render(latent, o, d, occupancy=occ, depth=True)
     model.workspace_field = cleared
-    reference = model.render(latent, o, d)
+    reference = model.render(latent, o, d, depth=True)
     del model.workspace_field
     torch.testing.assert_close(sparse, reference)
-    assert (sparse - model.render(latent, o, d)).abs().max() > 1e-2  # the skipped cells did hold density
+    assert (sparse[0] - model.render(latent, o, d)).abs().max() > 1e-2  # the skipped cells did hold density
+    # Both kinds of ray that enter the box: through occupied cells only in part, and through none (not composited).
+    room = model.room_segments(o, d)
+    t = stratified(room["near"], room["far"], model.cfg.workspace_samples, jitter=False)
+    crossing = occupied(o[..., None, :] + d[..., None, :] * t[..., None]).any(-1) & room["hit"]
+    assert 0 < crossing.sum() < room["hit"].sum()
 
 
 def test_rendering_steps_and_rays_in_passes_changes_nothing():
@@ -381,6 +398,31 @@ def test_rendering_steps_and_rays_in_passes_changes_nothing():
         dense = torch.cat([model.render(latent.select(b), o, d) for b in range(3)])
     torch.testing.assert_close(passes, dense)
     assert min((dense[a] - dense[b]).abs().max() for a, b in ((0, 1), (1, 2), (0, 2))) > 1e-3  # far above the tolerance
+
+
+def test_the_room_grid_split_over_cpu_threads_gives_the_single_pass_values_and_gradient(monkeypatch):
+    torch.manual_seed(0)
+    model = ViewNeRF(NerfConfig(plane_res=16, room_res=(16, 16, 8)), 64)
+    with torch.no_grad():
+        model.room.normal_()
+    x = torch.tensor(model.cfg.room[0]) + torch.rand(1, 1001, 3) * (torch.tensor(model.cfg.room[1]) -
+                                                                     torch.tensor(model.cfg.room[0]))
+    weights = torch.rand(1001, 4)
+
+    def run(threads):
+        before = torch.get_num_threads()
+        torch.set_num_threads(threads)
+        try:
+            model.room.grad = None
+            sigma, rgb = model.room_field(x)
+            (torch.cat([sigma[0, :, None], rgb[0]], -1) * weights).sum().backward()
+        finally:
+            torch.set_num_threads(before)
+        return sigma.detach(), rgb.detach(), model.room.grad.clone()
+
+    monkeypatch.setattr(nerf, "ROOM_SPLIT", 300)  # 1,001 points: three passes of 334, the last padded
+    for a, b in zip(run(1), run(3), strict=True):
+        torch.testing.assert_close(a, b)
 
 
 def test_the_pre_box_penalty_clears_the_room_in_front_of_the_box_only():
