@@ -246,7 +246,7 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
     rest = [p for p in model.parameters() if all(p is not g for g in grid)]
     opt = torch.optim.Adam([{"params": rest, "scale": 1.0, "weight_decay": cfg.weight_decay},
                             {"params": grid, "scale": cfg.room_lr_scale, "weight_decay": 0.0}], lr=cfg.lr,
-                           decoupled_weight_decay=True)
+                           decoupled_weight_decay=True, fused=True)  # fused: one kernel for all tensors, also on a CPU
     gen = torch.Generator().manual_seed(cfg.seed)
     names, weights = zip(*((n, p) for n, p in model.named_parameters()), strict=True)
     average = [w.detach().clone() for w in weights] if cfg.ema else None
@@ -313,7 +313,7 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
         loss = mse + cfg.depth_weight * depth_l1  # depth_weight is 0 without depth
         opt.zero_grad(set_to_none=True)
         (loss + cfg.pre_box_opacity * pre if cfg.pre_box_opacity else loss).backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0, foreach=True)
         opt.step()
         if average is not None:
             update_average(average, weights, min(cfg.ema, (1 + it) / (10 + it)))  # short runs: recent weights
