@@ -492,6 +492,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="expert: also write the rows to this JSON file")
     p.add_argument("--checkpoint", help="nerf, vi: nerf.pt of a train-nerf run")
     p.add_argument("--data", help="nerf: held-out dataset to measure PSNR on")
+    p.add_argument("--repeats", type=int, default=3, help="nerf: timed passes of our renderer (the median counts)")
     p.set_defaults(func=cmd_bench)
     return parser
 

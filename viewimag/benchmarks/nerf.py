@@ -9,6 +9,7 @@ autocast; the naive one in fp32.
 from __future__ import annotations
 
 import argparse
+import statistics
 import time
 from pathlib import Path
 
@@ -35,6 +36,8 @@ def _peak_mib() -> float:
 def main(args: argparse.Namespace) -> None:
     if not args.checkpoint or not args.data:
         raise UserError("bench nerf needs --checkpoint (nerf.pt) and --data (a held-out dataset)")
+    if args.repeats < 1:
+        raise UserError(f"--repeats {args.repeats}: at least one timed pass")
     synth = NerfSynthesizer(SynthesisConfig("nerf", args.checkpoint, {"precision": "fp32"}))
     synth_auto = NerfSynthesizer(SynthesisConfig("nerf", args.checkpoint))  # the default, precision=auto
     model, size = synth.model, synth.meta.image_size
@@ -72,21 +75,28 @@ def main(args: argparse.Namespace) -> None:
     renderers = [("ours, fp32", ours(synth)), ("naive, fp32", naive)]
     if synth_auto.precision == "bf16":
         renderers.insert(1, ("ours, bf16", ours(synth_auto)))
+
+    def timed(render, views, passes: int) -> tuple[float, list[torch.Tensor]]:
+        """Median ms per state over ``passes`` passes over the states, and the last pass's images."""
+        times = []
+        for _ in range(passes):
+            start = time.perf_counter()
+            preds = [render(state, views) for state in states]
+            times.append(1000 * (time.perf_counter() - start) / len(states))
+        return statistics.median(times), preds
+
     for name, render in renderers:
         render(states[0], vps[:1])  # warm up (and build the candidate set's cached rays)
         render(states[0], vps)
         _peak_reset()
-        start = time.perf_counter()
-        for state in states:
-            render(state, vps[:1])
-        one = 1000 * (time.perf_counter() - start) / len(states)
-        start = time.perf_counter()
-        preds = [render(state, vps) for state in states]
-        all22 = 1000 * (time.perf_counter() - start) / len(states)
+        passes = 1 if name.startswith("naive") else args.repeats  # the naive one is ~50x slower: noise is small
+        one, _ = timed(render, vps[:1], passes)
+        all22, preds = timed(render, vps, passes)
         true = torch.stack([torch.from_numpy(s[0][targets]).float() / 255 for s in states])
         rows.append((name, one, all22, psnr(torch.stack(preds), true), _peak_mib()))
     (_, o1, o22, opsnr, _), (_, n1, n22, npsnr, _) = rows[0], rows[-1]
-    print(f"\nNeRF synthesis, {size}x{size}, from the real view alone, {len(states)} held-out states")
+    print(f"\nNeRF synthesis, {size}x{size}, from the real view alone, {len(states)} held-out states; ours: median "
+          f"of {args.repeats} timed passes, naive: one")
     print(f"{'renderer':<14} {'ms (1 view)':>12} {'ms/view (22 batched)':>21} {'s (22 views)':>13} {'PSNR':>7} "
           f"{'peak RSS MiB':>13}")
     for name, one, all22, p, mem in rows:
