@@ -41,7 +41,7 @@ from viewimag.synthesis.base import Scene, Synthesizer, register
 Box = tuple[tuple[float, float, float], tuple[float, float, float]]
 RENDER_CHUNK = 8192  # rays of one step per inference pass (see ViewNeRF.render_views)
 RAY_CACHE = 256  # viewpoints whose rays NerfSynthesizer keeps (0.3 MB each at 64x64)
-ROOM_SPLIT = 65536  # room-grid points per thread on a CPU (see ViewNeRF.room_field)
+ROOM_SPLIT = 16384  # room-grid points per thread on a CPU (see ViewNeRF.room_field)
 
 
 @dataclass
