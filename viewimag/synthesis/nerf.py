@@ -352,10 +352,10 @@ class ViewNeRF(nn.Module):
         if occupancy is None:
             x = (o[..., None, :] + d[..., None, :] * t[..., None]).reshape(B, -1, 3)
             sigma, rgb = self.workspace_field(latent, x, d[..., None, :].expand(B, R, t.shape[-1], 3).reshape(B, -1, 3))
-            c_box, t_box, d_box = self._segment(t, sigma.view(B, R, -1) * room["hit"][..., None],
-                                                rgb.view(B, R, -1, 3), room["far"])
         else:
-            c_box, t_box, d_box = self._occupied_segment(latent, occupancy, o, d, t, room)
+            sigma, rgb = self._occupied_field(latent, occupancy, o, d, t, room["hit"])
+        c_box, t_box, d_box = self._segment(t, sigma.view(B, R, -1) * room["hit"][..., None], rgb.view(B, R, -1, 3),
+                                            room["far"])
         colour = room["c_pre"] + room["t_pre"][..., None] * (c_box + t_box[..., None] * room["c_post"])
         if not depth:
             return colour
@@ -378,10 +378,9 @@ class ViewNeRF(nn.Module):
                 out.append(self.render(step, o[:, c], d[:, c], occupancy=occ, room=segs))
         return torch.cat(out, 1).view(latent.planes.shape[0], o.shape[1], 3)
 
-    def _occupied_segment(self, latent: Latent, occupancy: torch.Tensor, o, d, t, room: dict):
-        """:meth:`_segment` of the box for rays o, d (1, R, 3) sampled at t (1, R, S) through one step's scene:
-        the MLP runs only on samples in occupied cells of rays that enter the box, and compositing only on
-        the rays with such a sample (the others cross empty space: colour 0, transmittance 1)."""
+    def _occupied_field(self, latent: Latent, occupancy: torch.Tensor, o, d, t, hit):
+        """σ (1, R·S) and rgb (1, R·S, 3) at samples t (1, R, S) of rays o, d (1, R, 3) through one step's
+        scene: the MLP runs only on samples in occupied cells of rays that enter the box, zero elsewhere."""
         if o.shape[0] != 1:
             raise ValueError(f"an occupancy grid renders one step at a time, got {o.shape[0]}")
         R, S = t.shape[1:]
@@ -389,22 +388,15 @@ class ViewNeRF(nn.Module):
         scale = res / (self.workspace_hi - self.workspace_lo)
         cell = torch.addcmul(((o[0] - self.workspace_lo) * scale)[:, None], (d[0] * scale)[:, None], t[0, ..., None])
         flat = cell.floor_().clamp_(0, res - 1) @ cell.new_tensor([res * res, res, 1])  # (R, S): exact integers
-        keep = occupancy.reshape(-1)[flat.long()] & room["hit"][0, :, None]
-        rays = keep.any(-1).nonzero()[:, 0]  # (A,) the rays that composite
-        c_box, t_box, d_box = o.new_zeros(1, R, 3), o.new_ones(1, R), o.new_zeros(1, R)
-        if not len(rays):
-            return c_box, t_box, d_box
-        t_a = t[0, rays]
-        idx = keep[rays].view(-1).nonzero()[:, 0]
-        sigma, rgb = o.new_zeros(len(rays) * S), o.new_zeros(len(rays) * S, 3)
-        ray = rays[idx // S]
-        dirs = d[0, ray]
-        s, c = self.workspace_field(latent, (o[0, ray] + dirs * t_a.reshape(-1)[idx, None])[None], dirs[None])
-        sigma[idx], rgb[idx] = s[0], c[0]
-        seg = self._segment(t_a, sigma.view(-1, S), rgb.view(-1, S, 3), room["far"][0, rays])
-        for out, part in zip((c_box, t_box, d_box), seg, strict=True):
-            out[0, rays] = part
-        return c_box, t_box, d_box
+        keep = occupancy.reshape(-1)[flat.long()] & hit[0, :, None]
+        idx = keep.view(-1).nonzero()[:, 0]
+        sigma, rgb = o.new_zeros(R * S), o.new_zeros(R * S, 3)
+        if len(idx):
+            ray = idx // S
+            dirs = d[0, ray]
+            s, c = self.workspace_field(latent, (o[0, ray] + dirs * t.reshape(-1)[idx, None])[None], dirs[None])
+            sigma[idx], rgb[idx] = s[0], c[0]
+        return sigma[None], rgb[None]
 
     def _full_field(self, latent: Latent, x, d):
         B, R, S = x.shape[:3]
