@@ -82,7 +82,8 @@ class NerfTrainConfig:
 
 
 PRESETS = {
-    # Trains in 57-59 min at 3.1-3.2 it/s on a 2-core CPU (80 min at 2.3 it/s, as this machine ran on 2026-12-13).
+    # Trains in 57-59 min at 3.1-3.2 it/s on a 2-core CPU with AMX (80 min at 2.3 it/s, as this machine ran on
+    # 2026-12-13); about 2.9 h in fp32 at 0.96 s per iteration on a 2-core CPU without bf16 units.
     "cpu": NerfTrainConfig(),
     # The paper-size model for a GPU: finer tri-planes, a wider MLP, more samples and rays.
     "paper-gpu": NerfTrainConfig(
