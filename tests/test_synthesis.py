@@ -374,7 +374,7 @@ def test_rendering_through_the_occupancy_grid_is_the_dense_render_with_empty_cel
     del model.workspace_field
     torch.testing.assert_close(sparse, reference)
     assert (sparse[0] - model.render(latent, o, d)).abs().max() > 1e-2  # the skipped cells did hold density
-    # Both kinds of ray that enter the box: through occupied cells only in part, and through none (not composited).
+    # Both kinds of ray that enter the box: through some occupied cells, and through none (no MLP sample at all).
     room = model.room_segments(o, d)
     t = stratified(room["near"], room["far"], model.cfg.workspace_samples, jitter=False)
     crossing = occupied(o[..., None, :] + d[..., None, :] * t[..., None]).any(-1) & room["hit"]
@@ -420,7 +420,7 @@ def test_the_room_grid_split_over_cpu_threads_gives_the_single_pass_values_and_g
             torch.set_num_threads(before)
         return sigma.detach(), rgb.detach(), model.room.grad.clone()
 
-    monkeypatch.setattr(nerf, "ROOM_SPLIT", 300)  # 1,001 points: three passes of 334, the last padded
+    monkeypatch.setattr(nerf, "ROOM_SPLIT", 300)  # 1,001 points: three batch entries of 334, the last padded
     for a, b in zip(run(1), run(3), strict=True):
         torch.testing.assert_close(a, b)
 
