@@ -345,7 +345,39 @@ def test_the_occupancy_grid_keeps_the_cells_with_density_above_the_threshold_at_
     for i, j, k in np.ndindex(res, res, res):  # a cell is kept where any of its 8 corners is dense
         expected[i, j, k] = (sigma[i:i + 2, j:j + 2, k:k + 2] > threshold).any()
     assert 0.1 < expected.mean() < 0.95  # both kinds of cell, or the test proves nothing
-    np.testing.assert_array_equal(model.occupancy(latent, res=res, threshold=threshold)[0].numpy(), expected)
+    exact = model.occupancy(latent, res=res, threshold=threshold, coarse=None)
+    np.testing.assert_array_equal(exact[0].numpy(), expected)
+
+
+@torch.no_grad()
+def test_the_coarse_to_fine_grid_evaluates_fewer_corners_and_misses_only_what_rises_between_coarse_ones():
+    model, latent, _, _ = _mixed_field()
+    res, lo, hi = 16, model.workspace_lo, model.workspace_hi
+    evaluated = []
+
+    def blob(centre, width):  # an analytic density: 10 at the centre, a Gaussian of the given width
+        def density(lat, x):
+            evaluated.append(x.shape[1])
+            return None, 10.0 * torch.exp(-((x - centre) ** 2).sum(-1) / (2 * width ** 2))
+        return density
+
+    model.workspace_density = blob(lo + 0.4 * (hi - lo), 0.1)
+    exact = model.occupancy(latent, res=res, coarse=None)
+    evaluated.clear()
+    fine = model.occupancy(latent, res=res)
+    del model.workspace_density
+    assert 0.01 < exact.float().mean() < 0.5
+    torch.testing.assert_close(fine, exact)  # a smooth field: the same cells
+    assert sum(evaluated) < 0.4 * (res + 1) ** 3  # ... from under 40% of the corners (31%)
+    # A spike at one corner between coarse ones, with nothing above 2/8 at the coarse corners around it, is
+    # what the coarse-to-fine grid does not see; the exact grid keeps the 8 cells around that corner.
+    spike = lo + torch.tensor([5.0, 7.0, 9.0]) / res * (hi - lo)
+    model.workspace_density = blob(spike, 0.01)
+    exact, fine = model.occupancy(latent, res=res, coarse=None), model.occupancy(latent, res=res)
+    del model.workspace_density
+    assert exact.sum() == 8 and exact[0, 4:6, 6:8, 8:10].all() and not fine.any()
+    with pytest.raises(ValueError, match="even res"):
+        model.occupancy(latent, res=7)
 
 
 @torch.no_grad()

@@ -321,21 +321,41 @@ class ViewNeRF(nn.Module):
         return ((1 - room["t_pre"]) * hit).sum() / hit.sum()  # masked, not indexed: no device sync
 
     @torch.no_grad()
-    def occupancy(self, latent: Latent, res: int = 32, threshold: float = 2.0) -> torch.Tensor:
+    def occupancy(self, latent: Latent, res: int = 32, threshold: float = 2.0,
+                  coarse: float | None = 0.125) -> torch.Tensor:
         """(B, res, res, res) bool: cells of the workspace box where the field may have density.
 
         A cell is kept where the density exceeds ``threshold`` at any of its eight corners; rendering
-        then skips the MLP in the other cells. On the 16-episode Door NeRF this keeps 10-13% of the cells;
-        held-out PSNR is 0.01 dB (at most 0.03 per viewpoint) below that of the previous grid, which
-        thresholded cell centres and dilated by a cell: 22% of the cells, and rendering 1.7x slower.
+        then skips the MLP in the other cells. The corners are evaluated coarse to fine: first every
+        second one (the corners of a grid of res/2 cells), then the others only inside the coarse cells
+        with a corner above ``coarse · threshold`` (None: every corner, exactly). On the 16-episode Door
+        NeRF this keeps 10-13% of the cells; the coarse-to-fine grid misses 28 of ~105k occupied cells
+        over 33 held-out steps, changes eval-nerf's PSNR by at most 0.001 dB per viewpoint, and takes
+        54 ms instead of 90: one view renders 1.20x faster, 22 views 1.01x.
         """
-        B = latent.planes.shape[0]
-        c = torch.arange(res + 1, dtype=torch.float32, device=latent.planes.device) / res
-        grid = torch.stack(torch.meshgrid(c, c, c, indexing="ij"), -1).view(1, -1, 3)
+        B, n = latent.planes.shape[0], res + 1
+        c = torch.arange(n, dtype=torch.float32, device=latent.planes.device) / res
+        grid = torch.stack(torch.meshgrid(c, c, c, indexing="ij"), -1)
         x = torch.minimum(self.workspace_lo + grid * (self.workspace_hi - self.workspace_lo), self.workspace_hi)
-        _, sigma = self.workspace_density(latent, x.expand(B, -1, -1))
-        corners = (sigma > threshold).view(B, 1, res + 1, res + 1, res + 1).float()
-        return F.max_pool3d(corners, 2, 1)[:, 0] > 0
+
+        def density(points: torch.Tensor) -> torch.Tensor:  # (P, 3) → (B, P)
+            return self.workspace_density(latent, points.reshape(1, -1, 3).expand(B, -1, -1))[1]
+
+        if coarse is None:
+            sigma = density(x).view(B, n, n, n)
+        else:
+            if res % 2:
+                raise ValueError(f"a coarse-to-fine occupancy grid needs an even res, got {res}")
+            sigma = x.new_zeros(B, n, n, n)  # corners never evaluated count as empty
+            sigma[:, ::2, ::2, ::2] = density(x[::2, ::2, ::2]).view(B, res // 2 + 1, res // 2 + 1, res // 2 + 1)
+            maybe = F.max_pool3d((sigma[:, None, ::2, ::2, ::2] > coarse * threshold).float(), 2, 1)
+            cells = maybe.repeat_interleave(2, 2).repeat_interleave(2, 3).repeat_interleave(2, 4)
+            need = F.max_pool3d(F.pad(cells, (1,) * 6), 2, 1)[:, 0] > 0  # the corners of those fine cells
+            need[:, ::2, ::2, ::2] = False
+            idx = need.any(0).view(-1).nonzero()[:, 0]
+            if len(idx):
+                sigma.view(B, -1)[:, idx] = density(x.view(-1, 3)[idx])
+        return F.max_pool3d((sigma > threshold).float()[:, None], 2, 1)[:, 0] > 0
 
     def render(self, latent: Latent, o: torch.Tensor, d: torch.Tensor, jitter: bool = False,
                occupancy: torch.Tensor | None = None, room: dict | None = None, depth: bool = False):
