@@ -349,7 +349,7 @@ class ViewNeRF(nn.Module):
             sigma = x.new_zeros(B, n, n, n)  # corners never evaluated count as empty
             sigma[:, ::2, ::2, ::2] = density(x[::2, ::2, ::2]).view(B, res // 2 + 1, res // 2 + 1, res // 2 + 1)
             maybe = F.max_pool3d((sigma[:, None, ::2, ::2, ::2] > coarse * threshold).float(), 2, 1)
-            cells = maybe.repeat_interleave(2, 2).repeat_interleave(2, 3).repeat_interleave(2, 4)
+            cells = F.interpolate(maybe, scale_factor=2.0, mode="nearest")  # each coarse cell's 8 fine cells
             need = F.max_pool3d(F.pad(cells, (1,) * 6), 2, 1)[:, 0] > 0  # the corners of those fine cells
             need[:, ::2, ::2, ::2] = False
             idx = need.any(0).view(-1).nonzero()[:, 0]
