@@ -15,6 +15,7 @@ from viewimag.envs.dataset import MultiViewDataset
 from viewimag.envs.tasks import EnvConfig
 from viewimag.errors import UserError
 from viewimag.run.collect import CollectConfig, collect
+from viewimag.run.logger import read_metrics
 from viewimag.run.train_nerf import StepData, preset, train_nerf, update_average
 from viewimag.synthesis import Scene, Synthesizer, make_synthesizer, nerf
 from viewimag.synthesis.base import SynthesisConfig
@@ -701,9 +702,15 @@ def test_weight_average_is_saved_and_survives_a_resume(small_data, tmp_path):
             raise KeyboardInterrupt  # the checkpoint of iteration 10 is on disk
     with pytest.raises(KeyboardInterrupt):
         train_nerf(str(small_data), str(tmp_path / "resumed"), cfg, log=killed_at_15)
+    with open(tmp_path / "resumed" / "metrics.jsonl", "a") as f:
+        f.write('{"iteration": 16, "lo')  # a row torn by the kill
     train_nerf(str(small_data), str(tmp_path / "resumed"), cfg, resume=True)
     resumed = torch.load(tmp_path / "resumed" / "nerf.pt", weights_only=False)["model"]
     assert max((resumed[k] - final[k]).abs().max() for k in final) < 1e-5
+    # the rows logged after the checkpoint (iteration 15, the torn one) were dropped and logged again
+    rows = {name: read_metrics(tmp_path / name / "metrics.jsonl") for name in ("straight", "resumed")}
+    assert [r["iteration"] for r in rows["resumed"]] == [r["iteration"] for r in rows["straight"]] == [5, 10, 15, 20]
+    assert [r["loss"] for r in rows["resumed"]] == pytest.approx([r["loss"] for r in rows["straight"]], rel=1e-4)
     cfg.ema = 1.0
     with pytest.raises(UserError, match=r"ema=1.0: the moving average's decay must lie in \[0, 1\)"):
         train_nerf(str(small_data), str(tmp_path / "bad"), cfg)

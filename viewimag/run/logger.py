@@ -50,3 +50,21 @@ class RunLogger:
 def read_metrics(path: str | Path) -> list[dict]:
     with open(path) as f:
         return [json.loads(line) for line in f if line.strip()]
+
+
+def keep_metrics_upto(path: Path, key: str, last: int) -> None:
+    """Drop the rows of ``path`` whose ``key`` exceeds ``last``, a checkpoint's position: a resumed run logs
+    them again. The file is replaced whole, so an interruption leaves either the old rows or the kept ones."""
+    if not path.exists():
+        return
+    kept = []
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:  # the last line, torn by the kill
+            break
+        if row[key] <= last:
+            kept.append(row)
+    part = path.with_suffix(".part")
+    part.write_text("".join(json.dumps(row) + "\n" for row in kept))
+    os.replace(part, path)

@@ -35,7 +35,7 @@ from viewimag.envs.cameras import rays_through
 from viewimag.envs.dataset import MultiViewDataset
 from viewimag.envs.tasks import ROOM, task_spec
 from viewimag.errors import UserError
-from viewimag.run.logger import read_metrics
+from viewimag.run.logger import keep_metrics_upto, read_metrics
 from viewimag.synthesis.metrics import moving_gain, moving_mask, psnr
 from viewimag.synthesis.nerf import NerfCheckpoint, NerfConfig, ViewNeRF, full_image_rays, load_model, to_uint8
 
@@ -272,7 +272,9 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
 
     from torch.utils.tensorboard import SummaryWriter
 
-    writer = SummaryWriter(out_dir / "tb")
+    # what was logged after the checkpoint goes: events at steps >= purge_step are hidden (all steps are >= 1)
+    writer = SummaryWriter(out_dir / "tb", purge_step=start + 1)
+    keep_metrics_upto(out_dir / "metrics.jsonl", "iteration", start)
     metrics = (out_dir / "metrics.jsonl").open("a")
     real = steps.names.index(cfg.real_view) if cfg.real_view in steps.names else 0
     show = [i for i in range(len(steps.names)) if i != real][:: max(1, (len(steps.names) - 1) // 4)][:4]
