@@ -58,7 +58,7 @@ def keep_metrics_upto(path: Path, key: str, last: int) -> None:
     if not path.exists():
         return
     kept = []
-    for line in path.read_text().splitlines():
+    for line in filter(str.strip, path.read_text().splitlines()):  # blank lines skipped, as read_metrics does
         try:
             row = json.loads(line)
         except json.JSONDecodeError:  # the last line, torn by the kill
