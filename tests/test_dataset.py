@@ -124,6 +124,32 @@ def test_depth_of_named_viewpoints_is_recorded_and_checked(tmp_path, views_file,
         MultiViewDataset(out)
 
 
+def test_every_kth_step_records_those_observations_and_all_actions(tmp_path, views_file, dataset):
+    """--every 3 over 4 agent steps: the observations of steps 0 and 3 exactly as a full recording has them,
+    every action and reward; the file says so, resume checks it, and bad frames are a clear error."""
+    out = tmp_path / "every3.h5"
+    collect(env_config(views_file), CollectConfig(str(out), episodes=2, workers=1, seed=7, every=3), log=lambda _: None)
+    with MultiViewDataset(out) as data, MultiViewDataset(dataset) as full:
+        assert data.frame_every == 3 and full.frame_every == 1
+        for i in range(2):
+            ep, ref = data.episode(i), full.episode(i)
+            np.testing.assert_array_equal(ep.frames, [0, 3])
+            assert ref.frames is None and len(ep.actions) == len(ref.actions) == 4
+            for name in ("images", "states", "proprio"):
+                np.testing.assert_array_equal(getattr(ep, name), getattr(ref, name)[[0, 3]])
+            for name in ("actions", "rewards", "success", "c2w"):
+                np.testing.assert_array_equal(getattr(ep, name), getattr(ref, name))
+    with pytest.raises(UserError, match="collected with --every 3, this run has --every 1"):
+        collect(env_config(views_file), CollectConfig(str(out), episodes=3, workers=1, seed=7, resume=True))
+    with pytest.raises(UserError, match="every must be a positive integer"):
+        collect(env_config(views_file), CollectConfig(str(tmp_path / "x.h5"), episodes=1, workers=1, every=0))
+    with h5py.File(out, "a") as f:
+        del f["episode_1"]["frames"]
+        f["episode_1"]["frames"] = np.array([3, 0], np.int32)
+    with pytest.raises(UserError, match=r"episode_1/frames must be increasing agent steps in 0\.\.4"):
+        MultiViewDataset(out)
+
+
 def test_existing_output_needs_resume_and_matching_settings(dataset, views_file):
     before = dataset.read_bytes()
     with pytest.raises(UserError, match="exists; pass --resume"):

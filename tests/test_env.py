@@ -27,7 +27,8 @@ def test_step_repeats_actions_and_truncates():
     steps = 0
     truncated = False
     while not truncated:
-        obs, reward, terminated, truncated, info = env.step(np.zeros(env.action_dim))
+        obs, reward, terminated, truncated, info = env.step(np.zeros(env.action_dim), render=steps % 2 == 1)
+        assert ("images" in obs) == (steps % 2 == 1)  # render=False skips the images
         steps += 1
         assert isinstance(reward, float) and not terminated
     assert steps == 4

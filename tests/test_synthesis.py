@@ -730,3 +730,27 @@ def test_bad_checkpoints(small_data, tmp_path):
     torch.save(blob, tmp_path / "other.pt")
     with pytest.raises(UserError, match=r"weights do not fit this architecture \(size mismatch for .*retrained"):
         load_model(tmp_path / "other.pt")
+
+
+def test_nerf_figure_takes_viewpoints_in_any_order_and_names_a_bad_one(small_data, tmp_path, monkeypatch, capsys):
+    from viewimag import cli
+    from viewimag.analysis import views
+
+    out = tmp_path / "run"
+    train_nerf(str(small_data), str(out), tiny_config(1))
+    shown = []
+    monkeypatch.setattr(views, "true_vs_imagined_figure", lambda rows, names, path, title: shown.append((rows, names)))
+    cli.main(["nerf-figure", "--checkpoint", str(out / "nerf.pt"), "--data", str(small_data),
+              "--out", str(tmp_path / "f.png"), "--views", "b,a"])
+    (rows, names), = shown
+    assert names == ["b", "a"] and len(rows) == 2
+    with MultiViewDataset(small_data) as data:
+        for e, (_, true, imagined) in enumerate(rows):
+            g = data.group(e)
+            np.testing.assert_array_equal(true, g["images"][g["images"].shape[0] // 2][[2, 1]])
+            assert imagined.shape == true.shape
+    for flag, value in [("--views", "b,top"), ("--real-view", "top")]:
+        with pytest.raises(SystemExit):
+            cli.main(["nerf-figure", "--checkpoint", str(out / "nerf.pt"), "--data", str(small_data),
+                      "--out", str(tmp_path / "f.png"), flag, value])
+        assert f"{flag}: {small_data} has no viewpoint ['top']; valid: front, a, b" in capsys.readouterr().err

@@ -37,7 +37,7 @@ def cmd_collect(args: argparse.Namespace) -> None:
 
     env_cfg = _env_config(args)
     cfg = CollectConfig(out=args.out, episodes=args.episodes, workers=args.workers, seed=args.seed,
-                        policy=args.policy, noise=args.noise, depth=args.depth, resume=args.resume)
+                        policy=args.policy, noise=args.noise, depth=args.depth, every=args.every, resume=args.resume)
     try:
         collect(env_cfg, cfg, log=lambda line: print(line, flush=True))
     except KeyboardInterrupt:
@@ -102,6 +102,14 @@ def _eval_data(args: argparse.Namespace, meta):
     return data
 
 
+def _view_indices(data, names: list[str], flag: str) -> list[int]:
+    """Indices of the named viewpoints of ``data``; an unknown name is a UserError naming ``flag``."""
+    unknown = [n for n in names if n not in data.viewpoint_names]
+    if unknown:
+        raise UserError(f"{flag}: {data.path} has no viewpoint {unknown}; valid: {', '.join(data.viewpoint_names)}")
+    return [data.viewpoint_names.index(n) for n in names]
+
+
 def cmd_eval_nerf(args: argparse.Namespace) -> None:
     from viewimag.analysis import nerf_eval
 
@@ -123,8 +131,8 @@ def cmd_nerf_figure(args: argparse.Namespace) -> None:
     synth, meta = _synthesizer(args)
     with _eval_data(args, meta) as data:
         names = data.viewpoint_names
-        real = names.index(args.real_view)
-        picks = [names.index(n) for n in args.views.split(",")] if args.views else \
+        (real,) = _view_indices(data, [args.real_view], "--real-view")
+        picks = _view_indices(data, args.views.split(","), "--views") if args.views else \
             [i for i in range(len(names)) if i != real][:: max(1, (len(names) - 1) // 4)][:4]
         rows = []
         for e in range(min(2, len(data))):
@@ -135,7 +143,7 @@ def cmd_nerf_figure(args: argparse.Namespace) -> None:
             K = torch.from_numpy(g["intrinsics"][()][None, real:real + 1]).float()
             scene = Scene(images, c2w, K, g["states"][t:t + 1], [str(g.attrs["model_xml"])])
             imagined = synth.synthesize(scene, [data.viewpoints[i] for i in picks])[0].cpu().numpy()
-            rows.append((f"sequence {e + 1}, step {t}", g["images"][t, picks], imagined))
+            rows.append((f"sequence {e + 1}, step {t}", g["images"][t][picks], imagined))  # picks in any order
     title = f"{meta.task}: true (top) and imagined from the {args.real_view} view alone (bottom)"
     print(true_vs_imagined_figure(rows, [names[i] for i in picks], args.out, title))
 
@@ -375,6 +383,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise", type=float, default=0.1, help="std of the expert's action noise (default: 0.1)")
     p.add_argument("--depth", default="", help="comma-separated viewpoints whose depth images are recorded too "
                    "(e.g. front: train-nerf's depth_weight supervises with them)")
+    p.add_argument("--every", type=int, default=1, help="render and record the observation of every k-th step "
+                   "only (default: 1): k times the episodes, so more varied states, for the same rendering time")
     p.add_argument("--resume", action="store_true", help="continue an interrupted collection or add episodes")
     p.set_defaults(func=cmd_collect)
 

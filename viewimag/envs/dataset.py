@@ -3,13 +3,16 @@
 File attributes: ``format`` ("viewimag-multiview"), ``version``, ``task``, ``viewpoint_names``,
 ``viewpoints`` (JSON), ``image_size`` (H, W), ``camera_convention``, ``state_layout`` (JSON list of
 [component, size]), ``env_config`` (JSON), ``policy``, ``seed``, for expert and mixed data ``noise``, and
-for data with depth ``depth_views`` (JSON list of the names of the viewpoints whose depth is recorded).
+for data with depth ``depth_views`` (JSON list of the names of the viewpoints whose depth is recorded),
+and for data that records every k-th step only (``collect --every k``, k > 1) ``frame_every`` (k).
 
 One group ``episode_<k>`` per episode (T agent steps, V viewpoints, P proprio, S state size):
 ``images`` (T+1, V, H, W, 3) uint8 for observations 0..T, ``actions`` (T, A), ``rewards`` (T,),
 ``success`` (T,), ``proprio`` (T+1, P), ``states`` (T+1, S), ``c2w`` (V, 4, 4), ``intrinsics``
 (V, 3, 3); with ``depth_views``, ``depth`` (T+1, D, H, W) float16, metres along each camera's optical
-axis, for the D viewpoints named there; attributes ``model_xml`` and ``seed``.
+axis, for the D viewpoints named there; attributes ``model_xml`` and ``seed``. With ``frame_every``,
+``frames`` (N,) int32 holds the agent step (0..T, increasing) of each recorded observation, and
+``images``, ``proprio``, ``states`` and ``depth`` have N rows instead of T+1.
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ VERSION = 1
 FILE_ATTRS = ("format", "version", "task", "viewpoint_names", "viewpoints", "image_size",
               "camera_convention", "state_layout", "env_config", "policy", "seed")
 JSON_ATTRS = ("viewpoints", "state_layout", "env_config", "depth_views")
-OPTIONAL_ATTRS = ("noise", "depth_views")
+OPTIONAL_ATTRS = ("noise", "depth_views", "frame_every")
 EPISODE_FIELDS = ("images", "actions", "rewards", "success", "proprio", "states", "c2w", "intrinsics")
 
 
@@ -47,6 +50,7 @@ class Episode:
     model_xml: str
     seed: int
     depth: np.ndarray | None = None
+    frames: np.ndarray | None = None  # (N,) agent step of each observation row; None: every step 0..T
 
 
 def episode_key(k: int) -> str:
@@ -78,7 +82,8 @@ def write_episode_file(path: Path, k: int, episode: Episode, attrs: dict) -> Non
     with h5py.File(tmp, "w") as f:
         write_attrs(f, attrs)
         g = f.create_group(episode_key(k))
-        for name in EPISODE_FIELDS + (("depth",) if episode.depth is not None else ()):
+        optional = tuple(n for n in ("depth", "frames") if getattr(episode, n) is not None)
+        for name in EPISODE_FIELDS + optional:
             value = getattr(episode, name)
             if name in ("images", "depth"):
                 g.create_dataset(name, data=value, chunks=(1, *value.shape[1:]), compression="gzip", compression_opts=4)
@@ -147,29 +152,38 @@ class MultiViewDataset:
         if unknown:
             raise _fail(self.path, f"depth_views names viewpoints {unknown} that the dataset does not have")
         self.depth_views = [self.viewpoint_names.index(n) for n in depth_names]  # indices into the viewpoints
+        self.frame_every = int(a.get("frame_every", 1))
         self.keys = sorted((k for k in self._file if k.startswith("episode_")), key=lambda k: int(k.split("_")[1]))
         if not self.keys:
             raise _fail(self.path, "contains no episodes")
         V, (H, W), S = len(self.viewpoint_names), self.image_size, sum(s for _, s in self.state_layout)
         for key in self.keys:
             g = self._file[key]
-            fields = EPISODE_FIELDS + (("depth",) if self.depth_views else ())
+            fields = EPISODE_FIELDS + (("depth",) if self.depth_views else ()) \
+                + (("frames",) if self.frame_every > 1 else ())
             missing = [n for n in fields if n not in g] + [n for n in ("model_xml", "seed") if n not in g.attrs]
             if missing:
                 raise _fail(self.path, f"{key}: missing {missing}")
             T = g["actions"].shape[0]
-            expect = {"images": (T + 1, V, H, W, 3), "rewards": (T,), "success": (T,), "states": (T + 1, S),
+            N = self._check_frames(key, g["frames"][()], T) if self.frame_every > 1 else T + 1
+            expect = {"images": (N, V, H, W, 3), "rewards": (T,), "success": (T,), "states": (N, S),
                       "c2w": (V, 4, 4), "intrinsics": (V, 3, 3)}
             if self.depth_views:
-                expect["depth"] = (T + 1, len(self.depth_views), H, W)
+                expect["depth"] = (N, len(self.depth_views), H, W)
             for name, shape in expect.items():
                 if g[name].shape != shape:
                     raise _fail(self.path, f"{key}/{name} has shape {g[name].shape}, expected {shape} "
-                                           f"(T={T}, {V} viewpoints, {H}x{W} images, state size {S})")
-            if g["proprio"].shape[0] != T + 1:
-                raise _fail(self.path, f"{key}/proprio has {g['proprio'].shape[0]} rows, expected {T + 1}")
+                                           f"(T={T}, {N} observations, {V} viewpoints, {H}x{W} images, state size {S})")
+            if g["proprio"].shape[0] != N:
+                raise _fail(self.path, f"{key}/proprio has {g['proprio'].shape[0]} rows, expected {N}")
             if g["images"].dtype != np.uint8:
                 raise _fail(self.path, f"{key}/images has dtype {g['images'].dtype}, expected uint8")
+
+    def _check_frames(self, key: str, frames: np.ndarray, T: int) -> int:
+        """The number of observation rows of an episode with ``frames``, after checking them."""
+        if frames.ndim != 1 or len(frames) == 0 or frames[0] < 0 or frames[-1] > T or np.any(np.diff(frames) <= 0):
+            raise _fail(self.path, f"{key}/frames must be increasing agent steps in 0..{T} (got {frames[:8]}...)")
+        return len(frames)
 
     def __len__(self) -> int:
         return len(self.keys)
@@ -177,7 +191,8 @@ class MultiViewDataset:
     def episode(self, i: int) -> Episode:
         g = self._file[self.keys[i]]
         return Episode(**{n: g[n][()] for n in EPISODE_FIELDS}, model_xml=str(g.attrs["model_xml"]),
-                       seed=int(g.attrs["seed"]), depth=g["depth"][()] if self.depth_views else None)
+                       seed=int(g.attrs["seed"]), depth=g["depth"][()] if self.depth_views else None,
+                       frames=g["frames"][()] if self.frame_every > 1 else None)
 
     def group(self, i: int) -> h5py.Group:
         """Lazy access to one episode's datasets (images are read chunk by chunk)."""

@@ -303,12 +303,15 @@ class ViewEnv:
         self._needs_reset = True
 
     # -- Gymnasium-style interface -------------------------------------------------------
-    def _observe(self, obs: dict) -> dict:
+    def _observe(self, obs: dict, render: bool = True) -> dict:
         # mj_step leaves body poses from before its integration; images must show the saved state.
         mujoco.mj_forward(self.model, self.data)
         self._task_obs = obs
-        images = self.render() if self.viewpoints else np.zeros((0, *([self.config.image_size] * 2), 3), np.uint8)
-        return {"images": images, "proprio": obs["robot0_proprio-state"].astype(np.float32)}
+        out = {"proprio": obs["robot0_proprio-state"].astype(np.float32)}
+        if render:
+            out["images"] = self.render() if self.viewpoints else \
+                np.zeros((0, *([self.config.image_size] * 2), 3), np.uint8)
+        return out
 
     def reset(self, seed: int | None = None) -> tuple[dict, dict]:
         if seed is not None:
@@ -318,7 +321,8 @@ class ViewEnv:
         self._steps, self._needs_reset = 0, False
         return self._observe(obs), {"success": bool(self._env._check_success())}
 
-    def step(self, action) -> tuple[dict, float, bool, bool, dict]:
+    def step(self, action, render: bool = True) -> tuple[dict, float, bool, bool, dict]:
+        """One agent step; ``render=False`` leaves ``images`` out of the observation (and saves its cost)."""
         if self._needs_reset:
             raise RuntimeError("the episode is over (or never started): call reset() first")
         action = np.asarray(action, dtype=np.float64)
@@ -335,7 +339,7 @@ class ViewEnv:
                 break
         truncated = self._steps >= self.config.horizon
         self._needs_reset = truncated
-        return self._observe(obs), reward, False, truncated, {"success": success}
+        return self._observe(obs, render), reward, False, truncated, {"success": success}
 
     def _in_hand_box(self, action: np.ndarray) -> np.ndarray:
         """The action with its position step shortened so that the goal stays in the hand box (the

@@ -38,6 +38,7 @@ class CollectConfig:
     policy: str = "random"  # random, expert (scripted, reads the simulator state) or mixed
     noise: float = 0.1  # std of the expert's action noise (mixed: the mean of its per-episode std)
     depth: str = ""  # comma-separated names of the viewpoints whose depth images are recorded too
+    every: int = 1  # record the observation (images, proprio, state, depth) of every k-th agent step only
     resume: bool = False
 
     def validate(self) -> None:
@@ -45,6 +46,8 @@ class CollectConfig:
             raise UserError(f"episodes must be a positive integer (got {self.episodes})")
         if self.workers <= 0:
             raise UserError(f"workers must be a positive integer (got {self.workers})")
+        if self.every <= 0:
+            raise UserError(f"every must be a positive integer (got {self.every})")
         if self.noise < 0:
             raise UserError(f"noise must be >= 0 (got {self.noise})")
         if self.policy not in POLICIES:
@@ -67,8 +70,10 @@ def depth_names(cfg: CollectConfig, view_names: list[str]) -> list[str]:
 
 
 def run_episode(env: ViewEnv, policy_name: str, seed: int, noise: float = 0.0,
-                depth_views: list[int] = ()) -> ds.Episode:
-    """One episode; ``depth_views``: indices of the viewpoints whose depth is recorded too."""
+                depth_views: list[int] = (), every: int = 1) -> ds.Episode:
+    """One episode; ``depth_views``: indices of the viewpoints whose depth is recorded too. With
+    ``every`` k > 1 only the observations of agent steps 0, k, 2k, ... are rendered and recorded
+    (``Episode.frames``); actions, rewards and success are kept for every step."""
     policy = make_policy(policy_name, env, np.random.default_rng(seed), noise)
     obs, _ = env.reset(seed=seed)
     c2w, K = env.cameras()
@@ -76,18 +81,21 @@ def run_episode(env: ViewEnv, policy_name: str, seed: int, noise: float = 0.0,
     def depth() -> np.ndarray:
         return np.stack([env.renderer.depth(env.data, env.viewpoints[i]) for i in depth_views]).astype(np.float16)
 
-    images, proprio, states = [obs["images"]], [obs["proprio"]], [env.state()]
+    images, proprio, states, frames = [obs["images"]], [obs["proprio"]], [env.state()], [0]
     depths = [depth()] if depth_views else []
     actions, rewards, success = [], [], []
     truncated = False
     while not truncated:
         action = policy(obs)
-        obs, reward, _, truncated, info = env.step(action)
-        images.append(obs["images"])
-        proprio.append(obs["proprio"])
-        states.append(env.state())
-        if depth_views:
-            depths.append(depth())
+        record = (len(actions) + 1) % every == 0
+        obs, reward, _, truncated, info = env.step(action, render=record)
+        if record:
+            images.append(obs["images"])
+            proprio.append(obs["proprio"])
+            states.append(env.state())
+            frames.append(len(actions) + 1)
+            if depth_views:
+                depths.append(depth())
         actions.append(action)
         rewards.append(reward)
         success.append(info["success"])
@@ -95,6 +103,7 @@ def run_episode(env: ViewEnv, policy_name: str, seed: int, noise: float = 0.0,
         images=np.stack(images), actions=np.asarray(actions, np.float32), rewards=np.asarray(rewards, np.float32),
         success=np.asarray(success, bool), proprio=np.stack(proprio), states=np.stack(states),
         c2w=c2w, intrinsics=K, model_xml=env.episode_xml(), seed=seed, depth=np.stack(depths) if depths else None,
+        frames=np.asarray(frames, np.int32) if every > 1 else None,
     )
 
 
@@ -108,7 +117,8 @@ def file_attrs(env_cfg: EnvConfig, cfg: CollectConfig) -> dict:
         "viewpoint_names": names, "viewpoints": [asdict(v) for v in views],
         "image_size": [env_cfg.image_size, env_cfg.image_size], "camera_convention": CONVENTION,
         "env_config": asdict(env_cfg), "policy": cfg.policy, "seed": cfg.seed,
-    } | ({"noise": cfg.noise} if cfg.policy != "random" else {}) | ({"depth_views": depth} if depth else {})
+    } | ({"noise": cfg.noise} if cfg.policy != "random" else {}) | ({"depth_views": depth} if depth else {}) \
+        | ({"frame_every": cfg.every} if cfg.every > 1 else {})
 
 
 # -- worker side ---------------------------------------------------------------------------
@@ -139,7 +149,7 @@ def _init_worker(env_cfg: EnvConfig, cfg: CollectConfig, staging: str, threads: 
 def _collect_one(k: int) -> tuple[int, int, float, bool, float]:
     start = time.perf_counter()
     cfg = _worker["cfg"]
-    episode = run_episode(_worker["env"], cfg.policy, episode_seed(cfg.seed, k), cfg.noise, _worker["depth"])
+    episode = run_episode(_worker["env"], cfg.policy, episode_seed(cfg.seed, k), cfg.noise, _worker["depth"], cfg.every)
     ds.write_episode_file(_worker["staging"] / f"{ds.episode_key(k)}.h5", k, episode, _worker["attrs"])
     return k, len(episode.actions), float(episode.rewards.sum()), bool(episode.success.any()), \
         time.perf_counter() - start
@@ -158,6 +168,10 @@ def _done_episodes(path: Path, expected: dict) -> set[int]:
                 if have != value:
                     raise UserError(f"{path}: was collected with {key}={have!r}, this run has {value!r}; "
                                     "use the same settings to resume, or another --out")
+            have, want = attrs.get("frame_every", 1), expected.get("frame_every", 1)
+            if have != want:
+                raise UserError(f"{path}: was collected with --every {have}, this run has --every {want}; "
+                                "use the same settings to resume, or another --out")
             return {int(k.split("_")[1]) for k in f if k.startswith("episode_")}
     except OSError as e:
         raise UserError(f"{path}: not a readable HDF5 file ({e}); remove it to start again") from None

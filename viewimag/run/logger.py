@@ -11,22 +11,19 @@ import numpy as np
 
 
 class RunLogger:
-    def __init__(self, run_dir: Path, resume_bytes: int = 0, resume_step: int | None = None):
-        """``resume_step``: the checkpoint's step (None: a fresh run, whose leftovers all go)."""
+    def __init__(self, run_dir: Path, resume_step: int | None = None):
+        """``resume_step``: the checkpoint's step, after which the rows logged go (None: a fresh run, whose
+        leftovers all go)."""
         from torch.utils.tensorboard import SummaryWriter
 
         self.path = run_dir / "metrics.jsonl"
-        if self.path.exists():
-            with open(self.path, "r+b") as f:  # drop what was logged after the checkpoint
-                f.truncate(min(resume_bytes, os.path.getsize(self.path)))
+        if resume_step is None:
+            self.path.unlink(missing_ok=True)
+        else:
+            keep_metrics_upto(self.path, "step", resume_step)
         self._file = open(self.path, "a")
         # TensorBoard hides events at steps >= purge_step: those of the checkpoint's step stay
         self._tb = SummaryWriter(str(run_dir / "tb"), purge_step=0 if resume_step is None else resume_step + 1)
-
-    @property
-    def offset(self) -> int:
-        self._file.flush()
-        return os.path.getsize(self.path)
 
     def scalars(self, step: int, values: dict[str, float]) -> None:
         self._file.write(json.dumps({"step": step, **values}) + "\n")

@@ -360,8 +360,7 @@ class Run:
                 f"({len(self.replay)} episodes, {self.counters.updates:,} updates)")
         else:
             self.replay.restore([])
-        self.logger = RunLogger(self.dir, state["metrics_bytes"] if state else 0,
-                                self.counters.env_steps if state else None)
+        self.logger = RunLogger(self.dir, self.counters.env_steps if state else None)
 
     def checkpoint(self) -> None:
         state = {
@@ -373,7 +372,6 @@ class Run:
             "rng": {"numpy": self.rng.bit_generator.state, "torch": torch.get_rng_state(),
                     "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []},
             "episodes": list(self.replay.names),
-            "metrics_bytes": self.logger.offset,
         }
         tmp = self.ckpt.with_suffix(".tmp")
         torch.save(state, tmp)
