@@ -139,6 +139,11 @@ def test_every_kth_step_records_those_observations_and_all_actions(tmp_path, vie
                 np.testing.assert_array_equal(getattr(ep, name), getattr(ref, name)[[0, 3]])
             for name in ("actions", "rewards", "success", "c2w"):
                 np.testing.assert_array_equal(getattr(ep, name), getattr(ref, name))
+        assert data.row(1, 3) == 1 and full.row(1, 3) == 3
+        with pytest.raises(UserError, match=r"episode_1: step 2 was not recorded \(steps 0\.\.3, one in 3\)"):
+            data.row(1, 2)
+        with pytest.raises(UserError, match=r"step 5 was not recorded \(steps 0\.\.4\)"):
+            full.row(1, 5)
     with pytest.raises(UserError, match="collected with --every 3, this run has --every 1"):
         collect(env_config(views_file), CollectConfig(str(out), episodes=3, workers=1, seed=7, resume=True))
     with pytest.raises(UserError, match="every must be a positive integer"):

@@ -54,10 +54,8 @@ def cmd_views(args: argparse.Namespace) -> None:
         with MultiViewDataset(args.data) as data:
             if not 0 <= args.episode < len(data):
                 raise UserError(f"{args.data}: episode {args.episode} out of range (0..{len(data) - 1})")
-            images = data.group(args.episode)["images"]
-            if not 0 <= args.step < images.shape[0]:
-                raise UserError(f"{args.data}: step {args.step} out of range (0..{images.shape[0] - 1})")
-            frame, names = images[args.step], data.viewpoint_names
+            frame = data.group(args.episode)["images"][data.row(args.episode, args.step)]
+            names = data.viewpoint_names
             title = f"{data.task}: {args.data}, episode {args.episode}, step {args.step}"
     else:
         from viewimag.envs.tasks import ViewEnv
@@ -394,7 +392,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="reset seed of the state shown")
     p.add_argument("--data", help="show a step of this dataset instead of a fresh reset")
     p.add_argument("--episode", type=int, default=0)
-    p.add_argument("--step", type=int, default=0)
+    p.add_argument("--step", type=int, default=0, help="agent step of the episode (default: 0)")
     p.set_defaults(func=cmd_views)
 
     p = sub.add_parser("train-nerf", help="train the view synthesizer (a latent-conditioned NeRF) on a dataset")

@@ -198,6 +198,17 @@ class MultiViewDataset:
         """Lazy access to one episode's datasets (images are read chunk by chunk)."""
         return self._file[self.keys[i]]
 
+    def row(self, i: int, step: int) -> int:
+        """The observation row of agent step ``step`` of episode ``i``; a step not recorded is a UserError."""
+        g = self._file[self.keys[i]]
+        frames = g["frames"][()] if self.frame_every > 1 else np.arange(g["images"].shape[0])
+        where = np.flatnonzero(frames == step)
+        if not len(where):
+            every = f", one in {self.frame_every}" if self.frame_every > 1 else ""
+            raise _fail(self.path, f"{self.keys[i]}: step {step} was not recorded "
+                                   f"(steps {frames[0]}..{frames[-1]}{every})")
+        return int(where[0])
+
     def close(self) -> None:
         self._file.close()
 
