@@ -141,7 +141,8 @@ def cmd_nerf_figure(args: argparse.Namespace) -> None:
             K = torch.from_numpy(g["intrinsics"][()][None, real:real + 1]).float()
             scene = Scene(images, c2w, K, g["states"][t:t + 1], [str(g.attrs["model_xml"])])
             imagined = synth.synthesize(scene, [data.viewpoints[i] for i in picks])[0].cpu().numpy()
-            rows.append((f"sequence {e + 1}, step {t}", g["images"][t][picks], imagined))  # picks in any order
+            step = int(g["frames"][t]) if "frames" in g else t  # data collected --every k labels agent steps
+            rows.append((f"sequence {e + 1}, step {step}", g["images"][t][picks], imagined))  # picks in any order
     title = f"{meta.task}: true (top) and imagined from the {args.real_view} view alone (bottom)"
     print(true_vs_imagined_figure(rows, [names[i] for i in picks], args.out, title))
 
