@@ -12,11 +12,13 @@ import h5py
 import numpy as np
 import pytest
 
+from viewimag.analysis import nerf_eval
 from viewimag.envs.dataset import EPISODE_FIELDS, MultiViewDataset
 from viewimag.envs.render import StateRenderer
 from viewimag.envs.tasks import EnvConfig
 from viewimag.errors import UserError
 from viewimag.run.collect import CollectConfig, collect, episode_seed
+from viewimag.synthesis.base import SynthesisConfig, make_synthesizer
 
 ENV = dict(task="Door", horizon=8)
 
@@ -144,6 +146,12 @@ def test_every_kth_step_records_those_observations_and_all_actions(tmp_path, vie
             data.row(1, 2)
         with pytest.raises(UserError, match=r"step 5 was not recorded \(steps 0\.\.4\)"):
             full.row(1, 5)
+        # eval-nerf's stride counts agent steps: every 3rd step of both files is the same 2 steps per episode
+        mirror, mean = make_synthesizer(SynthesisConfig("test_synthesis:Mirror")), np.zeros((2, 64, 64, 3), np.uint8)
+        framed, ref = (nerf_eval.evaluate(mirror, d, mean, real_view="left", stride=3, log=len) for d in (data, full))
+        assert framed["steps"] == ref["steps"] == 4 and framed["viewpoints"] == ref["viewpoints"]
+        with pytest.raises(UserError, match=r"records one step in 3 .* must be a multiple of 3 \(got 2\)"):
+            nerf_eval.evaluate(mirror, data, mean, real_view="left", stride=2, log=len)
     with pytest.raises(UserError, match="collected with --every 3, this run has --every 1"):
         collect(env_config(views_file), CollectConfig(str(out), episodes=3, workers=1, seed=7, resume=True))
     with pytest.raises(UserError, match="every must be a positive integer"):

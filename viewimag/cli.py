@@ -414,7 +414,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--real-view", default="front")
         p.add_argument("--out", required=True, help=".json results" if name == "eval-nerf" else ".png or .pdf")
         if name == "eval-nerf":
-            p.add_argument("--stride", type=int, default=5, help="evaluate every k-th step")
+            p.add_argument("--stride", type=int, default=5,
+                           help="evaluate every k-th agent step (a multiple of collect --every)")
             p.add_argument("--episodes", type=int, help="evaluate the first N episodes (default: all)")
         else:
             p.add_argument("--views", help="four viewpoint names (default: spread over the set)")

@@ -24,23 +24,28 @@ from viewimag.synthesis.metrics import moving_mask, psnr, ssim
 def evaluate(synth: Synthesizer, data: MultiViewDataset, mean_images: np.ndarray, real_view: str = "front",
              stride: int = 5, log=print, episodes: int | None = None) -> dict:
     """Scores per viewpoint (every viewpoint of ``data`` but the real one) of ``synth`` and the baselines,
-    on the first ``episodes`` episodes (all by default; a few training episodes give the generalisation gap)."""
+    on every ``stride``-th agent step of the first ``episodes`` episodes (all by default; a few training
+    episodes give the generalisation gap). On data recorded every k-th step, ``stride`` is a multiple of k."""
     if real_view not in data.viewpoint_names:
         raise UserError(f"{data.path}: has no '{real_view}' view to imagine from; views: {data.viewpoint_names}")
     episodes = len(data) if episodes is None else episodes
     if not 1 <= episodes <= len(data) or stride < 1:
         raise UserError(f"{data.path}: cannot evaluate {episodes} episode(s) every {stride} step(s); it has "
                         f"{len(data)} episodes, and the stride must be at least 1")
+    if stride % data.frame_every:
+        raise UserError(f"{data.path} records one step in {data.frame_every} (collect --every {data.frame_every}): the "
+                        f"stride counts agent steps and must be a multiple of {data.frame_every} (got {stride})")
+    rows_per = stride // data.frame_every  # recorded rows between two evaluated steps
     real = data.viewpoint_names.index(real_view)
     targets = [i for i in range(len(data.viewpoint_names)) if i != real]
     target_vps = [data.viewpoints[i] for i in targets]
     preds, trues, inputs = [], [], []
     for e in range(episodes):
         g = data.group(e)
-        images = torch.from_numpy(g["images"][::stride])
+        images = torch.from_numpy(g["images"][::rows_per])
         c2w = torch.from_numpy(g["c2w"][()]).float()[None, real:real + 1].expand(len(images), -1, -1, -1)
         K = torch.from_numpy(g["intrinsics"][()]).float()[None, real:real + 1].expand(len(images), -1, -1, -1)
-        states, xml = g["states"][::stride], str(g.attrs["model_xml"])
+        states, xml = g["states"][::rows_per], str(g.attrs["model_xml"])
         for i in range(0, len(images), 8):
             c = slice(i, i + 8)
             part = Scene(images[c, real:real + 1], c2w[c], K[c], states[c], [xml] * len(states[c]))
@@ -64,7 +69,7 @@ def evaluate(synth: Synthesizer, data: MultiViewDataset, mean_images: np.ndarray
             "input_psnr": psnr(real_img, t), "input_ssim": ssim(real_img, t),
             "moving_fraction": float(mask.float().mean()),
         }
-    return {"steps": len(pred), "episodes": episodes, "real_view": real_view, "viewpoints": rows}
+    return {"steps": len(pred), "episodes": episodes, "stride": stride, "real_view": real_view, "viewpoints": rows}
 
 
 def table(results: dict) -> str:

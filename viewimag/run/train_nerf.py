@@ -83,7 +83,8 @@ class NerfTrainConfig:
 
 PRESETS = {
     # Trains in 57-59 min at 3.1-3.2 it/s on a 2-core CPU with AMX (80 min at 2.3 it/s, as this machine ran on
-    # 2026-12-13); about 2.9 h in fp32 at 0.96 s per iteration on a 2-core CPU without bf16 units.
+    # 2026-12-13); in fp32 on 2-core CPUs without bf16 units, about 2.9 h at 0.96 s per iteration (Xeon), 2.6 h at
+    # 0.84 s (AMD EPYC).
     "cpu": NerfTrainConfig(),
     # The paper-size model for a GPU: finer tri-planes, a wider MLP, more samples and rays.
     "paper-gpu": NerfTrainConfig(
