@@ -1,5 +1,6 @@
 """View synthesizers: the interface and registry, the oracle, and the NeRF's rendering and training."""
 
+import dataclasses
 import json
 import math
 import warnings
@@ -12,7 +13,7 @@ from viewimag.analysis import nerf_eval
 from viewimag.device import resolve_precision
 from viewimag.envs.cameras import Viewpoint, free_c2w, intrinsics, pixel_rays, rays_through
 from viewimag.envs.dataset import MultiViewDataset
-from viewimag.envs.tasks import EnvConfig
+from viewimag.envs.tasks import PROPRIO_POSE, EnvConfig
 from viewimag.errors import UserError
 from viewimag.run.collect import CollectConfig, collect
 from viewimag.run.logger import read_metrics
@@ -554,11 +555,13 @@ def test_nerf_learns_and_checkpoints(small_data, tmp_path):
         synth.synthesize(scene, FREE[:1])
 
 
-def test_heldout_curve_scores_as_eval_nerf_does(small_data, tmp_path):
+@pytest.mark.parametrize("proprio", [False, True])
+def test_heldout_curve_scores_as_eval_nerf_does(small_data, tmp_path, proprio):
     """The held-out gain logged at the last iteration, on every step of the eval data, equals eval-nerf's on
-    the saved model (computed through the synthesizer, 8 steps at a time)."""
+    the saved model (computed through the synthesizer, 8 steps at a time), also for a model that takes the
+    steps' proprioception (both paths give it the same rows)."""
     cfg = tiny_config(20)
-    cfg.eval_every, cfg.eval_states = 10, 10**6
+    cfg.eval_every, cfg.eval_states, cfg.model.proprio = 10, 10**6, proprio
     logs = []
     train_nerf(str(small_data), str(tmp_path / "run"), cfg, eval_data=str(small_data), log=logs.append)
     curve = [json.loads(r) for r in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
@@ -572,6 +575,50 @@ def test_heldout_curve_scores_as_eval_nerf_does(small_data, tmp_path):
     assert curve[-1]["heldout_gain_min"] == pytest.approx(min(gains), abs=0.02)
     assert sum(f"held-out ({ref['steps']} steps)" in line for line in logs) == 2
     assert (tmp_path / "run" / "heldout.png").stat().st_size > 10_000
+
+
+def test_the_proprio_pose_entries_are_the_recorded_joint_angles_and_fingers(small_data):
+    """robot0_proprio-state, read against the simulator state saved beside it: joint angles (raw, cos, sin) and
+    finger positions are pose entries; joint velocities are not."""
+    with MultiViewDataset(small_data) as data:
+        at = {name: sum(n for _, n in data.state_layout[:i]) for i, (name, _) in enumerate(data.state_layout)}
+        g = data.group(1)
+        p, s = g["proprio"][()], g["states"][()]
+    qpos, qvel = s[:, at["qpos"]:at["qpos"] + 9], s[:, at["qvel"]:at["qvel"] + 9]  # arm joints, then fingers
+    assert np.abs(qvel).max() > 0.01  # the arm moved: velocities differ from angles
+    for got, want in [(p[:, 0:7], qpos[:, :7]), (p[:, 7:14], np.cos(qpos[:, :7])), (p[:, 14:21], np.sin(qpos[:, :7])),
+                      (p[:, 46:48], qpos[:, 7:9]), (p[:, 21:28], qvel[:, :7]), (p[:, 48:50], qvel[:, 7:9])]:
+        np.testing.assert_allclose(got, want, atol=1e-5)
+    assert set(PROPRIO_POSE) == set(range(50)) - set(range(21, 35)) - {48, 49}
+
+
+def test_a_nerf_with_proprio_standardises_it_uses_it_and_asks_for_it(small_data, tmp_path):
+    cfg = tiny_config(10)
+    cfg.model.proprio = True
+    train_nerf(str(small_data), str(tmp_path / "run"), cfg, log=lambda _: None)
+    model, meta = load_model(tmp_path / "run" / "nerf.pt")
+    with MultiViewDataset(small_data) as data:
+        rows = np.concatenate([data.group(i)["proprio"][()] for i in range(len(data))])[:, list(PROPRIO_POSE)]
+        g = data.group(0)
+        proprio = torch.from_numpy(g["proprio"][:2])
+        scene = front_scene(g, 2)
+    assert meta.proprio_dim == 50
+    np.testing.assert_allclose(model.encoder.proprio_mean.numpy(), rows.mean(0), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(model.encoder.proprio_std.numpy(), np.maximum(rows.std(0, ddof=1), 1e-3), rtol=1e-3)
+    synth = make_synthesizer(SynthesisConfig("nerf", str(tmp_path / "run" / "nerf.pt"), {"precision": "fp32"}))
+    with pytest.raises(UserError, match=r"trained with model.proprio: it needs the steps' proprioception"):
+        synth.synthesize(scene, FREE)
+    with pytest.raises(UserError, match=r"takes proprioception \(2, 50\) for 2 steps, got \(2, 7\)"):
+        synth.synthesize(dataclasses.replace(scene, proprio=proprio[:, :7]), FREE)
+    assert synth.synthesize(dataclasses.replace(scene, proprio=proprio), FREE).shape == (2, 2, 64, 64, 3)
+    planes = lambda p: model.encode(scene.images, scene.c2w, scene.K, None, p).planes  # noqa: E731
+    moved = proprio.clone()
+    moved[:, list(PROPRIO_POSE)] += torch.from_numpy(rows.std(0)).float()  # one spread on every pose entry
+    with torch.no_grad():
+        assert (planes(moved) - planes(proprio)).abs().mean() > 0.01 * planes(proprio).abs().mean()
+        still = moved.clone()
+        still[:, 21:35] += 10.0  # velocities do not enter
+        torch.testing.assert_close(planes(still), planes(moved))
 
 
 def test_weight_decay_shrinks_the_networks_not_the_room_grid(small_data, tmp_path):

@@ -139,7 +139,8 @@ def cmd_nerf_figure(args: argparse.Namespace) -> None:
             images = torch.from_numpy(g["images"][t:t + 1, real:real + 1])
             c2w = torch.from_numpy(g["c2w"][()][None, real:real + 1]).float()
             K = torch.from_numpy(g["intrinsics"][()][None, real:real + 1]).float()
-            scene = Scene(images, c2w, K, g["states"][t:t + 1], [str(g.attrs["model_xml"])])
+            scene = Scene(images, c2w, K, g["states"][t:t + 1], [str(g.attrs["model_xml"])],
+                          torch.from_numpy(g["proprio"][t:t + 1]))
             imagined = synth.synthesize(scene, [data.viewpoints[i] for i in picks])[0].cpu().numpy()
             step = int(g["frames"][t]) if "frames" in g else t  # data collected --every k labels agent steps
             rows.append((f"sequence {e + 1}, step {step}", g["images"][t][picks], imagined))  # picks in any order

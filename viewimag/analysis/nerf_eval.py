@@ -46,9 +46,10 @@ def evaluate(synth: Synthesizer, data: MultiViewDataset, mean_images: np.ndarray
         c2w = torch.from_numpy(g["c2w"][()]).float()[None, real:real + 1].expand(len(images), -1, -1, -1)
         K = torch.from_numpy(g["intrinsics"][()]).float()[None, real:real + 1].expand(len(images), -1, -1, -1)
         states, xml = g["states"][::rows_per], str(g.attrs["model_xml"])
+        proprio = torch.from_numpy(g["proprio"][::rows_per])
         for i in range(0, len(images), 8):
             c = slice(i, i + 8)
-            part = Scene(images[c, real:real + 1], c2w[c], K[c], states[c], [xml] * len(states[c]))
+            part = Scene(images[c, real:real + 1], c2w[c], K[c], states[c], [xml] * len(states[c]), proprio[c])
             preds.append(synth.synthesize(part, target_vps).cpu())
         trues.append(images[:, targets])
         inputs.append(images[:, real])

@@ -49,13 +49,13 @@ def main(args: argparse.Namespace) -> None:
         for e in range(len(data)):
             g = data.group(e)
             for t in (g["images"].shape[0] // 3, 2 * g["images"].shape[0] // 3):
-                states.append((g["images"][t], g["c2w"][()], g["intrinsics"][()]))
+                states.append((g["images"][t], g["c2w"][()], g["intrinsics"][()], g["proprio"][t]))
         vps = [data.viewpoints[i] for i in targets]
     states = states[:4]
 
-    def scene(images, c2w, K):
+    def scene(images, c2w, K, proprio):
         return Scene(torch.from_numpy(images[None, real:real + 1]), torch.from_numpy(c2w[None, real:real + 1]).float(),
-                     torch.from_numpy(K[None, real:real + 1]).float())
+                     torch.from_numpy(K[None, real:real + 1]).float(), proprio=torch.from_numpy(proprio[None]))
 
     def ours(synth):
         return lambda state, views: synth.synthesize(scene(*state), views)[0].float() / 255
@@ -63,7 +63,7 @@ def main(args: argparse.Namespace) -> None:
     @torch.no_grad()
     def naive(state, views):
         sc = scene(*state)
-        latent = model.encode(sc.images, sc.c2w, sc.K)
+        latent = model.encode(sc.images, sc.c2w, sc.K, None, sc.proprio)
         c2w, K = synth.target_cameras(views)
         o, d = full_image_rays(c2w, K, size, size)
         o, d = o.reshape(1, -1, 3), d.reshape(1, -1, 3)

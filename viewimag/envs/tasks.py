@@ -49,6 +49,10 @@ TASKS = {
 OCCLUDED = {"LiftOccluded": ("occlusion", lift_occluded_class), "DoorOccluded": ("door_occlusion", door_occluded_class)}
 # The room of robosuite's arenas (floor and walls), which holds every camera.
 ROOM = ((-2.1, -3.1, -0.05), (3.1, 3.1, 3.05))
+# The entries of the proprio observation (robosuite's robot0_proprio-state of the Panda) that fix the robot's pose:
+# joint angles with their cosines and sines (0:21), end-effector position and orientations (35:46), finger
+# positions (46:48). The others are joint velocities (21:28, 48:50) and accelerations (28:35).
+PROPRIO_POSE = (*range(0, 21), *range(35, 48))
 
 CONTROLLERS = ("OSC_POSE", "OSC_POSITION", "JOINT_VELOCITY", "JOINT_POSITION", "IK_POSE")
 NAMED_SETS = (3, 22)

@@ -51,11 +51,13 @@ class Imaginer:
         return v, probs
 
     def imagine(self, real: np.ndarray, real_c2w: np.ndarray, real_K: np.ndarray, states: np.ndarray, xml: str,
-                targets: list[int]) -> np.ndarray:
-        """Views (M, len(targets), H, W, 3) uint8 imagined from M real views (M, H, W, 3)."""
+                targets: list[int], proprio: np.ndarray | None = None) -> np.ndarray:
+        """Views (M, len(targets), H, W, 3) uint8 imagined from M real views (M, H, W, 3) (and the robot's
+        proprioception (M, P), for synthesizers that take it)."""
         M = len(real)
         scene = Scene(torch.from_numpy(real[:, None]), torch.from_numpy(real_c2w[:, None]).float(),
-                      torch.from_numpy(real_K[:, None]).float(), states, [xml] * M)
+                      torch.from_numpy(real_K[:, None]).float(), states, [xml] * M,
+                      None if proprio is None else torch.from_numpy(proprio))
         # synthesizers choose their own precision: the agent's autocast must not reach them
         with torch.no_grad(), torch.autocast(self.agent.device.type, enabled=False):
             return self.synth.synthesize(scene, [self.candidates[i] for i in targets]).cpu().numpy()
@@ -66,7 +68,8 @@ class Imaginer:
         t = np.arange(1, len(episode["reward"]), self.cfg.pool_stride)
         real = episode["images"][t, 0]
         K = np.repeat(real_K[None], len(t), 0)
-        images = self.imagine(real, episode["c2w"][t, 0], K, episode["sim_state"][t], xml, list(range(self.n)))
+        images = self.imagine(real, episode["c2w"][t, 0], K, episode["sim_state"][t], xml, list(range(self.n)),
+                              episode["proprio"][t])
         return {"pool_t": t, "pool_images": images}
 
     def value_learning(self, batch: dict[str, torch.Tensor], post: State, pool: dict[str, torch.Tensor],
@@ -124,7 +127,7 @@ def inspect_viewpoints(agent: Dreamer, imaginer: Imaginer, episode: dict[str, np
     for i, t in enumerate(steps):
         real = episode["images"][t, 0]
         imagined = imaginer.imagine(real[None], episode["c2w"][t, :1], real_K[None], episode["sim_state"][t:t + 1],
-                                    xml, list(range(imaginer.n)))[0]
+                                    xml, list(range(imaginer.n)), episode["proprio"][t:t + 1])[0]
         with torch.no_grad(), agent.autocast():
             prior = priors.map(lambda x, i=i: x[i:i + 1])
             real_pose = pose_features(torch.from_numpy(episode["c2w"][t, :1]).to(agent.device))

@@ -188,12 +188,13 @@ def run_episode(env: ViewEnv, agent: Dreamer, seed: int, mode: str, rng: np.rand
             sample = imaginer.cfg.sample_train if mode == "explore" else imaginer.cfg.sample_test
             v, probs = imaginer.choose(prior, images[0], c2w[0], sample, rng)
             state = env.state()
-            imagined = imaginer.imagine(images[:1], c2w[:1], real_K[:1], state[None], xml, [v])[0]
+            imagined = imaginer.imagine(images[:1], c2w[:1], real_K[:1], state[None], xml, [v], obs["proprio"][None])[0]
             images = np.concatenate([images, imagined])
             c2w = np.concatenate([c2w, imaginer.c2w[v][None].numpy()])
             steps["viewpoint"].append(v)
             steps["viewpoint_probs"].append(probs.astype(np.float32))
             steps["sim_state"].append(state)
+            steps["proprio"].append(obs["proprio"])
         steps["images"].append(images)
         steps["c2w"].append(c2w)
         steps["action"].append(action)

@@ -102,12 +102,12 @@ def preset(name: str) -> NerfTrainConfig:
 
 
 class StepData:
-    """All time steps of a dataset in memory: images (N, V, H, W, 3) uint8, cameras per view, and the
-    recorded depth images (N, D, H, W) of the dataset's depth viewpoints (``depth_slot``: each viewpoint's
-    index among them, −1 for none) when ``depth``."""
+    """All time steps of a dataset in memory: images (N, V, H, W, 3) uint8, cameras per view, the
+    proprioception (N, P), and the recorded depth images (N, D, H, W) of the dataset's depth viewpoints
+    (``depth_slot``: each viewpoint's index among them, −1 for none) when ``depth``."""
 
     def __init__(self, data: MultiViewDataset, depth: bool = False):
-        images, c2w, K, depths = [], [], [], []
+        images, c2w, K, proprio, depths = [], [], [], [], []
         total = 0.0
         for i in range(len(data)):
             g = data.group(i)
@@ -115,11 +115,13 @@ class StepData:
             total = total + images[-1].sum(0, dtype=np.float64)  # the mean without a float copy of every image
             c2w.append(np.broadcast_to(g["c2w"][()], (len(images[-1]), *g["c2w"].shape)))
             K.append(np.broadcast_to(g["intrinsics"][()], (len(images[-1]), *g["intrinsics"].shape)))
+            proprio.append(g["proprio"][()])
             if depth:
                 depths.append(g["depth"][()])
         self.images = torch.from_numpy(np.concatenate(images))
         self.c2w = torch.from_numpy(np.concatenate(c2w)).float()
         self.K = torch.from_numpy(np.concatenate(K)).float()
+        self.proprio = torch.from_numpy(np.concatenate(proprio)).float()
         self.names = data.viewpoint_names
         self.mean = torch.from_numpy(total / len(self.images)).float()  # (V, H, W, 3) per-viewpoint mean image
         self.depth = torch.from_numpy(np.concatenate(depths)) if depth else None
@@ -128,8 +130,8 @@ class StepData:
 
 
 def _sample(data: StepData, cfg: NerfTrainConfig, gen: torch.Generator):
-    """One training batch: input views (with a mask), target rays, their true colours and, with ``data.depth``,
-    their true distances (NaN on viewpoints without depth)."""
+    """One training batch: input views (with a mask), target rays, their true colours, the steps' proprioception
+    and, with ``data.depth``, their true distances (NaN on viewpoints without depth)."""
     N, V, H, W, _ = data.images.shape
     B, P = cfg.batch_states, cfg.rays_per_view
     M, T = min(cfg.max_input_views, V), min(cfg.target_views, V)
@@ -160,7 +162,7 @@ def _sample(data: StepData, cfg: NerfTrainConfig, gen: torch.Generator):
         cos = (d * -c2w[:, :, None, :3, 2]).sum(-1)  # the camera looks along −z
         dist = torch.where(slot[..., None] >= 0, z / cos, torch.nan).reshape(B, -1)
     return (data.images[steps[:, None], inputs], data.c2w[steps[:, None], inputs], data.K[steps[:, None], inputs],
-            mask, o.reshape(B, -1, 3), d.reshape(B, -1, 3), rgb.reshape(B, -1, 3), dist)
+            mask, o.reshape(B, -1, 3), d.reshape(B, -1, 3), rgb.reshape(B, -1, 3), data.proprio[steps], dist)
 
 
 @torch.no_grad()
@@ -181,7 +183,7 @@ def _image_grid(model: ViewNeRF, data: StepData, step: int, real: int, views: li
     dev = next(model.parameters()).device
     with torch.no_grad():
         latent = model.encode(data.images[step, None, None, real].to(dev), data.c2w[step, None, None, real].to(dev),
-                              data.K[step, None, None, real].to(dev))
+                              data.K[step, None, None, real].to(dev), None, data.proprio[step, None].to(dev))
         o, d = full_image_rays(data.c2w[step, views].to(dev), data.K[step, views].to(dev), H, W)
         pred = model.render(latent, o.reshape(1, -1, 3), d.reshape(1, -1, 3))
     pred = (pred.view(len(views), H, W, 3).clamp(0, 1) * 255).byte().cpu()
@@ -199,7 +201,8 @@ def heldout_scores(model: ViewNeRF, data: StepData, mean: torch.Tensor, real: in
     targets = [i for i in range(data.images.shape[1]) if i != real]
     o, d = full_image_rays(data.c2w[0, targets].to(dev), data.K[0, targets].to(dev), H, W)
     o, d = o.reshape(1, -1, 3), d.reshape(1, -1, 3)
-    latent = model.encode(*(t[states, real:real + 1].to(dev) for t in (data.images, data.c2w, data.K)))
+    latent = model.encode(*(t[states, real:real + 1].to(dev) for t in (data.images, data.c2w, data.K)), None,
+                          data.proprio[states].to(dev))
     pred = model.render_views(latent, o, d, model.room_segments(o, d)).view(len(states), len(targets), H, W, 3)
     pred = to_uint8(pred).cpu().float() / 255  # scored as the uint8 images eval-nerf sees
     true = data.images[states][:, targets].float() / 255
@@ -234,7 +237,8 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
         steps = StepData(data, depth=bool(cfg.depth_weight))
         first = data.episode(0)
         meta = NerfCheckpoint(cfg.model, data.image_size[0], data.task, data.viewpoints, first.c2w, first.intrinsics,
-                              (steps.mean + 0.5).byte().numpy(), extra={"data": str(data_path)})
+                              (steps.mean + 0.5).byte().numpy(), extra={"data": str(data_path)},
+                              proprio_dim=steps.proprio.shape[1] if cfg.model.proprio else 0)
     held = None
     if eval_data:
         with MultiViewDataset(eval_data) as ev:
@@ -243,7 +247,9 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
             held = StepData(ev)
 
     torch.manual_seed(cfg.seed)
-    model = ViewNeRF(cfg.model, meta.image_size).to(device)
+    model = ViewNeRF(cfg.model, meta.image_size, meta.proprio_dim).to(device)
+    if cfg.model.proprio:
+        model.encoder.standardise_proprio(steps.proprio)
     grid = [model.room, model.beyond]
     rest = [p for p in model.parameters() if all(p is not g for g in grid)]
     opt = torch.optim.Adam([{"params": rest, "scale": 1.0, "weight_decay": cfg.weight_decay},
@@ -281,8 +287,8 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
     show = [i for i in range(len(steps.names)) if i != real][:: max(1, (len(steps.names) - 1) // 4)][:4]
     t0, loss_sum, pre_sum, depth_sum, n = time.perf_counter(), 0.0, 0.0, 0.0, 0
 
-    def averaged() -> dict | None:
-        return None if average is None else dict(zip(names, average, strict=True))
+    def averaged() -> dict | None:  # the weights' average, with the buffers (proprio standardisation) as they are
+        return None if average is None else {**model.state_dict(), **dict(zip(names, average, strict=True))}
 
     tracking = held is not None and cfg.eval_every > 0  # the held-out curve
     if tracking:
@@ -301,10 +307,11 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
         for group in opt.param_groups:
             group["lr"] = lr * group["scale"]
         *batch, dist = _sample(steps, cfg, gen)
-        imgs, c2w, K, mask, o, d, rgb = (t.to(device) for t in batch)
+        imgs, c2w, K, mask, o, d, rgb, prop = (t.to(device) for t in batch)
         with autocast(device, cfg.precision):
             room = model.room_segments(o, d, jitter=True)
-            pred = model.render(model.encode(imgs, c2w, K, mask), o, d, jitter=True, room=room, depth=dist is not None)
+            latent = model.encode(imgs, c2w, K, mask, prop)
+            pred = model.render(latent, o, d, jitter=True, room=room, depth=dist is not None)
         if dist is not None:
             pred, pred_dist = pred
             dist = dist.to(device)

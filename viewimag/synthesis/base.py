@@ -23,7 +23,8 @@ class Scene:
     """What a synthesizer is given of B time steps: the real views and their cameras.
 
     ``states`` and ``model_xml`` (the simulator's state of each step and its episode's MJCF) are
-    there for the oracle; learned synthesizers must not use them.
+    there for the oracle; learned synthesizers must not use them. ``proprio`` is the robot's
+    proprioception at each step, which the agent observes (robosuite's robot0_proprio-state).
     """
 
     images: torch.Tensor  # (B, V, H, W, 3) uint8
@@ -31,6 +32,7 @@ class Scene:
     K: torch.Tensor  # (B, V, 3, 3)
     states: np.ndarray | None = None  # (B, S)
     model_xml: list[str] | None = None  # (B,)
+    proprio: torch.Tensor | None = None  # (B, P)
 
     def __post_init__(self) -> None:
         B, V = self.images.shape[:2]

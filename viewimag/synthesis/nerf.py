@@ -2,7 +2,8 @@
 
 Encoder Ω: each input view and its camera (pose and intrinsics) is embedded by a CNN and an MLP;
 the embeddings are averaged over views, so any number of views (one, at run time) gives one
-latent z per time step.
+latent z per time step. With ``proprio`` (an ablation; off by default, as in the paper), the step's
+proprioception, which the agent observes beside its camera, is embedded and added to z.
 
 Decoder f(z, x, d) → (c, σ): z is decoded once per time step into three axis-aligned feature
 planes over the workspace box (a tri-plane); a point's features are read from the planes, and
@@ -35,6 +36,7 @@ from torch import nn
 
 from viewimag.device import autocast, resolve_precision
 from viewimag.envs.cameras import Viewpoint, free_c2w, intrinsics, rays_through
+from viewimag.envs.tasks import PROPRIO_POSE
 from viewimag.errors import UserError
 from viewimag.synthesis.base import Scene, Synthesizer, register
 
@@ -57,6 +59,9 @@ class NerfConfig:
     room_samples: int = 32
     room_res: tuple[int, int, int] = (96, 112, 56)  # x, y, z cells of the static room grid
     pixel_channels: int = 16  # pixel-aligned features read from the input views (0: none)
+    # Add the step's proprioception (joint angles, gripper, end-effector pose: robosuite's robot0_proprio-state,
+    # which the agent observes) to z: the arm's pose without inferring it from one view. Off: the paper's encoder.
+    proprio: bool = False
     workspace: Box = ((-0.7, -0.8, 0.75), (0.4, 0.45, 1.7))
     room: Box = ((-2.1, -3.1, -0.05), (3.1, 3.1, 3.05))
 
@@ -112,9 +117,11 @@ class Latent(NamedTuple):
 
 
 class Encoder(nn.Module):
-    """Ω(o¹..ᵛ, K¹..ᵛ) → z: per-view CNN and camera embeddings, averaged over the views given."""
+    """Ω(o¹..ᵛ, K¹..ᵛ) → z: per-view CNN and camera embeddings, averaged over the views given; with
+    ``proprio_dim``, plus an embedding of the step's proprioception: its pose entries (``PROPRIO_POSE``; not
+    the velocities), standardised by the training data's mean and spread, which are saved with the weights."""
 
-    def __init__(self, cfg: NerfConfig, image_size: int):
+    def __init__(self, cfg: NerfConfig, image_size: int, proprio_dim: int = 0):
         super().__init__()
         d = cfg.encoder_depth
         self.cnn = nn.Sequential(
@@ -125,11 +132,39 @@ class Encoder(nn.Module):
             flat = self.cnn(torch.zeros(1, 3, image_size, image_size)).shape[1]
         self.camera = nn.Sequential(nn.Linear(16, 128), nn.ReLU())
         self.fuse = nn.Sequential(nn.Linear(flat + 128, 512), nn.ReLU(), nn.Linear(512, cfg.latent_dim))
+        self.proprio, self.proprio_dim = None, proprio_dim
+        if proprio_dim:
+            if proprio_dim <= max(PROPRIO_POSE):
+                raise UserError(f"model.proprio reads the Panda's {max(PROPRIO_POSE) + 1}+ proprio entries; the data "
+                                f"has {proprio_dim}")
+            self.register_buffer("proprio_keep", torch.tensor(PROPRIO_POSE), persistent=False)
+            self.proprio = nn.Sequential(nn.Linear(len(PROPRIO_POSE), 256), nn.ELU(), nn.Linear(256, 256), nn.ELU(),
+                                         nn.Linear(256, cfg.latent_dim))
+            self.register_buffer("proprio_mean", torch.zeros(len(PROPRIO_POSE)))
+            self.register_buffer("proprio_std", torch.ones(len(PROPRIO_POSE)))
 
-    def forward(self, images: torch.Tensor, cams: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """images (B, V, 3, H, W) in [0, 1], cams (B, V, 16), mask (B, V) of views present → (B, latent)."""
+    def forward(self, images: torch.Tensor, cams: torch.Tensor, mask: torch.Tensor,
+                proprio: torch.Tensor | None = None) -> torch.Tensor:
+        """images (B, V, 3, H, W) in [0, 1], cams (B, V, 16), mask (B, V) of views present, and with
+        ``proprio_dim`` the steps' proprioception (B, P) → (B, latent)."""
         e = self.fuse(torch.cat([self.cnn(images[mask] - 0.5), self.camera(cams[mask])], -1))
-        return scatter_views(e, mask).sum(1) / mask.sum(1, keepdim=True).clamp(min=1).to(e.dtype)
+        z = scatter_views(e, mask).sum(1) / mask.sum(1, keepdim=True).clamp(min=1).to(e.dtype)
+        if self.proprio is None:
+            return z
+        if proprio is None:
+            raise UserError("this NeRF was trained with model.proprio: it needs the steps' proprioception "
+                            "(Scene.proprio), and none was given")
+        if tuple(proprio.shape) != (len(z), self.proprio_dim):
+            raise UserError(f"this NeRF takes proprioception ({len(z)}, {self.proprio_dim}) for {len(z)} steps, "
+                            f"got {tuple(proprio.shape)}")
+        pose = proprio.float()[:, self.proprio_keep]
+        return z + self.proprio((pose - self.proprio_mean) / self.proprio_std)
+
+    def standardise_proprio(self, proprio: torch.Tensor) -> None:
+        """Sets the standardisation of the proprio embedding from the training data's rows (N, proprio_dim)."""
+        pose = proprio.float()[:, self.proprio_keep.cpu()]
+        self.proprio_mean.copy_(pose.mean(0))
+        self.proprio_std.copy_(pose.std(0).clamp(min=1e-3))
 
 
 class PlaneDecoder(nn.Module):
@@ -180,10 +215,12 @@ class PixelEncoder(nn.Module):
 
 
 class ViewNeRF(nn.Module):
-    def __init__(self, cfg: NerfConfig, image_size: int):
+    def __init__(self, cfg: NerfConfig, image_size: int, proprio_dim: int = 0):
         super().__init__()
+        if cfg.proprio and not proprio_dim:
+            raise UserError("model.proprio needs the size of the proprioception vector (a dataset that records it)")
         self.cfg = cfg
-        self.encoder = Encoder(cfg, image_size)
+        self.encoder = Encoder(cfg, image_size, proprio_dim if cfg.proprio else 0)
         self.planes = PlaneDecoder(cfg)
         c = cfg.pixel_channels
         self.pixel_cnn = PixelEncoder(c) if c else None
@@ -265,15 +302,16 @@ class ViewNeRF(nn.Module):
 
     # -- encoding ---------------------------------------------------------------------------
     def encode(self, images: torch.Tensor, c2w: torch.Tensor, K: torch.Tensor,
-               mask: torch.Tensor | None = None) -> Latent:
-        """uint8 or float images (B, V, H, W, 3) with their cameras → the steps' :class:`Latent`."""
+               mask: torch.Tensor | None = None, proprio: torch.Tensor | None = None) -> Latent:
+        """uint8 or float images (B, V, H, W, 3) with their cameras (and, for a model with ``proprio``,
+        the steps' proprioception (B, P)) → the steps' :class:`Latent`."""
         imgs = images.permute(0, 1, 4, 2, 3)
         imgs = imgs.float() / 255.0 if imgs.dtype == torch.uint8 else imgs
         H, W = imgs.shape[-2:]
         if mask is None:
             mask = torch.ones(images.shape[:2], dtype=torch.bool, device=images.device)
         c2w, K = c2w.float(), K.float()
-        z = self.encoder(imgs, camera_features(c2w, K, H, W), mask)
+        z = self.encoder(imgs, camera_features(c2w, K, H, W), mask, proprio)
         pixels = None
         if self.pixel_cnn is not None:
             pixels = scatter_views(self.pixel_cnn(imgs[mask] - 0.5), mask)
@@ -480,6 +518,7 @@ class NerfCheckpoint:
     K: np.ndarray  # (V, 3, 3)
     mean_images: np.ndarray  # (V, H, W, 3) uint8, the mean training image per viewpoint
     extra: dict = field(default_factory=dict)
+    proprio_dim: int = 0  # the proprio vector's size, for a model with config.proprio
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -492,7 +531,7 @@ class NerfCheckpoint:
                             tuple(v) if isinstance(v, list) else v for k, v in d["config"].items()})
         vps = [Viewpoint(**{**v, "lookat": tuple(v["lookat"])}) for v in d["viewpoints"]]
         return NerfCheckpoint(cfg, d["image_size"], d["task"], vps, d["c2w"], d["K"], d["mean_images"],
-                              d.get("extra", {}))
+                              d.get("extra", {}), d.get("proprio_dim", 0))
 
 
 def load_model(path: str | Path, device: torch.device | str = "cpu") -> tuple[ViewNeRF, NerfCheckpoint]:
@@ -504,7 +543,7 @@ def load_model(path: str | Path, device: torch.device | str = "cpu") -> tuple[Vi
         meta = NerfCheckpoint.from_dict(blob["meta"])
     except Exception as e:
         raise UserError(f"{path}: not a readable viewimag NeRF checkpoint ({type(e).__name__}: {e})") from None
-    model = ViewNeRF(meta.config, meta.image_size).to(device)
+    model = ViewNeRF(meta.config, meta.image_size, meta.proprio_dim).to(device)
     try:
         model.load_state_dict(blob["model"])
     except RuntimeError as e:
@@ -581,7 +620,8 @@ class NerfSynthesizer(Synthesizer):
         o, d, room = self.rays(targets)
         with autocast(self.device, self.precision):
             latent = self.model.encode(scene.images.to(self.device), scene.c2w.to(self.device),
-                                       scene.K.to(self.device))
+                                       scene.K.to(self.device), None,
+                                       None if scene.proprio is None else scene.proprio.to(self.device))
             colours = self.model.render_views(latent, o, d, room, self.chunk)
         B, N = latent.planes.shape[0], len(targets)
         return to_uint8(colours.view(B, N, size, size, 3))
