@@ -1,5 +1,6 @@
-"""vi-learn-3 on Lift end to end, at a tiny size, with the oracle and with a small NeRF: it trains,
-tests, checkpoints, and a run killed with SIGKILL resumes (viewpoint policy and optimizer included)."""
+"""vi-learn-3 on Lift end to end, at a tiny size, with the oracle and with a small NeRF (one that takes the
+proprioception): it trains, tests, checkpoints, and a run killed with SIGKILL resumes (viewpoint policy and
+optimizer included)."""
 
 import json
 
@@ -26,9 +27,9 @@ def tiny_nerf(tmp_path_factory):
     r = viewimag("train-nerf", "--data", str(d / "lift.h5"), "--out", str(d / "run"), "iterations=6",
                  "batch_states=2", "rays_per_view=16", "model.latent_dim=32", "model.encoder_depth=8",
                  "model.plane_res=8", "model.hidden=16", "model.workspace_samples=8", "model.room_samples=8",
-                 "model.room_res=[16,16,8]", "model.pixel_channels=4", timeout=600)
+                 "model.room_res=[16,16,8]", "model.pixel_channels=4", "model.proprio=true", timeout=600)
     assert r.returncode == 0, r.stderr
-    return d / "run" / "nerf.pt"
+    return d / "run" / "nerf.pt"  # it takes the proprioception: the agent loop must hand it over
 
 
 def test_vi_learn_with_the_oracle_resumes_bit_exactly_after_sigkill(tmp_path):

@@ -21,6 +21,11 @@ from viewimag.synthesis import make_synthesizer
 from viewimag.synthesis.base import Scene, SynthesisConfig
 
 
+def _rows(episode: dict[str, np.ndarray], key: str, t) -> np.ndarray | None:
+    """``episode[key][t]``, or None for an episode recorded without it (by an older viewimag)."""
+    return episode[key][t] if key in episode else None
+
+
 class Imaginer:
     def __init__(self, env: ViewEnv, agent: Dreamer, candidates: list[Viewpoint], synthesis: SynthesisConfig):
         self.agent, self.cfg = agent, agent.cfg.viewpoint
@@ -69,7 +74,7 @@ class Imaginer:
         real = episode["images"][t, 0]
         K = np.repeat(real_K[None], len(t), 0)
         images = self.imagine(real, episode["c2w"][t, 0], K, episode["sim_state"][t], xml, list(range(self.n)),
-                              episode["proprio"][t])
+                              _rows(episode, "proprio", t))
         return {"pool_t": t, "pool_images": images}
 
     def value_learning(self, batch: dict[str, torch.Tensor], post: State, pool: dict[str, torch.Tensor],
@@ -127,7 +132,7 @@ def inspect_viewpoints(agent: Dreamer, imaginer: Imaginer, episode: dict[str, np
     for i, t in enumerate(steps):
         real = episode["images"][t, 0]
         imagined = imaginer.imagine(real[None], episode["c2w"][t, :1], real_K[None], episode["sim_state"][t:t + 1],
-                                    xml, list(range(imaginer.n)), episode["proprio"][t:t + 1])[0]
+                                    xml, list(range(imaginer.n)), _rows(episode, "proprio", slice(t, t + 1)))[0]
         with torch.no_grad(), agent.autocast():
             prior = priors.map(lambda x, i=i: x[i:i + 1])
             real_pose = pose_features(torch.from_numpy(episode["c2w"][t, :1]).to(agent.device))

@@ -69,7 +69,9 @@ class EpisodeReplay:
         if not usable:
             raise UserError(f"no episode in the replay buffer has {length} steps (batch_length too long?)")
         picks = np.asarray(usable)[rng.integers(len(usable), size=batch)]
-        keys = [k for k in self.episodes[picks[0]] if not k.startswith(POOL)]
+        # the arrays every picked episode has (a replay written by an older viewimag may lack newer ones)
+        keys = [k for k in self.episodes[picks[0]] if not k.startswith(POOL)
+                and all(k in self.episodes[i] for i in picks)]
         out: dict[str, list[np.ndarray]] = {k: [] for k in keys}
         starts = []
         for i in picks:
