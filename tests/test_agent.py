@@ -190,6 +190,11 @@ def test_replay_samples_contiguous_steps_and_restores_only_known_episodes(tmp_pa
     again = EpisodeReplay(tmp_path)
     again.restore(replay.names[:2])
     assert len(again) == 2 and sorted(p.name for p in tmp_path.iterdir()) == replay.names[:2]
+    # an episode recorded with an array the older ones lack: batches hold the arrays every picked episode has
+    again.add({"t": np.arange(30), "reward": np.zeros(30, np.float32), "proprio": np.zeros((30, 50), np.float32)})
+    for seed in range(8):  # batches led by either episode
+        mixed = again.sample(16, 20, np.random.default_rng(seed))
+        assert set(mixed["_episode"]) == {1, 2} and "proprio" not in mixed and mixed["t"].shape == (16, 20)
 
 
 def test_tanh_gaussian_sample_log_prob_matches_the_density_and_stays_finite_when_saturated():
