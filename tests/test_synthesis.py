@@ -156,11 +156,11 @@ def test_depth_targets_are_the_distances_mujoco_casts(depth_data):
         assert data.depth_views == [0]
         steps = StepData(data, depth=True)
         ep = data.episode(0)
-    for name in ("images", "c2w", "K", "depth"):  # the first step only
+    for name in ("images", "c2w", "K", "proprio", "depth"):  # the first step only
         setattr(steps, name, getattr(steps, name)[:1])
     cfg = tiny_config(1)
     cfg.batch_states, cfg.target_views, cfg.rays_per_view = 1, 3, 200
-    *_, o, d, _, dist = _sample(steps, cfg, torch.Generator().manual_seed(0))
+    *_, o, d, _rgb, _proprio, dist = _sample(steps, cfg, torch.Generator().manual_seed(0))
     known = ~dist[0].isnan()
     assert known.sum() == 200  # the front view's rays, and only them
     sim = StateRenderer(ep.model_xml, 64, 64)
