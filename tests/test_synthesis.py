@@ -429,9 +429,22 @@ def test_rendering_steps_and_rays_in_passes_changes_nothing():
     d = torch.nn.functional.normalize(torch.randn(1, 100, 3) * 0.2 + torch.tensor([-1.0, 0.0, -0.3]), dim=-1)
     passes = model.render_views(latent, o, d, model.room_segments(o, d), chunk=30)  # 4 passes, the last short
     with torch.no_grad():
-        dense = torch.cat([model.render(latent.select(b), o, d) for b in range(3)])
+        dense = torch.cat([model.render(latent.select(b), o, d, samples=model.inference_samples) for b in range(3)])
     torch.testing.assert_close(passes, dense)
     assert min((dense[a] - dense[b]).abs().max() for a, b in ((0, 1), (1, 2), (0, 2))) > 1e-3  # far above the tolerance
+
+
+def test_imagining_with_more_samples_per_ray_comes_closer_to_the_integral():
+    # The quadrature of the volume-rendering integral converges as the samples per ray grow: the default
+    # inference count (more than the trained one) is closer to a 1,024-sample render than the trained count.
+    model, latent, o, d = _mixed_field()
+    trained = model.cfg.workspace_samples
+    assert model.inference_samples > trained
+    with torch.no_grad():
+        reference = model.render(latent, o, d, samples=1024)
+        error = {n: (model.render(latent, o, d, samples=n) - reference).abs().mean().item()
+                 for n in (trained // 4, trained, model.inference_samples)}
+    assert error[trained // 4] > error[trained] > error[model.inference_samples] > 0, error
 
 
 def test_the_room_grid_split_over_cpu_threads_gives_the_single_pass_values_and_gradient(monkeypatch):
@@ -529,6 +542,9 @@ def test_nerf_learns_and_checkpoints(small_data, tmp_path):
     with pytest.raises(UserError, match="holds a finished run"):
         train_nerf(str(small_data), str(out), tiny_config(120))
     synth = make_synthesizer(SynthesisConfig("nerf", str(out / "nerf.pt")))
+    for bad in (1, 2.5, "64"):
+        with pytest.raises(UserError, match=r"synthesis.options.samples=.*an integer >= 2"):
+            make_synthesizer(SynthesisConfig("nerf", str(out / "nerf.pt"), {"samples": bad}))
     with MultiViewDataset(small_data) as data:
         g = data.group(0)
         scene = front_scene(g, 2)
@@ -801,3 +817,7 @@ def test_nerf_figure_takes_viewpoints_in_any_order_and_names_a_bad_one(small_dat
             cli.main(["nerf-figure", "--checkpoint", str(out / "nerf.pt"), "--data", str(small_data),
                       "--out", str(tmp_path / "f.png"), flag, value])
         assert f"{flag}: {small_data} has no viewpoint ['top']; valid: front, a, b" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # --samples reaches the synthesizer
+        cli.main(["nerf-figure", "--checkpoint", str(out / "nerf.pt"), "--data", str(small_data),
+                  "--out", str(tmp_path / "f.png"), "--samples", "1"])
+    assert "synthesis.options.samples=1: workspace samples per ray" in capsys.readouterr().err

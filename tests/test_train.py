@@ -13,6 +13,9 @@ import pytest
 import torch
 
 from tests.test_cli import viewimag
+from viewimag.config import apply_overrides
+from viewimag.errors import UserError
+from viewimag.run.train import preset
 
 TINY = ["env.horizon=40", "prefill=80", "train_every=40", "train_steps=2", "batch_size=4", "batch_length=10",
         "test_every=80", "test_episodes=1", "agent.precision=fp32", "agent.device=cpu",
@@ -123,6 +126,15 @@ def test_bad_train_input(tmp_path, extra, says):
     r = viewimag(*_train_args(tmp_path / "run", *extra))
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and says in r.stderr, r.stderr
     assert not (tmp_path / "run").exists()
+
+
+def test_an_override_sets_one_entry_of_a_free_form_options_dict():
+    cfg = apply_overrides(preset("liftoccluded-vi-learn-22-cpu"),
+                          ["synthesis.options.samples=48", "synthesis.options.precision=fp32"])
+    assert cfg.synthesis.options == {"samples": 48, "precision": "fp32"}
+    assert preset("liftoccluded-vi-learn-22-cpu").synthesis.options == {}  # not shared between configs
+    with pytest.raises(UserError, match="unknown config key 'synthesis.option.samples'"):
+        apply_overrides(preset("liftoccluded-vi-learn-22-cpu"), ["synthesis.option.samples=48"])
 
 
 def test_unknown_preset(tmp_path):

@@ -86,7 +86,8 @@ def _synthesizer(args: argparse.Namespace):
     from viewimag.synthesis.nerf import load_model
 
     _, meta = load_model(args.checkpoint)  # the mean images and training views come with the NeRF
-    return make_synthesizer(SynthesisConfig(args.synthesizer, args.checkpoint)), meta
+    options = {} if args.samples is None else {"samples": args.samples}
+    return make_synthesizer(SynthesisConfig(args.synthesizer, args.checkpoint, options)), meta
 
 
 def _eval_data(args: argparse.Namespace, meta):
@@ -413,6 +414,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--data", required=True, help="held-out multi-view dataset (other seeds)")
         p.add_argument("--synthesizer", default="nerf", help="nerf, oracle, or package.module:Class")
         p.add_argument("--real-view", default="front")
+        p.add_argument("--samples", type=int, help="nerf: workspace samples per ray (default: 1.5x as trained)")
         p.add_argument("--out", required=True, help=".json results" if name == "eval-nerf" else ".png or .pdf")
         if name == "eval-nerf":
             p.add_argument("--stride", type=int, default=5,

@@ -76,17 +76,26 @@ def _coerce(kind, text: str, key: str):
 
 def apply_overrides(obj, overrides: list[str]):
     """Apply ``key=value`` overrides (``model.hidden=32``) to a config dataclass, checking keys and types."""
+    import json
+
     known = {name: kind for name, kind, _ in _fields(type(obj))}
     for item in overrides:
         key, sep, text = item.partition("=")
         if not sep:
             raise UserError(f"override '{item}' is not key=value")
-        if key not in known:
+        head, _, entry = key.rpartition(".")
+        if key not in known and not (entry and known.get(head) is dict):
             raise UserError(f"unknown config key '{key}'; valid: {', '.join(sorted(known))}")
         target, *path = [obj, *key.split(".")]
         for part in path[:-1]:
             target = getattr(target, part)
-        setattr(target, path[-1], _coerce(known[key], text, key))
+        if key in known:
+            setattr(target, path[-1], _coerce(known[key], text, key))
+            continue
+        try:  # one entry of a free-form dict field (synthesis.options.samples=48): JSON, else text
+            target[entry] = json.loads(text)
+        except ValueError:
+            target[entry] = text
     return obj
 
 

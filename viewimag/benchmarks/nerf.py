@@ -2,8 +2,9 @@
 
 Prints milliseconds per 64×64 view for one view and for the 22 candidates of one state batched,
 PSNR against the true images of held-out states (from the real view alone), and peak memory; our
-renderer in fp32 and, where ``precision=auto`` chooses it (a CPU or GPU with bf16 units), under bf16
-autocast; the naive one in fp32.
+renderer in fp32 with its default workspace samples per ray and with the count the model trained with,
+and, where ``precision=auto`` chooses it (a CPU or GPU with bf16 units), under bf16 autocast; the naive
+one in fp32.
 """
 
 from __future__ import annotations
@@ -40,7 +41,9 @@ def main(args: argparse.Namespace) -> None:
         raise UserError(f"--repeats {args.repeats}: at least one timed pass")
     synth = NerfSynthesizer(SynthesisConfig("nerf", args.checkpoint, {"precision": "fp32"}))
     synth_auto = NerfSynthesizer(SynthesisConfig("nerf", args.checkpoint))  # the default, precision=auto
-    model, size = synth.model, synth.meta.image_size
+    trained = synth.meta.config.workspace_samples  # the default renders with more samples than it trained with
+    synth_trained = NerfSynthesizer(SynthesisConfig("nerf", args.checkpoint, {"precision": "fp32", "samples": trained}))
+    model, size, samples = synth.model, synth.meta.image_size, synth.samples
     with MultiViewDataset(args.data) as data:
         names = data.viewpoint_names
         real = names.index("front") if "front" in names else 0
@@ -72,9 +75,10 @@ def main(args: argparse.Namespace) -> None:
         return out.view(len(views), size, size, 3).clamp(0, 1)
 
     rows = []
-    renderers = [("ours, fp32", ours(synth)), ("naive, fp32", naive)]
+    renderers = [(f"ours {samples}, fp32", ours(synth)), (f"ours {trained}, fp32", ours(synth_trained)),
+                 ("naive, fp32", naive)]
     if synth_auto.precision == "bf16":
-        renderers.insert(1, ("ours, bf16", ours(synth_auto)))
+        renderers.insert(1, (f"ours {samples}, bf16", ours(synth_auto)))
 
     def timed(render, views, passes: int) -> tuple[float, list[torch.Tensor]]:
         """Median ms per state over ``passes`` passes over the states, and the last pass's images."""
@@ -97,13 +101,16 @@ def main(args: argparse.Namespace) -> None:
     (_, o1, o22, opsnr, _), (_, n1, n22, npsnr, _) = rows[0], rows[-1]
     print(f"\nNeRF synthesis, {size}x{size}, from the real view alone, {len(states)} held-out states; ours: median "
           f"of {args.repeats} timed passes, naive: one")
-    print(f"{'renderer':<14} {'ms (1 view)':>12} {'ms/view (22 batched)':>21} {'s (22 views)':>13} {'PSNR':>7} "
+    print(f"{'renderer':<16} {'ms (1 view)':>12} {'ms/view (22 batched)':>21} {'s (22 views)':>13} {'PSNR':>7} "
           f"{'peak RSS MiB':>13}")
     for name, one, all22, p, mem in rows:
         per_view = all22 / len(vps)
-        print(f"{name:<14} {one:>12.1f} {per_view:>21.1f} {all22 / 1000:>13.2f} {p:>7.2f} {mem:>13.0f}")
+        print(f"{name:<16} {one:>12.1f} {per_view:>21.1f} {all22 / 1000:>13.2f} {p:>7.2f} {mem:>13.0f}")
+    _, _, t22, tpsnr, _ = rows[-2]
     print(f"\nspeed-up of the renderer (both fp32): {n1 / o1:.1f}x (1 view), {n22 / o22:.1f}x (22 views) "
           f"(goal >= 5x); PSNR {opsnr - npsnr:+.2f} dB (goal >= 0)")
+    print(f"{samples} workspace samples per ray (the default) against the {trained} it trained with: "
+          f"{o22 / t22:.2f}x the time for 22 views, PSNR {opsnr - tpsnr:+.2f} dB")
     if synth_auto.precision == "bf16":
         _, _, b22, bpsnr, _ = rows[1]
         print(f"bf16 autocast (precision=auto on this CPU): {o22 / b22:.2f}x the fp32 speed, PSNR "

@@ -42,6 +42,10 @@ from viewimag.synthesis.base import Scene, Synthesizer, register
 
 Box = tuple[tuple[float, float, float], tuple[float, float, float]]
 RENDER_CHUNK = 8192  # rays of one step per inference pass (see ViewNeRF.render_views)
+# Workspace samples per ray when imagining, as a multiple of the count trained with: 1.5 times as many take about 1.5
+# times the render time and gain 0.1 dB of moving-pixel PSNR on held-out Door, as much as twice as many do
+# (docs/view-synthesis-experiments.md).
+RENDER_SAMPLES_FACTOR = 1.5
 RAY_CACHE = 256  # viewpoints whose rays NerfSynthesizer keeps (0.3 MB each at 64x64)
 ROOM_SPLIT = 16384  # room-grid points per thread on a CPU (see ViewNeRF.room_field)
 
@@ -396,17 +400,19 @@ class ViewNeRF(nn.Module):
         return F.max_pool3d((sigma > threshold).float()[:, None], 2, 1)[:, 0] > 0
 
     def render(self, latent: Latent, o: torch.Tensor, d: torch.Tensor, jitter: bool = False,
-               occupancy: torch.Tensor | None = None, room: dict | None = None, depth: bool = False):
+               occupancy: torch.Tensor | None = None, room: dict | None = None, depth: bool = False,
+               samples: int | None = None):
         """Colours (B, R, 3) of rays o, d (B, R, 3) through the scenes that ``latent`` encodes.
 
         ``room``: this ray batch's :meth:`room_segments`, if cached. ``occupancy``: one step's
         :meth:`occupancy` grid (B = 1): skip the MLP in its empty cells (inference). ``depth``: also
         return the expected distance along each ray (B, R), Σ wᵢtᵢ over all samples (rays that leave
-        the room count as ending where they leave it).
+        the room count as ending where they leave it). ``samples``: workspace samples per ray (default: the
+        count it trains with, ``cfg.workspace_samples``).
         """
         room = self.room_segments(o, d, jitter) if room is None else room
         B, R = o.shape[:2]
-        t = stratified(room["near"], room["far"], self.cfg.workspace_samples, jitter)
+        t = stratified(room["near"], room["far"], samples or self.cfg.workspace_samples, jitter)
         if occupancy is None:
             x = (o[..., None, :] + d[..., None, :] * t[..., None]).reshape(B, -1, 3)
             sigma, rgb = self.workspace_field(latent, x, d[..., None, :].expand(B, R, t.shape[-1], 3).reshape(B, -1, 3))
@@ -419,11 +425,17 @@ class ViewNeRF(nn.Module):
             return colour
         return colour, room["d_pre"] + room["t_pre"] * (d_box + t_box * room["d_post"])
 
+    @property
+    def inference_samples(self) -> int:
+        """Workspace samples per ray when imagining (see ``RENDER_SAMPLES_FACTOR``)."""
+        return round(RENDER_SAMPLES_FACTOR * self.cfg.workspace_samples)
+
     @torch.no_grad()
     def render_views(self, latent: Latent, o: torch.Tensor, d: torch.Tensor, room: dict,
-                     chunk: int = RENDER_CHUNK) -> torch.Tensor:
+                     chunk: int = RENDER_CHUNK, samples: int | None = None) -> torch.Tensor:
         """Colours (B, R, 3) of rays o, d (1, R, 3) shared by every step of ``latent`` (inference: empty
-        cells skipped); ``room``: the rays' :meth:`room_segments`. One step and ``chunk`` rays per pass,
+        cells skipped, ``samples`` workspace samples per ray, default :attr:`inference_samples`);
+        ``room``: the rays' :meth:`room_segments`. One step and ``chunk`` rays per pass,
         whatever B, so that a pass's tensors stay small: under glibc malloc (the agent's training loop)
         passes of 16,384 rays of every step ran 1.4x slower, from page faults; under jemalloc, as fast."""
         out = []
@@ -433,7 +445,8 @@ class ViewNeRF(nn.Module):
             for i in range(0, o.shape[1], chunk):
                 c = slice(i, i + chunk)
                 segs = {k: v[:, c] for k, v in room.items()}
-                out.append(self.render(step, o[:, c], d[:, c], occupancy=occ, room=segs))
+                out.append(self.render(step, o[:, c], d[:, c], occupancy=occ, room=segs,
+                                       samples=samples or self.inference_samples))
         return torch.cat(out, 1).view(latent.planes.shape[0], o.shape[1], 3)
 
     def _occupied_field(self, latent: Latent, occupancy: torch.Tensor, o, d, t, hit):
@@ -566,6 +579,9 @@ class NerfSynthesizer(Synthesizer):
         self.precision = resolve_precision(str(config.options.get("precision", "auto")), self.device,
                                            "synthesis.options.precision")
         self.model, self.meta = load_model(config.checkpoint, self.device)
+        self.samples = config.options.get("samples", self.model.inference_samples)
+        if not isinstance(self.samples, int) or isinstance(self.samples, bool) or self.samples < 2:
+            raise UserError(f"synthesis.options.samples={self.samples!r}: workspace samples per ray, an integer >= 2")
         self._known = {v.name: (c, k) for v, c, k in zip(self.meta.viewpoints, self.meta.c2w, self.meta.K,
                                                        strict=True)}
         self.chunk = int(config.options.get("chunk", RENDER_CHUNK))
@@ -622,7 +638,7 @@ class NerfSynthesizer(Synthesizer):
             latent = self.model.encode(scene.images.to(self.device), scene.c2w.to(self.device),
                                        scene.K.to(self.device), None,
                                        None if scene.proprio is None else scene.proprio.to(self.device))
-            colours = self.model.render_views(latent, o, d, room, self.chunk)
+            colours = self.model.render_views(latent, o, d, room, self.chunk, self.samples)
         B, N = latent.planes.shape[0], len(targets)
         return to_uint8(colours.view(B, N, size, size, 3))
 
