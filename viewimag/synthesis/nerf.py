@@ -43,7 +43,7 @@ from viewimag.synthesis.base import Scene, Synthesizer, register
 Box = tuple[tuple[float, float, float], tuple[float, float, float]]
 RENDER_CHUNK = 8192  # rays of one step per inference pass (see ViewNeRF.render_views)
 # Workspace samples per ray when imagining, as a multiple of the count trained with: 1.5 times as many take about 1.5
-# times the render time and gain 0.1 dB of moving-pixel PSNR on held-out Door, as much as twice as many do
+# times the render time and gain 0.08 dB of moving-pixel PSNR on held-out Door, nearly all that twice as many do
 # (docs/view-synthesis-experiments.md).
 RENDER_SAMPLES_FACTOR = 1.5
 RAY_CACHE = 256  # viewpoints whose rays NerfSynthesizer keeps (0.3 MB each at 64x64)
