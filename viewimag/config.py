@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import typing
 
 from viewimag.errors import UserError
@@ -64,8 +65,6 @@ def _coerce(kind, text: str, key: str):
         if kind is bool:
             return _parse_bool(text)
         if typing.get_origin(kind) is tuple:
-            import json
-
             value = json.loads(text)
             return tuple(tuple(v) if isinstance(v, list) else v for v in value)
         return kind(text)
@@ -76,8 +75,6 @@ def _coerce(kind, text: str, key: str):
 
 def apply_overrides(obj, overrides: list[str]):
     """Apply ``key=value`` overrides (``model.hidden=32``) to a config dataclass, checking keys and types."""
-    import json
-
     known = {name: kind for name, kind, _ in _fields(type(obj))}
     for item in overrides:
         key, sep, text = item.partition("=")
