@@ -58,32 +58,36 @@ fig1-door-cpu: setup
 	$(VENV)/viewimag report --runs $(FIG1)
 	scripts/keep-results.sh results/fig1-door-cpu $(FIG1)
 
-# Issue 3's protocol on Door (about 45 min of collection and an hour of training on two cores; every
-# step resumes or is skipped when done): 40 random-policy episodes, the cpu-preset NeRF, its held-out
-# evaluation from the front view, Figure 2 (left) and the renderer benchmark, under results/nerf-door-cpu/.
+# Issue 3's protocol on Door (about 35 min of collection and 1-2 h of training on two cores; every step
+# resumes or is skipped when done): 80 random-policy episodes recorded every 5th step, the cpu-preset NeRF,
+# its held-out evaluation from the front view, Figure 2 (left) and the renderer benchmark, under $(NERF)/.
 DOOR_ENV := --task Door --views front,22
-NERF := results/nerf-door-cpu
-nerf-door-cpu: setup $(NERF)/eval.json $(NERF)/fig2_left.png
-	$(VENV)/viewimag bench nerf --checkpoint runs/nerf-door40/nerf.pt --data data/door_eval.h5 > $(NERF)/bench.txt
-	cat $(NERF)/bench.txt
+NERF_RUN := runs/nerf-door80e5-11k-proprio
+NERF := results/nerf-door80e5-11k-proprio
+nerf-door-cpu: setup $(NERF)/eval.json $(NERF)/fig2_left.png $(NERF)/bench.txt
 
-data/door_train40.h5: | setup
-	$(VENV)/viewimag collect $(DOOR_ENV) --episodes 40 --out $@ --resume
+data/door_train80e5.h5: | setup
+	$(VENV)/viewimag collect $(DOOR_ENV) --episodes 80 --every 5 --out $@ --resume
 
 data/door_eval.h5: | setup
 	$(VENV)/viewimag collect $(DOOR_ENV) --episodes 3 --seed 1000 --out $@ --resume
 
-runs/nerf-door40/nerf.pt: data/door_train40.h5 data/door_eval.h5
-	$(VENV)/viewimag train-nerf --data $< --eval-data data/door_eval.h5 --out runs/nerf-door40 --preset cpu --resume
+$(NERF_RUN)/nerf.pt: data/door_train80e5.h5 data/door_eval.h5
+	$(VENV)/viewimag train-nerf --data $< --eval-data data/door_eval.h5 --out $(NERF_RUN) --preset cpu --resume \
+		eval_every=1000 eval_states=24
 
-$(NERF)/eval.json: runs/nerf-door40/nerf.pt
+$(NERF)/eval.json: $(NERF_RUN)/nerf.pt
 	mkdir -p $(@D)
 	$(VENV)/viewimag eval-nerf --checkpoint $< --data data/door_eval.h5 --out $@ --stride 10 > $(NERF)/eval.txt
 	cat $(NERF)/eval.txt
-	install -m644 runs/nerf-door40/config.json runs/nerf-door40/metrics.jsonl $(@D)
+	install -m644 $(NERF_RUN)/config.json $(NERF_RUN)/metrics.jsonl $(NERF_RUN)/heldout.png $(@D)
 
-$(NERF)/fig2_left.png: runs/nerf-door40/nerf.pt
+$(NERF)/fig2_left.png: $(NERF_RUN)/nerf.pt
 	$(VENV)/viewimag nerf-figure --checkpoint $< --data data/door_eval.h5 --out $@
+
+$(NERF)/bench.txt: $(NERF_RUN)/nerf.pt
+	$(VENV)/viewimag bench nerf --checkpoint $< --data data/door_eval.h5 > $@
+	cat $@
 
 data/liftoccluded.h5: | setup
 	$(VENV)/viewimag collect $(OCC_ENV) --episodes 40 --out $@ --resume

@@ -401,7 +401,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("train-nerf", help="train the view synthesizer (a latent-conditioned NeRF) on a dataset")
     p.add_argument("--data", required=True, help="multi-view .h5 dataset (viewimag collect)")
     p.add_argument("--out", required=True, help="run directory")
-    p.add_argument("--preset", default="cpu", help="cpu (1 h on two AMX-BF16 cores, 3 h without) or paper-gpu")
+    p.add_argument("--preset", default="cpu",
+                   help="cpu (with proprioception; 1 h on two AMX-BF16 cores, 1.8-3 h without) or paper-gpu")
     p.add_argument("--eval-data", help="held-out dataset for the TensorBoard pictures")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="e.g. iterations=2000 model.hidden=32")

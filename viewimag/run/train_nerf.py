@@ -82,10 +82,13 @@ class NerfTrainConfig:
 
 
 PRESETS = {
-    # Trains in 57-59 min at 3.1-3.2 it/s on a 2-core CPU with AMX (80 min at 2.3 it/s, as this machine ran on
-    # 2026-12-13); in fp32 on 2-core CPUs without bf16 units, about 2.9 h at 0.96 s per iteration (Xeon), 2.6 h at
-    # 0.84 s (AMD EPYC).
-    "cpu": NerfTrainConfig(),
+    # The paper's encoder plus the step's proprioception (model.proprio; model.proprio=false gives the paper's
+    # encoder alone): on held-out Door, from the front view, it is the only configuration measured to clear the
+    # +3 dB moving-pixel goal on all 22 viewpoints (two seeds, results/nerf-door80e5-11k-proprio*/); the
+    # paper's encoder reached +2.22 dB on its weakest viewpoint at best. Time: 57-59 min at 3.1-3.2 it/s on a 2-core
+    # CPU with AMX (without proprio); in fp32 without bf16 units, 106 min at 1.6-1.8 it/s on a 2-core AMD EPYC,
+    # about 3 h at 1.0 it/s on a 2-core Xeon (without proprio).
+    "cpu": NerfTrainConfig(model=NerfConfig(proprio=True)),
     # The paper-size model for a GPU: finer tri-planes, a wider MLP, more samples and rays.
     "paper-gpu": NerfTrainConfig(
         iterations=100_000, batch_states=32, target_views=8, rays_per_view=256, lr=5e-4, lr_final=5e-5,
