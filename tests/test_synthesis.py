@@ -95,6 +95,29 @@ def test_registry_and_third_party_synthesizers():
         Scene(images, torch.eye(4).expand(2, 3, 4, 4), torch.eye(3).expand(2, 1, 3, 3))
 
 
+class Shifted(Mirror):
+    """A third-party synthesizer that declares its one option."""
+
+    option_names = ("shift",)
+
+    def synthesize(self, scene, targets):
+        return super().synthesize(scene, targets).roll(self.config.options.get("shift", 0), dims=3)
+
+
+def test_a_synthesizer_gets_its_options_and_an_unknown_one_is_named():
+    images = torch.randint(0, 255, (1, 1, 8, 8, 3), dtype=torch.uint8)
+    scene = Scene(images, torch.eye(4).expand(1, 1, 4, 4), torch.eye(3).expand(1, 1, 3, 3))
+    shifted = make_synthesizer(SynthesisConfig("test_synthesis:Shifted", options={"shift": 2}))
+    assert torch.equal(shifted.synthesize(scene, FREE[:1])[0, 0, :, 2:], images[0, 0, :, :6])
+    with pytest.raises(UserError, match="synthesizer 'test_synthesis:Shifted' has no option shfit; valid: shift"):
+        make_synthesizer(SynthesisConfig("test_synthesis:Shifted", options={"shfit": 2}))
+    with pytest.raises(UserError, match="synthesizer 'oracle' has no option samples; valid: none"):
+        make_synthesizer(SynthesisConfig("oracle", options={"samples": 48}))
+    with pytest.raises(UserError, match="'nerf' has no option sampels; valid: precision, samples, chunk"):
+        make_synthesizer(SynthesisConfig("nerf", options={"sampels": 48}))  # before it looks for a checkpoint
+    assert make_synthesizer(SynthesisConfig("test_synthesis:Mirror", options={"anything": 1}))  # undeclared: unchecked
+
+
 def test_oracle_reproduces_the_recorded_views(small_data):
     oracle = make_synthesizer(SynthesisConfig("oracle"))
     with MultiViewDataset(small_data) as data:

@@ -53,6 +53,8 @@ class SynthesisConfig:
 class Synthesizer(ABC):
     """Imagines views at target viewpoints, batched over steps and viewpoints, on CPU or CUDA."""
 
+    option_names: tuple[str, ...] | None = None  # the keys of config.options it reads (None: not checked)
+
     def __init__(self, config: SynthesisConfig, device: torch.device | str = "cpu"):
         self.config, self.device = config, torch.device(device)
 
@@ -97,4 +99,8 @@ def make_synthesizer(config: SynthesisConfig, device: torch.device | str = "cpu"
     else:
         raise UserError(f"unknown synthesizer '{config.name}'; valid: {', '.join(sorted(SYNTHESIZERS))} "
                         "or 'package.module:Class'")
+    unknown = sorted(set(config.options) - set(cls.option_names)) if cls.option_names is not None else []
+    if unknown:
+        raise UserError(f"synthesizer '{config.name}' has no option {', '.join(unknown)}; valid: "
+                        f"{', '.join(cls.option_names) or 'none'}")
     return cls(config, device)

@@ -573,6 +573,8 @@ def load_model(path: str | Path, device: torch.device | str = "cpu") -> tuple[Vi
 class NerfSynthesizer(Synthesizer):
     """Imagines views with a trained :class:`ViewNeRF` (``config.checkpoint``)."""
 
+    option_names = ("precision", "samples", "chunk")
+
     def __init__(self, config, device="cpu"):
         super().__init__(config, device)
         if not config.checkpoint:

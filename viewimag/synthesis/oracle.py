@@ -18,6 +18,7 @@ from viewimag.synthesis.base import Scene, Synthesizer, register
 @register("oracle")
 class OracleSynthesizer(Synthesizer):
     cache_size = 4  # episodes' models kept loaded
+    option_names = ()
 
     def __init__(self, config, device="cpu"):
         super().__init__(config, device)
