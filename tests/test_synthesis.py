@@ -568,6 +568,8 @@ def test_nerf_learns_and_checkpoints(small_data, tmp_path):
     for bad in (1, 2.5, "64"):
         with pytest.raises(UserError, match=r"synthesis.options.samples=.*an integer >= 2"):
             make_synthesizer(SynthesisConfig("nerf", str(out / "nerf.pt"), {"samples": bad}))
+    with pytest.raises(UserError, match=r"synthesis.options.chunk='big': rays of one step .* an integer >= 1"):
+        make_synthesizer(SynthesisConfig("nerf", str(out / "nerf.pt"), {"chunk": "big"}))
     with MultiViewDataset(small_data) as data:
         g = data.group(0)
         scene = front_scene(g, 2)

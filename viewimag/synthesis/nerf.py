@@ -582,13 +582,17 @@ class NerfSynthesizer(Synthesizer):
         self.precision = resolve_precision(str(config.options.get("precision", "auto")), self.device,
                                            "synthesis.options.precision")
         self.model, self.meta = load_model(config.checkpoint, self.device)
-        self.samples = config.options.get("samples", self.model.inference_samples)
-        if not isinstance(self.samples, int) or isinstance(self.samples, bool) or self.samples < 2:
-            raise UserError(f"synthesis.options.samples={self.samples!r}: workspace samples per ray, an integer >= 2")
+        self.samples = self._int_option("samples", self.model.inference_samples, 2, "workspace samples per ray")
+        self.chunk = self._int_option("chunk", RENDER_CHUNK, 1, "rays of one step per inference pass")
         self._known = {v.name: (c, k) for v, c, k in zip(self.meta.viewpoints, self.meta.c2w, self.meta.K,
                                                        strict=True)}
-        self.chunk = int(config.options.get("chunk", RENDER_CHUNK))
         self._rays: dict[Viewpoint, tuple] = {}  # viewpoint → its rays and their room segments (see rays)
+
+    def _int_option(self, name: str, default: int, minimum: int, what: str) -> int:
+        value = self.config.options.get(name, default)
+        if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
+            raise UserError(f"synthesis.options.{name}={value!r}: {what}, an integer >= {minimum}")
+        return value
 
     def check(self, task: str, targets: list[Viewpoint]) -> None:
         path = self.config.checkpoint
