@@ -89,7 +89,8 @@ PRESETS = {
     # CPU with AMX (without proprio); in fp32 without bf16 units, 106 min at 1.6-1.8 it/s on a 2-core AMD EPYC,
     # about 3 h at 1.0 it/s on a 2-core Xeon (without proprio).
     "cpu": NerfTrainConfig(model=NerfConfig(proprio=True)),
-    # The paper-size model for a GPU: finer tri-planes, a wider MLP, more samples and rays.
+    # The paper-size model for a GPU, with the paper's encoder (not yet run): finer tri-planes, a wider MLP, more
+    # samples and rays.
     "paper-gpu": NerfTrainConfig(
         iterations=100_000, batch_states=32, target_views=8, rays_per_view=256, lr=5e-4, lr_final=5e-5,
         model=NerfConfig(latent_dim=512, plane_res=64, plane_channels=32, hidden=256, workspace_samples=64,

@@ -2,7 +2,8 @@
 
 A third-party synthesizer is one class: subclass :class:`Synthesizer`, implement ``synthesize``,
 and name it in the config either by a registered name (``@register("mine")``) or by its import
-path (``name="mypackage.module:MyClass"``). Nothing else changes.
+path (``name="mypackage.module:MyClass"``). Nothing else changes. Its ``synthesis.options`` reach it as
+``config.options``; with ``option_names`` declared, any other key is a clear error before it is built.
 """
 
 from __future__ import annotations
