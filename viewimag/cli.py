@@ -145,7 +145,8 @@ def cmd_nerf_figure(args: argparse.Namespace) -> None:
             imagined = synth.synthesize(scene, [data.viewpoints[i] for i in picks])[0].cpu().numpy()
             step = int(g["frames"][t]) if "frames" in g else t  # data collected --every k labels agent steps
             rows.append((f"sequence {e + 1}, step {step}", g["images"][t][picks], imagined))  # picks in any order
-    title = f"{meta.task}: true (top) and imagined from the {args.real_view} view alone (bottom)"
+    given = "view and the proprioception" if meta.proprio_dim else "view alone"
+    title = f"{meta.task}: true (top) and imagined from the {args.real_view} {given} (bottom)"
     print(true_vs_imagined_figure(rows, [names[i] for i in picks], args.out, title))
 
 
