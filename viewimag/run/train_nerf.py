@@ -85,9 +85,9 @@ PRESETS = {
     # The paper's encoder plus the step's proprioception (model.proprio; model.proprio=false gives the paper's
     # encoder alone): on held-out Door, from the front view, it is the only configuration measured to clear the
     # +3 dB moving-pixel goal on all 22 viewpoints (three seeds, results/nerf-door80e5-11k-proprio*/); the
-    # paper's encoder reached +2.22 dB on its weakest viewpoint at best. Time: 57-59 min at 3.1-3.2 it/s on a 2-core
-    # CPU with AMX (without proprio); in fp32 without bf16 units, 96-106 min at 1.6-1.9 it/s on a 2-core AMD EPYC,
-    # about 3 h at 1.0 it/s on a 2-core Xeon (without proprio).
+    # paper's encoder reached +2.22 dB on its weakest viewpoint at best. Time: 57-59 min at 3.1-3.2 it/s on a
+    # 2-core CPU with AMX (measured without proprio, which costs an iteration nothing); in fp32 without bf16 units,
+    # 96-106 min at 1.6-1.9 it/s on a 2-core AMD EPYC, about 3 h at 1.0 it/s on a 2-core Xeon (without proprio).
     "cpu": NerfTrainConfig(model=NerfConfig(proprio=True)),
     # The paper-size model for a GPU, with the paper's encoder (not yet run): finer tri-planes, a wider MLP, more
     # samples and rays.
