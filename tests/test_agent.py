@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from viewimag.agent.actor_critic import ActorCritic, BehaviorConfig, TanhGaussian, lambda_return
+from viewimag.agent.actor_critic import ActorCritic, BehaviorConfig, lambda_return
+from viewimag.agent.distributions import TanhGaussian
 from viewimag.agent.networks import MultiViewEncoder, ViewDecoder, pose_features
 from viewimag.agent.rssm import State, gaussian_kl, kl_loss
 from viewimag.agent.world_model import WorldModel, WorldModelConfig

@@ -14,16 +14,22 @@ import contextlib
 import copy
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 from torch import nn
 from torch.nn import functional as F
 
-from viewimag.agent.networks import mlp
+from viewimag.agent.distributions import ACTION_DISTS, SCALAR_HEADS, BoundedNormal, ScalarHead, TanhGaussian
+from viewimag.agent.networks import ACTIVATIONS, mlp
+from viewimag.errors import UserError
 
 
 @dataclass
 class BehaviorConfig:
+    """DreamerV1's behaviour learning by default; each option below it is a later Dreamer's remedy
+    for actors that collapse onto saturated actions and critics that extrapolate (docs/agent.md)."""
+
     horizon: int = 15
     gamma: float = 0.99
     lam: float = 0.95
@@ -32,13 +38,45 @@ class BehaviorConfig:
     layers: int = 4
     units: int = 400
     grad_clip: float = 100.0
+    # tanh_normal (DreamerV1: tanh of a Gaussian, mean_scale and init_std below) or bounded_normal
+    # (DreamerV3: tanh mean, std in [min_std, max_std], samples clipped to [-1, 1])
+    actor_dist: str = "tanh_normal"
     init_std: float = 5.0
     min_std: float = 1e-4
+    max_std: float = 1.0
     mean_scale: float = 5.0
+    actor_grad_mix: float = 0.0  # share of REINFORCE in the actor's gradient (0: dynamics backprop, DreamerV1)
     actor_entropy: float = 0.0  # weight of an entropy bonus in the actor loss (DreamerV1: none; V2: 1e-4)
     return_norm: bool = False  # DreamerV3: returns / max(1, EMA of their 95th - 5th percentile) in the actor loss
     target_every: int = 0  # updates between copies of the value model into the slow target the λ-returns
     # bootstrap from (DreamerV2: 100); 0: the λ-returns bootstrap from the value model itself (DreamerV1)
+    target_ema: float = 0.0  # instead, the target follows the value model by this fraction every update (V3: 0.02)
+    value_reg: float = 0.0  # weight of a loss pulling the value model toward the target's predictions (V3: 1)
+    critic: str = "mse"  # mse (DreamerV1) or twohot (DreamerV3: symlog two-hot bins, zero-initialised output)
+    act: str = "elu"  # hidden activation of actor and critic: elu (DreamerV1) or silu (DreamerV3)
+    norm: bool = False  # LayerNorm before each hidden activation (DreamerV3)
+
+    @property
+    def has_target(self) -> bool:
+        return bool(self.target_every or self.target_ema)
+
+    def validate(self) -> None:
+        choices = {"actor_dist": ACTION_DISTS, "critic": SCALAR_HEADS, "act": tuple(ACTIVATIONS)}
+        for key, valid in choices.items():
+            if getattr(self, key) not in valid:
+                raise UserError(f"agent.behavior.{key}={getattr(self, key)}: valid: {', '.join(valid)}")
+        for key in ("actor_grad_mix", "target_ema"):
+            if not 0 <= getattr(self, key) <= 1:
+                raise UserError(f"agent.behavior.{key}={getattr(self, key)}: must be in [0, 1]")
+        if self.target_every and self.target_ema:
+            raise UserError("agent.behavior: target_every and target_ema are two kinds of target; set one")
+        if self.value_reg and not self.has_target:
+            raise UserError("agent.behavior.value_reg needs a target critic (target_ema or target_every)")
+        if self.actor_dist == "bounded_normal" and not 0 < self.min_std < self.max_std:
+            raise UserError(f"agent.behavior: bounded_normal needs 0 < min_std < max_std "
+                            f"(got {self.min_std}, {self.max_std})")
+        if self.horizon < 2:
+            raise UserError(f"agent.behavior.horizon={self.horizon}: must be >= 2")
 
 
 def lambda_return(reward: torch.Tensor, value: torch.Tensor, bootstrap: torch.Tensor, gamma: float,
@@ -53,45 +91,31 @@ def lambda_return(reward: torch.Tensor, value: torch.Tensor, bootstrap: torch.Te
     return torch.stack(returns[::-1], 0)
 
 
-class TanhGaussian:
-    """tanh of a diagonal Gaussian: the action distribution of DreamerV1's actor."""
+class Imagined(NamedTuple):
+    """A batch of imagined trajectories: step t's action was taken in state t − 1 (the start for t = 0)
+    and led to ``feats[t]``."""
 
-    def __init__(self, mean: torch.Tensor, std: torch.Tensor):
-        self.mean, self.std = mean, std
-
-    def rsample(self) -> torch.Tensor:
-        return torch.tanh(self.mean + self.std * torch.randn_like(self.std))
-
-    def rsample_log_prob(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """A sample and its log-density, computed from the pre-tanh value (stable where tanh saturates)."""
-        eps = torch.randn_like(self.std)
-        u = self.mean + self.std * eps
-        normal = -0.5 * eps**2 - torch.log(self.std) - 0.5 * math.log(2 * math.pi)
-        log_det = 2 * (math.log(2) - u - F.softplus(-2 * u))  # log(1 - tanh(u)^2)
-        return torch.tanh(u), (normal - log_det).sum(-1)
-
-    def mode(self) -> torch.Tensor:
-        return torch.tanh(self.mean)
-
-    def log_prob(self, action: torch.Tensor) -> torch.Tensor:
-        """Change of variables: log N(atanh a; μ, σ) − log(1 − a²), summed over dimensions."""
-        action = action.clamp(-1 + 1e-6, 1 - 1e-6)
-        u = torch.atanh(action)
-        normal = -0.5 * ((u - self.mean) / self.std) ** 2 - torch.log(self.std) - 0.5 * math.log(2 * math.pi)
-        return (normal - torch.log1p(-action**2)).sum(-1)
+    feats: torch.Tensor  # (H, N, F)
+    log_prob: torch.Tensor  # (H, N) of each (detached) raw action: REINFORCE's term
+    entropy: torch.Tensor  # (H, N) of the action distribution in each state
+    saturation: torch.Tensor  # share of |mode| > 0.99: a collapsed actor
+    std: torch.Tensor  # mean std of the action distribution
 
 
 class Actor(nn.Module):
     def __init__(self, feat_dim: int, action_dim: int, cfg: BehaviorConfig):
         super().__init__()
         self.cfg = cfg
-        self.net = mlp(feat_dim, 2 * action_dim, cfg.layers, cfg.units)
+        self.net = mlp(feat_dim, 2 * action_dim, cfg.layers, cfg.units, cfg.act, cfg.norm)
         self._raw_init_std = math.log(math.exp(cfg.init_std) - 1)
 
-    def forward(self, feat: torch.Tensor) -> TanhGaussian:
+    def forward(self, feat: torch.Tensor) -> TanhGaussian | BoundedNormal:
         mean, std = self.net(feat).float().chunk(2, -1)
-        mean = self.cfg.mean_scale * torch.tanh(mean / self.cfg.mean_scale)
-        return TanhGaussian(mean, F.softplus(std + self._raw_init_std) + self.cfg.min_std)
+        cfg = self.cfg
+        if cfg.actor_dist == "bounded_normal":
+            return BoundedNormal(torch.tanh(mean), (cfg.max_std - cfg.min_std) * torch.sigmoid(std + 2) + cfg.min_std)
+        mean = cfg.mean_scale * torch.tanh(mean / cfg.mean_scale)
+        return TanhGaussian(mean, F.softplus(std + self._raw_init_std) + cfg.min_std)
 
 
 @contextlib.contextmanager
@@ -110,11 +134,15 @@ def frozen(*modules: nn.Module):
 class ActorCritic(nn.Module):
     def __init__(self, feat_dim: int, action_dim: int, cfg: BehaviorConfig, adam_eps: float = 1e-7):
         super().__init__()
+        cfg.validate()
         self.cfg = cfg
         self.actor = Actor(feat_dim, action_dim, cfg)
-        self.value = mlp(feat_dim, 1, cfg.layers, cfg.units)
-        if cfg.target_every:
+        self.head = ScalarHead(cfg.critic)
+        self.value = mlp(feat_dim, self.head.size, cfg.layers, cfg.units, cfg.act, cfg.norm,
+                         zero_out=cfg.critic == "twohot")
+        if cfg.has_target:
             self.target = copy.deepcopy(self.value).requires_grad_(False)
+        if cfg.target_every:
             self.register_buffer("updates", torch.zeros((), dtype=torch.long))
         if cfg.return_norm:
             self.register_buffer("return_scale", torch.ones(()))
@@ -125,9 +153,9 @@ class ActorCritic(nn.Module):
         """V(s) (of the slow target with ``target``) in fp32 even under bf16 autocast: bf16's 8-bit
         mantissa would round values that differ by less than ~0.4% (the candidates of value
         learning) to the same number."""
-        net = self.target if target and self.cfg.target_every else self.value
+        net = self.target if target and self.cfg.has_target else self.value
         with torch.autocast(feat.device.type, enabled=False):
-            return net(feat.float()).squeeze(-1)
+            return self.head.mean(net(feat.float()))
 
     @torch.no_grad()
     def update_return_scale(self, returns: torch.Tensor, decay: float = 0.99) -> torch.Tensor:
@@ -136,50 +164,75 @@ class ActorCritic(nn.Module):
         self.return_scale.mul_(decay).add_((1 - decay) * (hi - lo))
         return self.return_scale.clamp(min=1.0)
 
-    def imagine(self, start, dynamics) -> torch.Tensor:
-        """Features (horizon, N, F) of the states after each imagined action from ``start``."""
-        state, feats, self._entropy, saturated = start, [], [], []
+    def imagine(self, start, dynamics) -> Imagined:
+        """Trajectories of ``horizon`` actions from ``start``."""
+        state, feats, log_probs, entropies, saturated, stds = start, [], [], [], [], []
         for _ in range(self.cfg.horizon):
             dist = self.actor(dynamics.feature(state).detach())
-            action, log_prob = dist.rsample_log_prob()
+            action, raw = dist.rsample_raw()
+            log_probs.append(dist.log_prob_raw(raw.detach()))
+            entropies.append(dist.entropy(raw))
             saturated.append((dist.mode().detach().abs() > 0.99).float().mean())
-            self._entropy.append(-log_prob)  # a one-sample estimate of the entropy
+            stds.append(dist.std.detach().mean())
             state = dynamics.img_step(state, action)
             feats.append(dynamics.feature(state))
-        self._saturation = torch.stack(saturated).mean().item()  # share of |tanh(mean)| > 0.99: a collapsed actor
-        return torch.stack(feats, 0)
+        return Imagined(torch.stack(feats), torch.stack(log_probs), torch.stack(entropies),
+                        torch.stack(saturated).mean(), torch.stack(stds).mean())
+
+    @torch.no_grad()
+    def _follow_target(self) -> None:
+        """The target's step: a copy every ``target_every`` updates (before it) or an EMA (after it)."""
+        if self.cfg.target_ema:
+            for t, p in zip(self.target.parameters(), self.value.parameters(), strict=True):
+                t.lerp_(p, self.cfg.target_ema)
 
     def update(self, start, dynamics, reward_fn, frozen_modules: tuple[nn.Module, ...] = (),
                autocast=contextlib.nullcontext) -> dict[str, float]:
         """One actor and one value step on trajectories imagined from the (detached) ``start`` states."""
-        if self.cfg.target_every:
-            if self.updates % self.cfg.target_every == 0:
+        cfg = self.cfg
+        if cfg.target_every:
+            if self.updates % cfg.target_every == 0:
                 self.target.load_state_dict(self.value.state_dict())
             self.updates += 1
         with frozen(*frozen_modules), autocast():
-            feats = self.imagine(start, dynamics)
-            reward = reward_fn(feats)
-            value = self.state_value(feats, target=True)
-        returns = lambda_return(reward[:-1], value[:-1], value[-1], self.cfg.gamma, self.cfg.lam)
-        discount = self.cfg.gamma ** torch.arange(returns.shape[0], device=returns.device, dtype=returns.dtype)
-        scale = self.update_return_scale(returns) if self.cfg.return_norm else 1.0
-        actor_loss = -(discount[:, None] * returns).mean() / scale
-        if self.cfg.actor_entropy:
-            actor_loss = actor_loss - self.cfg.actor_entropy * torch.stack(self._entropy[:-1]).mean()
+            traj = self.imagine(start, dynamics)
+            reward = reward_fn(traj.feats)
+            value = self.state_value(traj.feats, target=True)
+        returns = lambda_return(reward[:-1], value[:-1], value[-1], cfg.gamma, cfg.lam)
+        discount = cfg.gamma ** torch.arange(returns.shape[0], device=returns.device, dtype=returns.dtype)[:, None]
+        scale = self.update_return_scale(returns) if cfg.return_norm else 1.0
+        actor_loss = torch.zeros((), device=returns.device)
+        if cfg.actor_grad_mix < 1:  # dynamics backprop: the returns' gradient through the model
+            actor_loss = actor_loss - (1 - cfg.actor_grad_mix) * (discount * returns).mean() / scale
+        if cfg.actor_grad_mix > 0:  # REINFORCE: log π(a_t | s_{t−1}) times the advantage over V(s_{t−1})
+            with torch.no_grad(), autocast():
+                before = torch.cat([dynamics.feature(start)[None], traj.feats[:-2]], 0)
+                advantage = (returns - self.state_value(before, target=True)) / scale
+            actor_loss = actor_loss - cfg.actor_grad_mix * (discount * traj.log_prob[:-1] * advantage).mean()
+        if cfg.actor_entropy:
+            actor_loss = actor_loss - cfg.actor_entropy * (discount * traj.entropy[:-1]).mean()
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
-        actor_norm = nn.utils.clip_grad_norm_(self.actor.parameters(), self.cfg.grad_clip)
+        actor_norm = nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.grad_clip)
         self.actor_opt.step()
 
-        with autocast():
-            value_pred = self.state_value(feats[:-1].detach())
-        value_loss = (discount[:, None] * 0.5 * (value_pred - returns.detach()) ** 2).mean()
+        feats = traj.feats[:-1].detach()
+        with autocast(), torch.autocast(feats.device.type, enabled=False):
+            out = self.value(feats.float())
+        value_loss = (discount * self.head.nll(out, returns.detach())).mean()
+        if cfg.value_reg:  # DreamerV3: stay near the target's predictions
+            value_loss = value_loss + cfg.value_reg * (discount * self.head.nll(out, value[:-1].detach())).mean()
         self.value_opt.zero_grad(set_to_none=True)
         value_loss.backward()
-        value_norm = nn.utils.clip_grad_norm_(self.value.parameters(), self.cfg.grad_clip)
+        value_norm = nn.utils.clip_grad_norm_(self.value.parameters(), cfg.grad_clip)
         self.value_opt.step()
+        self._follow_target()
+        # No discounted sum of imagined rewards exceeds max(r) / (1 − γ): a value above it is extrapolation.
+        bound = reward.detach().max().clamp(min=0) / (1 - cfg.gamma)
         return {"behavior/actor_loss": actor_loss.item(), "behavior/value_loss": value_loss.item(),
                 "behavior/imagined_reward": reward.mean().item(), "behavior/value": value.mean().item(),
+                "behavior/value_max": value.max().item(), "behavior/value_bound": bound.item(),
                 "behavior/actor_grad_norm": actor_norm.item(), "behavior/value_grad_norm": value_norm.item(),
-                "behavior/action_saturation": self._saturation} | (
-                    {"behavior/return_scale": float(scale)} if self.cfg.return_norm else {})
+                "behavior/action_saturation": traj.saturation.item(), "behavior/actor_std": traj.std.item(),
+                "behavior/entropy": traj.entropy.mean().item()} | (
+                    {"behavior/return_scale": float(scale)} if cfg.return_norm else {})

@@ -30,6 +30,8 @@ class AgentConfig:
 
     def validate(self) -> None:
         check_precision(self.precision, "agent.precision")
+        self.model.validate()
+        self.behavior.validate()
         self.viewpoint.validate()
         resolve_device(self.device, "agent.device")
 

@@ -19,13 +19,23 @@ def pose_features(c2w: torch.Tensor) -> torch.Tensor:
     return c2w[..., :3, :4].flatten(-2)
 
 
-def mlp(inp: int, out: int, layers: int, units: int) -> nn.Sequential:
-    """``layers`` hidden layers of ``units`` ELUs, then a linear output."""
+ACTIVATIONS = {"elu": nn.ELU, "silu": nn.SiLU}
+
+
+def mlp(inp: int, out: int, layers: int, units: int, act: str = "elu", norm: bool = False,
+        zero_out: bool = False) -> nn.Sequential:
+    """``layers`` hidden layers of ``units`` (DreamerV1: ELU; DreamerV3: LayerNorm then SiLU), then a
+    linear output, zero at initialisation with ``zero_out`` (DreamerV3's reward and value heads: the
+    first predictions are 0, not noise the actor could climb)."""
     mods: list[nn.Module] = []
     for _ in range(layers):
-        mods += [nn.Linear(inp, units), nn.ELU()]
+        mods += [nn.Linear(inp, units), *([nn.LayerNorm(units)] if norm else []), ACTIVATIONS[act]()]
         inp = units
-    return nn.Sequential(*mods, nn.Linear(inp, out))
+    head = nn.Linear(inp, out)
+    if zero_out:
+        nn.init.zeros_(head.weight)
+        nn.init.zeros_(head.bias)
+    return nn.Sequential(*mods, head)
 
 
 def preprocess(images: torch.Tensor) -> torch.Tensor:

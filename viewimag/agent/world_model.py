@@ -8,8 +8,10 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from viewimag.agent.distributions import SCALAR_HEADS, ScalarHead
 from viewimag.agent.networks import MultiViewEncoder, ViewDecoder, mlp, pose_features, preprocess
 from viewimag.agent.rssm import RSSM, State, feature, kl_loss
+from viewimag.errors import UserError
 
 
 @dataclass
@@ -26,22 +28,30 @@ class WorldModelConfig:
     kl_scale: float = 1.0
     lr: float = 6e-4
     grad_clip: float = 100.0
+    reward_head: str = "mse"  # mse (DreamerV1) or twohot (DreamerV3: symlog two-hot bins, zero-initialised output)
+
+    def validate(self) -> None:
+        if self.reward_head not in SCALAR_HEADS:
+            raise UserError(f"agent.model.reward_head={self.reward_head}: valid: {', '.join(SCALAR_HEADS)}")
 
 
 class WorldModel(nn.Module):
     def __init__(self, views: int, action_dim: int, cfg: WorldModelConfig):
         super().__init__()
+        cfg.validate()
         self.cfg = cfg
         self.encoder = MultiViewEncoder(views, cfg.cnn_depth)
         self.rssm = RSSM(self.encoder.out_dim, action_dim, cfg.deter, cfg.stoch, cfg.hidden, cfg.min_std)
         self.decoder = ViewDecoder(self.rssm.feat_dim, cfg.cnn_depth)
-        self.reward = mlp(self.rssm.feat_dim, 1, cfg.reward_layers, cfg.reward_units)
+        self.reward_head = ScalarHead(cfg.reward_head)
+        self.reward = mlp(self.rssm.feat_dim, self.reward_head.size, cfg.reward_layers, cfg.reward_units,
+                          zero_out=cfg.reward_head == "twohot")
 
     def embed(self, images: torch.Tensor, c2w: torch.Tensor) -> torch.Tensor:
         return self.encoder(images, pose_features(c2w))
 
     def predict_reward(self, feat: torch.Tensor) -> torch.Tensor:
-        return self.reward(feat).squeeze(-1).float()
+        return self.reward_head.mean(self.reward(feat))
 
     def decode(self, feat: torch.Tensor, c2w: torch.Tensor) -> torch.Tensor:
         """Mean images (..., V, 3, H, W) in [-0.5, 0.5] for the views with poses c2w (..., V, 4, 4)."""
@@ -53,9 +63,9 @@ class WorldModel(nn.Module):
         embed = self.embed(batch["images"], batch["c2w"])
         post, prior = self.rssm.observe(embed, batch["action"])
         feat = feature(post)
-        # Unit-variance Gaussian log-likelihoods, up to constants: sums of squared errors.
+        # The image's unit-variance Gaussian log-likelihood, up to constants: a sum of squared errors.
         image_loss = 0.5 * ((self.decode(feat, batch["c2w"]) - preprocess(batch["images"])) ** 2).sum((-4, -3, -2, -1))
-        reward_loss = 0.5 * (self.predict_reward(feat) - batch["reward"]) ** 2
+        reward_loss = self.reward_head.nll(self.reward(feat), batch["reward"])
         kl_term, kl = kl_loss(post, prior, self.cfg.free_nats, self.cfg.kl_balance)
         loss = self.cfg.kl_scale * kl_term + image_loss.mean() + reward_loss.mean()
         metrics = {"model/loss": loss.item(), "model/image_loss": image_loss.mean().item(),

@@ -35,6 +35,9 @@ CPU_GRID_OVERRIDES = [f"{k}={v}" for k, v in FIG1_CPU_BUDGET.items()]
 GRID_OVERRIDES = {name: CPU_GRID_OVERRIDES for name in ("fig1-middle-cpu", "fig1-right-cpu", "fig1-door-cpu")}
 # Issue 7's CPU-scale protocol (vi-learn-22 with the oracle; the NeRF run adds
 # synthesis.name=nerf synthesis.checkpoint=PATH as grid overrides in a grid file).
+# The single-view agents learning at a CPU budget: 30,000 env steps, 8 test episodes per point.
+GRIDS["learn-cpu"] = ["lift-single-front-cpu", "door-single-front-cpu"]
+GRID_OVERRIDES["learn-cpu"] = ["steps=30000", "test_episodes=8"]
 GRIDS["cpu-occluded"] = [f"liftoccluded-{p}-cpu" for p in
                          ("single-front", "multi-front-best", "vi-random-22", "vi-learn-22")]
 

@@ -109,8 +109,14 @@ CPU_CHANGES = {
     "prefill": 10_000, "prefill_policy": "mixed",  # scripted-expert episodes with noise and random actions
     "model_warmup": 1000,  # world-model-only updates before behaviour learning
     "agent.model.free_nats": 1.0, "agent.model.kl_balance": 0.8,  # DreamerV2's KL: the prior learns
-    "agent.behavior.target_every": 100,  # DreamerV2's slow target critic
     "agent.behavior.return_norm": True, "agent.behavior.actor_entropy": 3e-4,  # DreamerV3's actor objective
+    # DreamerV3's behaviour learning against collapse (docs/agent.md): a bounded-std Normal on a tanh
+    # mean, symlog two-hot reward and critic heads zero at initialisation, an EMA critic as target and
+    # regulariser, LayerNorm and SiLU in actor and critic
+    "agent.behavior.actor_dist": "bounded_normal", "agent.behavior.min_std": 0.1, "agent.behavior.max_std": 1.0,
+    "agent.behavior.critic": "twohot", "agent.model.reward_head": "twohot",
+    "agent.behavior.target_ema": 0.02, "agent.behavior.value_reg": 1.0,
+    "agent.behavior.norm": True, "agent.behavior.act": "silu",
 }
 # Lift's CPU presets also control the hand's position only (4 actions, no rotation; the Lift expert
 # works so) in episodes of 200 control steps. Door keeps OSC_POSE: turning the lever needs rotation.
