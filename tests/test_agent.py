@@ -7,9 +7,9 @@ import pytest
 import torch
 
 from viewimag.agent.actor_critic import ActorCritic, BehaviorConfig, lambda_return
-from viewimag.agent.distributions import TanhGaussian
+from viewimag.agent.distributions import BoundedNormal, ScalarHead, TanhGaussian, symexp, symlog, twohot
 from viewimag.agent.networks import MultiViewEncoder, ViewDecoder, pose_features
-from viewimag.agent.rssm import State, gaussian_kl, kl_loss
+from viewimag.agent.rssm import State, feature, gaussian_kl, kl_loss
 from viewimag.agent.world_model import WorldModel, WorldModelConfig
 from viewimag.run.replay import EpisodeReplay
 
@@ -158,7 +158,12 @@ def _rollout_return(policy, s, steps=15, gamma=0.99):
     return total
 
 
-@pytest.mark.parametrize("options", [{}, {"return_norm": True}, {"target_every": 10}])
+HARDENED = {"actor_dist": "bounded_normal", "min_std": 0.1, "critic": "twohot", "target_ema": 0.02,
+            "value_reg": 1.0, "norm": True, "act": "silu", "return_norm": True, "actor_entropy": 3e-4}
+
+
+@pytest.mark.parametrize("options", [{}, {"return_norm": True}, {"target_every": 10}, HARDENED,
+                                     HARDENED | {"actor_grad_mix": 0.3}])
 def test_behavior_learner_solves_a_latent_problem_with_known_optimum(options):
     torch.manual_seed(0)
     cfg = BehaviorConfig(horizon=15, layers=2, units=64, actor_lr=1e-3, value_lr=1e-3, **options)
@@ -174,7 +179,7 @@ def test_behavior_learner_solves_a_latent_problem_with_known_optimum(options):
         idle = _rollout_return(torch.zeros_like, s).mean()
     # returns are negative costs: the learned policy removes ≥ 95 % of the gap from doing nothing
     assert (learned - idle) > 0.95 * (optimal - idle), (learned, optimal, idle)
-    if "return_norm" in options:
+    if options == {"return_norm": True}:
         assert metrics["behavior/return_scale"] > 1.0
         # the optimum saturates far from the origin and not near it: the saturation metric sees both
         assert 0.0 < metrics["behavior/action_saturation"] < 1.0
@@ -251,3 +256,123 @@ def test_model_warmup_updates_train_the_world_model_only():
     assert changed == {"wm"} and "behavior/actor_loss" not in metrics
     agent.update(batch)
     assert not torch.equal(agent.ac.actor.net[0].weight, before["ac.actor.net.0.weight"])
+
+
+def test_symlog_inverts_and_twohot_round_trips_with_the_expectation_by_hand():
+    x = torch.tensor([-1e4, -3.3, -1e-3, 0.0, 0.7, 55.0, 1e5], dtype=torch.float64)
+    assert torch.allclose(symexp(symlog(x)), x, rtol=1e-12)
+    assert symlog(torch.tensor(math.e - 1)).item() == pytest.approx(1.0)  # log(1 + (e − 1)) = 1
+    bins = torch.tensor([-2.0, 0.0, 1.0, 4.0])
+    # 0.25 lies between bins 0 and 1 (width 1): weight 0.75 on 0, 0.25 on 1
+    assert torch.allclose(twohot(torch.tensor([0.25]), bins), torch.tensor([[0.0, 0.75, 0.25, 0.0]]))
+    # 2.5 between 1 and 4 (width 3): 0.5 each; outside the range: all on the nearest end bin
+    assert torch.allclose(twohot(torch.tensor([2.5, -9.0, 9.0, 4.0]), bins), torch.tensor(
+        [[0, 0, 0.5, 0.5], [1.0, 0, 0, 0], [0, 0, 0, 1.0], [0, 0, 0, 1.0]]))
+    y = torch.empty(1000, dtype=torch.float64).uniform_(-2, 4)
+    assert torch.allclose((twohot(y, bins.double()) * bins.double()).sum(-1), y)  # E over the bins is y
+    head = ScalarHead("twohot", bins=5, limit=2.0)  # bins at −2, −1, 0, 1, 2 in symlog space
+    logits = torch.log(torch.tensor([[0.1, 0.2, 0.3, 0.3, 0.1]]))
+    expected = symexp(torch.tensor(-0.2 - 0.2 + 0.3 + 0.2))  # Σ p·b = 0.1, mapped back
+    assert head.mean(logits).item() == pytest.approx(expected.item(), rel=1e-6)
+    target = symexp(torch.tensor([0.5]))  # two-hot 0.5 / 0.5 on bins 0 and 1: CE = −0.5 (log .3 + log .3)
+    assert head.nll(logits, target).item() == pytest.approx(-math.log(0.3), rel=1e-5)
+
+
+def test_bounded_normal_density_entropy_and_bounds_match_torch_distributions():
+    g = torch.Generator().manual_seed(0)
+    actor = ActorCritic(3, 2, BehaviorConfig(layers=1, units=8, actor_dist="bounded_normal", min_std=0.1,
+                                             max_std=1.0)).actor
+    with torch.no_grad():
+        actor.net[-1].bias.copy_(torch.tensor([40.0, -40.0, 40.0, -40.0]))  # saturate mean and std both ways
+    dist = actor(torch.randn(64, 3, generator=g))
+    assert torch.allclose(dist.mean, torch.tensor([1.0, -1.0])) and dist.mean.abs().max() <= 1
+    assert torch.allclose(dist.std, torch.tensor([1.0, 0.1]))  # std never leaves [min_std, max_std]
+    mean, std = torch.randn(50, 2, generator=g).tanh(), torch.rand(50, 2, generator=g) + 0.1
+    ref = torch.distributions.Normal(mean, std)
+    ours = BoundedNormal(mean, std)
+    action, raw = ours.rsample_raw()
+    assert torch.allclose(ours.log_prob_raw(raw), ref.log_prob(raw).sum(-1), atol=1e-5)
+    assert torch.allclose(ours.entropy(), ref.entropy().sum(-1), atol=1e-5)
+    assert torch.equal(action, raw.clamp(-1, 1)) and ours.mode() is mean
+
+
+def test_ema_target_follows_the_value_model_by_hand():
+    torch.manual_seed(0)
+    cfg = BehaviorConfig(horizon=3, layers=1, units=8, value_lr=1e-2, target_ema=0.25, value_reg=1.0)
+    ac = ActorCritic(1, 1, cfg)
+    world, reward = LineWorld(), lambda f: -(f[..., 0] ** 2)
+    expected = [p.clone() for p in ac.target.parameters()]
+    assert all(torch.equal(t, v) for t, v in zip(expected, ac.value.parameters(), strict=True))
+    for _ in range(3):
+        ac.update(torch.empty(16, 1).uniform_(-2, 2), world, reward)
+        expected = [0.75 * e + 0.25 * v for e, v in zip(expected, ac.value.parameters(), strict=True)]
+    assert all(torch.allclose(t, e, atol=1e-6) for t, e in zip(ac.target.parameters(), expected, strict=True))
+    assert not any(torch.equal(t, v) for t, v in zip(ac.target.parameters(), ac.value.parameters(), strict=True))
+
+
+def test_reinforce_term_is_the_likelihood_ratio_gradient():
+    """With actor_grad_mix=1 the actor's gradient is E[∇ log π(a) · A]: on a one-step problem whose
+    reward does not depend on the model's gradient path, it must match the hand-built estimator."""
+    torch.manual_seed(0)
+    cfg = BehaviorConfig(horizon=2, layers=1, units=4, actor_dist="bounded_normal", min_std=0.1,
+                         actor_grad_mix=1.0, lam=1.0, gamma=0.5)
+    ac = ActorCritic(1, 1, cfg)
+
+    class Detached(LineWorld):  # the state moves, but no gradient reaches the action through it
+        def img_step(self, state, action):
+            return state + 0.5 * action.detach()
+
+    start = torch.empty(256, 1).uniform_(-1, 1)
+    torch.manual_seed(1)
+    ac.update(start, Detached(), lambda f: -(f[..., 0] ** 2))
+    got = [p.grad.clone() for p in ac.actor.parameters()]
+    torch.manual_seed(0)
+    ref = ActorCritic(1, 1, cfg)  # the same initial weights, the same noise
+    torch.manual_seed(1)
+    dist = ref.actor(start)
+    _, raw = dist.rsample_raw()
+    s1 = start + 0.5 * raw.clamp(-1, 1)
+    dist.log_prob_raw(raw.detach())  # consumes no randomness; the second action's draw follows
+    raw2 = ref.actor(s1).rsample_raw()[1]
+    s2 = s1 + 0.5 * raw2.clamp(-1, 1)
+    with torch.no_grad():  # horizon 2, λ = 1: R_0 = r(s1) + γ V(s2); advantage over V(start)
+        returns = -(s1[:, 0] ** 2) + 0.5 * ref.state_value(s2)
+        advantage = returns - ref.state_value(start)
+    loss = -(dist.log_prob_raw(raw.detach()) * advantage).mean()
+    ref.actor_opt.zero_grad()
+    loss.backward()
+    for g_ours, p in zip(got, ref.actor.parameters(), strict=True):
+        assert torch.allclose(g_ours, p.grad, atol=1e-6)
+
+
+def test_world_model_with_proprioception_embeds_and_reconstructs_it():
+    """The proprioception reaches the embedding and its reconstruction term is 0.5 Σ (dec(feat) − symlog p)²;
+    on a problem where the reward is a hidden joint angle that the images do not show, only the model
+    that takes the proprioception predicts the reward."""
+    torch.manual_seed(0)
+    cfg = WorldModelConfig(cnn_depth=4, deter=32, stoch=4, hidden=32, reward_units=32, free_nats=1.0)
+    batch = _moving_square_sequences()
+    angle = torch.rand(4, 10, generator=torch.Generator().manual_seed(1)) * 4 - 2  # not in the images
+    batch |= {"proprio": torch.stack([angle, torch.zeros_like(angle)], -1), "reward": angle}
+    wm = WorldModel(views=1, action_dim=2, cfg=cfg, proprio_dim=2)
+    with pytest.raises(ValueError, match="proprioception"):
+        wm.embed(batch["images"], batch["c2w"])
+    e = wm.embed(batch["images"], batch["c2w"], batch["proprio"])
+    assert not torch.allclose(e, wm.embed(batch["images"], batch["c2w"], batch["proprio"] + 1))
+    torch.manual_seed(2)
+    loss, post, m = wm.loss(batch)
+    by_hand = 0.5 * ((wm.proprio_decoder(feature(post)) - symlog(batch["proprio"])) ** 2).sum(-1).mean()
+    assert m["model/proprio_loss"] == pytest.approx(by_hand.item(), rel=1e-5)
+    losses = {}
+    for proprio_dim in (0, 2):
+        torch.manual_seed(0)
+        model = WorldModel(views=1, action_dim=2, cfg=cfg, proprio_dim=proprio_dim)
+        opt = torch.optim.Adam(model.parameters(), 3e-3)
+        inputs = batch if proprio_dim else {k: v for k, v in batch.items() if k != "proprio"}
+        for _ in range(150):
+            loss, _, m = model.loss(inputs)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        losses[proprio_dim] = m["model/reward_loss"]
+    assert losses[2] < 0.3 * losses[0], losses  # a constant prediction scores 0.5 Var = 0.67

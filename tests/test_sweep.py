@@ -143,3 +143,14 @@ def test_paper_grid_budget_from_an_update_rate():
     assert b["update_h"] == pytest.approx(100_000 * 6.0 / 3600)
     assert b["acting_h"] == pytest.approx(1e6 / 50 / 3600)
     assert b["grid_days"] == pytest.approx(18 * (100_000 * 6.0 + 1e6 / 50) / 86400)
+
+
+def test_cpu_run_projection_from_an_update_rate():
+    from viewimag.benchmarks.agent import cpu_run_projection
+
+    # 30,000 steps, 10,000 of them prefill: 1,000 warm-up + 100 first + 20 x 100 updates; 7 tests of 8
+    # episodes of 200 control steps on top of the 30,000 acting steps
+    p = cpu_run_projection(1.0, 40.0)
+    assert (p["steps"], p["updates"]) == (30_000, 3_100)
+    assert p["update_min"] == pytest.approx(3_100 / 60)
+    assert p["acting_min"] == pytest.approx((30_000 + 7 * 8 * 200) / 40 / 60)

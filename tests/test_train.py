@@ -169,3 +169,21 @@ def test_a_run_resumes_when_its_config_lacks_keys_added_since_at_their_defaults(
     cfg.agent.viewpoint.mode = "random"
     with pytest.raises(UserError, match="agent.viewpoint.mode"):
         check_resumable(tmp_path, cfg)
+
+
+def test_training_warns_when_the_critic_exceeds_the_imagined_reward_bound():
+    from viewimag.run.train import Counters, Run
+
+    class Logger:
+        def scalars(self, step, values):
+            self.values = values
+
+    lines = []
+    run = Run.__new__(Run)  # the training phase alone, with updates that report given metrics
+    run.counters, run.logger, run.log = Counters(), Logger(), lines.append
+    for value_max, warned in ((50.0, False), (120.0, True)):
+        lines.clear()
+        run.update = lambda behavior, v=value_max: {"behavior/value_max": v, "behavior/value_bound": 78.0}
+        run.train_phase(4)
+        assert any("exceeds 78.0" in line for line in lines) == warned, lines
+        assert run.logger.values["behavior/value_max"] == value_max and run.logger.values["train/updates"] > 0

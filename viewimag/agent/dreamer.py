@@ -27,6 +27,9 @@ class AgentConfig:
     precision: str = "fp32"  # fp32, bf16 (autocast; CPUs with AMX and CUDA GPUs gain from it) or auto (bf16 there)
     adam_eps: float = 1e-7
     device: str = "auto"  # auto (CUDA when present), cpu, cuda, cuda:1 ...
+    # The robot's proprioception (robosuite's robot0_proprio-state) as an input beside the views, predicted
+    # by the world model. Off in the presets that compare views: the paper's agents see pixels only.
+    proprio: bool = False
 
     def validate(self) -> None:
         check_precision(self.precision, "agent.precision")
@@ -44,14 +47,17 @@ class Carry(NamedTuple):
 
 
 class Dreamer(nn.Module):
-    def __init__(self, views: int, action_dim: int, cfg: AgentConfig, candidates: int = 0):
-        """``views`` per step the encoder takes; ``candidates``: N of the viewpoint policy (vi-learn)."""
+    def __init__(self, views: int, action_dim: int, cfg: AgentConfig, candidates: int = 0, proprio_dim: int = 0):
+        """``views`` per step the encoder takes; ``candidates``: N of the viewpoint policy (vi-learn);
+        ``proprio_dim``: size of the proprioception with ``cfg.proprio``."""
         super().__init__()
         cfg.validate()
+        if cfg.proprio and not proprio_dim:
+            raise ValueError("agent.proprio needs the proprioception's size (proprio_dim)")
         self.cfg, self.action_dim = cfg, action_dim
         self.device = resolve_device(cfg.device, "agent.device")
         self.precision = resolve_precision(cfg.precision, self.device, "agent.precision")
-        self.wm = WorldModel(views, action_dim, cfg.model)
+        self.wm = WorldModel(views, action_dim, cfg.model, proprio_dim if cfg.proprio else 0)
         self.ac = ActorCritic(self.wm.rssm.feat_dim, action_dim, cfg.behavior, cfg.adam_eps)
         self.model_opt = torch.optim.Adam(self.wm.parameters(), cfg.model.lr, eps=cfg.adam_eps)
         self.viewpoint = None
@@ -94,13 +100,20 @@ class Dreamer(nn.Module):
     def initial(self, batch: int = 1) -> Carry:
         return Carry(self.wm.rssm.initial(batch, self.device), torch.zeros(batch, self.action_dim, device=self.device))
 
+    @property
+    def batch_keys(self) -> tuple[str, ...]:
+        """The arrays of replayed steps an update reads."""
+        return ("images", "c2w", "action", "reward") + (("proprio",) if self.cfg.proprio else ())
+
     @torch.no_grad()
     def act(self, images: torch.Tensor, c2w: torch.Tensor, carry: Carry, explore: bool,
-            prior: State | None = None) -> tuple[torch.Tensor, Carry]:
-        """Actions (N, A) in [-1, 1] for observations (N, V, H, W, 3) uint8 seen from c2w (N, V, 4, 4);
-        ``prior``: this step's prior when it was computed already (by the viewpoint choice)."""
+            prior: State | None = None, proprio: torch.Tensor | None = None) -> tuple[torch.Tensor, Carry]:
+        """Actions (N, A) in [-1, 1] for observations (N, V, H, W, 3) uint8 seen from c2w (N, V, 4, 4)
+        (and proprioception (N, P) with ``cfg.proprio``); ``prior``: this step's prior when it was
+        computed already (by the viewpoint choice)."""
         with self.autocast():
-            embed = self.wm.embed(images.to(self.device), c2w.to(self.device).float())
+            embed = self.wm.embed(images.to(self.device), c2w.to(self.device).float(),
+                                  None if proprio is None else proprio.to(self.device))
             return self.act_posterior(self.prior(carry) if prior is None else prior, embed, explore)
 
     @torch.no_grad()
@@ -127,8 +140,9 @@ class Dreamer(nn.Module):
         """The priors (S, ·) of the given steps (>= 1) of a recorded episode, re-filtered by the
         world model: the state of each step before its observation is seen."""
         with self.autocast():
-            batch = self.to_device({k: episode[k][None] for k in ("images", "c2w", "action")})
-            post, _ = self.wm.rssm.observe(self.wm.embed(batch["images"], batch["c2w"]), batch["action"])
+            batch = self.to_device({k: episode[k][None] for k in self.batch_keys if k != "reward"})
+            embed = self.wm.embed(batch["images"], batch["c2w"], batch.get("proprio"))
+            post, _ = self.wm.rssm.observe(embed, batch["action"])
             t = torch.tensor(steps, device=self.device)
             prev = post.map(lambda x: x[0, t - 1])
             return self.wm.rssm.img_step(prev, batch["action"][0, t])
@@ -138,7 +152,9 @@ class Dreamer(nn.Module):
         """True and predicted images (B, T, V, H, W, 3) uint8: filtered for ``context`` steps, then
         imagined open loop from the recorded actions."""
         with self.autocast():
-            embed = self.wm.embed(batch["images"][:, :context], batch["c2w"][:, :context])
+            proprio = batch.get("proprio")
+            embed = self.wm.embed(batch["images"][:, :context], batch["c2w"][:, :context],
+                                  None if proprio is None else proprio[:, :context])
             post, _ = self.wm.rssm.observe(embed, batch["action"][:, :context])
             last = post.map(lambda x: x[:, -1])
             prior = self.wm.rssm.imagine(batch["action"][:, context:], last)

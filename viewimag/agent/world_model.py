@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from viewimag.agent.distributions import SCALAR_HEADS, ScalarHead
+from viewimag.agent.distributions import SCALAR_HEADS, ScalarHead, symlog
 from viewimag.agent.networks import MultiViewEncoder, ViewDecoder, mlp, pose_features, preprocess
 from viewimag.agent.rssm import RSSM, State, feature, kl_loss
 from viewimag.errors import UserError
@@ -35,20 +35,37 @@ class WorldModelConfig:
             raise UserError(f"agent.model.reward_head={self.reward_head}: valid: {', '.join(SCALAR_HEADS)}")
 
 
+PROPRIO_LAYERS, PROPRIO_UNITS = 2, 200  # the proprioception's encoder and decoder MLPs
+
+
 class WorldModel(nn.Module):
-    def __init__(self, views: int, action_dim: int, cfg: WorldModelConfig):
+    def __init__(self, views: int, action_dim: int, cfg: WorldModelConfig, proprio_dim: int = 0):
+        """``proprio_dim`` > 0: the robot's proprioception (P,) is embedded beside the views and
+        reconstructed from the latent state, in symlog space (DreamerV3's vector inputs)."""
         super().__init__()
         cfg.validate()
-        self.cfg = cfg
+        self.cfg, self.proprio_dim = cfg, proprio_dim
         self.encoder = MultiViewEncoder(views, cfg.cnn_depth)
-        self.rssm = RSSM(self.encoder.out_dim, action_dim, cfg.deter, cfg.stoch, cfg.hidden, cfg.min_std)
+        embed_dim = self.encoder.out_dim
+        if proprio_dim:
+            self.proprio_encoder = mlp(proprio_dim, PROPRIO_UNITS, PROPRIO_LAYERS - 1, PROPRIO_UNITS)
+            embed_dim += PROPRIO_UNITS
+        self.rssm = RSSM(embed_dim, action_dim, cfg.deter, cfg.stoch, cfg.hidden, cfg.min_std)
+        if proprio_dim:
+            self.proprio_decoder = mlp(self.rssm.feat_dim, proprio_dim, PROPRIO_LAYERS, PROPRIO_UNITS)
         self.decoder = ViewDecoder(self.rssm.feat_dim, cfg.cnn_depth)
         self.reward_head = ScalarHead(cfg.reward_head)
         self.reward = mlp(self.rssm.feat_dim, self.reward_head.size, cfg.reward_layers, cfg.reward_units,
                           zero_out=cfg.reward_head == "twohot")
 
-    def embed(self, images: torch.Tensor, c2w: torch.Tensor) -> torch.Tensor:
-        return self.encoder(images, pose_features(c2w))
+    def embed(self, images: torch.Tensor, c2w: torch.Tensor, proprio: torch.Tensor | None = None) -> torch.Tensor:
+        """The embedding of a step's observation: its views and, for a model that takes it, the proprioception."""
+        embed = self.encoder(images, pose_features(c2w))
+        if not self.proprio_dim:
+            return embed
+        if proprio is None:
+            raise ValueError("this world model takes the proprioception (agent.proprio=true): pass it")
+        return torch.cat([embed, self.proprio_encoder(symlog(proprio.float())).to(embed.dtype)], -1)
 
     def predict_reward(self, feat: torch.Tensor) -> torch.Tensor:
         return self.reward_head.mean(self.reward(feat))
@@ -59,8 +76,9 @@ class WorldModel(nn.Module):
 
     def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, State, dict[str, float]]:
         """ELBO loss of a batch of sequences: images (B, T, V, H, W, 3), c2w (B, T, V, 4, 4),
-        action (B, T, A) (the action that led to each step), reward (B, T)."""
-        embed = self.embed(batch["images"], batch["c2w"])
+        action (B, T, A) (the action that led to each step), reward (B, T) and, for a model that takes it,
+        proprio (B, T, P)."""
+        embed = self.embed(batch["images"], batch["c2w"], batch.get("proprio"))
         post, prior = self.rssm.observe(embed, batch["action"])
         feat = feature(post)
         # The image's unit-variance Gaussian log-likelihood, up to constants: a sum of squared errors.
@@ -68,6 +86,11 @@ class WorldModel(nn.Module):
         reward_loss = self.reward_head.nll(self.reward(feat), batch["reward"])
         kl_term, kl = kl_loss(post, prior, self.cfg.free_nats, self.cfg.kl_balance)
         loss = self.cfg.kl_scale * kl_term + image_loss.mean() + reward_loss.mean()
-        metrics = {"model/loss": loss.item(), "model/image_loss": image_loss.mean().item(),
-                   "model/reward_loss": reward_loss.mean().item(), "model/kl": kl.item()}
+        metrics = {"model/image_loss": image_loss.mean().item(), "model/reward_loss": reward_loss.mean().item(),
+                   "model/kl": kl.item()}
+        if self.proprio_dim:
+            proprio_loss = 0.5 * ((self.proprio_decoder(feat).float() - symlog(batch["proprio"].float())) ** 2).sum(-1)
+            loss = loss + proprio_loss.mean()
+            metrics["model/proprio_loss"] = proprio_loss.mean().item()
+        metrics["model/loss"] = loss.item()
         return loss, post, metrics

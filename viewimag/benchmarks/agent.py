@@ -11,8 +11,10 @@ import numpy as np
 import torch
 
 from viewimag.agent.dreamer import Dreamer
+from viewimag.config import apply_overrides
+from viewimag.device import resolve_precision
 from viewimag.envs.tasks import ViewEnv
-from viewimag.run.sweep import GRIDS
+from viewimag.run.sweep import GRID_OVERRIDES, GRIDS
 from viewimag.run.train import preset
 
 
@@ -53,7 +55,10 @@ def acting_rate(steps: int) -> tuple[float, float]:
                 obs, _ = env.reset(seed=block)
                 carry = agent.initial()
                 t0 = time.perf_counter()
-                for _ in range(steps):
+                for step in range(steps):
+                    if step and step % env.max_steps == 0:  # a new episode past the horizon
+                        obs, _ = env.reset(seed=block)
+                        carry = agent.initial()
                     if mode == "agent":
                         a, carry = agent.act(torch.from_numpy(obs["images"][None]), c2w, carry, explore=True)
                         action = a[0].float().cpu().numpy()
@@ -79,6 +84,16 @@ def paper_grid_budget(seconds_per_update: float, env_steps_per_s: float, seeds: 
             "grid_days": runs * (update_h + acting_h) / 24}
 
 
+def cpu_run_projection(seconds_per_update: float, env_steps_per_s: float) -> dict[str, float]:
+    """Minutes of one run of grid learn-cpu's Lift preset at these rates: its updates (warm-up, the first
+    training call, then ``train_steps`` per ``train_every``) and its acting, test episodes included."""
+    cfg = apply_overrides(preset(GRIDS["learn-cpu"][0]), GRID_OVERRIDES["learn-cpu"])
+    updates = cfg.model_warmup + cfg.train_steps + (cfg.steps - cfg.prefill) // cfg.train_every * cfg.train_steps
+    tested = (cfg.steps // cfg.test_every + 1) * cfg.test_episodes * cfg.env.horizon
+    return {"steps": cfg.steps, "updates": updates, "update_min": updates * seconds_per_update / 60,
+            "acting_min": (cfg.steps + tested) / env_steps_per_s / 60}
+
+
 def main(args: argparse.Namespace) -> None:
     rows = []
     for name, updates in (("lift-single-front", args.paper_updates), ("lift-single-front-cpu", args.updates)):
@@ -97,6 +112,12 @@ def main(args: argparse.Namespace) -> None:
     agent_rate, random_rate = acting_rate(args.steps)
     print(f"\nActing (Lift, front 64x64, CPU-size actor, exploring): {agent_rate:.1f} env steps/s; random actions "
           f"{random_rate:.1f} env steps/s; the actor costs {random_rate / agent_rate - 1:+.0%} time")
+    used = resolve_precision("auto", torch.device("cpu"))  # what the -cpu presets' precision=auto picks here
+    cpu_update = next(r["total"] for n, p, r in rows if n == "lift-single-front-cpu" and p == used)
+    p = cpu_run_projection(cpu_update, agent_rate)
+    print(f"\nA {p['steps']:,}-step run of grid learn-cpu on this machine ({used}): {p['updates']:,} updates x "
+          f"{cpu_update:.3f} s = {p['update_min']:.0f} min and {p['acting_min']:.0f} min of acting, "
+          f"{p['update_min'] + p['acting_min']:.0f} min")
     fastest = min(r["total"] for n, _, r in rows if n == "lift-single-front")
     b = paper_grid_budget(fastest, agent_rate)
     print(f"\nPaper-size budget on this device: {b['updates']:,} updates x {fastest:.3f} s = {b['update_h']:.1f} h and "

@@ -4,8 +4,9 @@ mix of the two whose episodes cover the whole task as well as the states around 
 
 Every policy is built per episode as ``make_policy(name, env, rng, noise)`` and called on the
 environment's observation; experts read the task state from ``env.task_obs()``. Actions are
-OSC_POSE deltas in [-1, 1]: (dx, dy, dz, rx, ry, rz, gripper), gripper +1 closes; under OSC_POSITION
-(Lift only) the rotation entries are dropped and the hand keeps its initial orientation.
+OSC_POSE deltas in [-1, 1]: (dx, dy, dz, rx, ry, rz, gripper), gripper +1 closes; the entries the
+environment does not take are dropped (OSC_POSITION: the rotations, and the hand keeps its initial
+orientation; env.actions=position_yaw: rx and ry).
 """
 
 from __future__ import annotations
@@ -71,13 +72,13 @@ class Expert:
             raise UserError(f"the {self.task} expert needs controller {' or '.join(self.controllers)} "
                             f"(got {env.config.controller})")
         self.env, self.rng, self.noise = env, rng, noise
-        self.turns = env.config.controller == "OSC_POSE"  # False: position-only control
+        self.entries = list(env.pose_entries)  # the OSC_POSE entries the environment takes
+        self.turns = 5 in self.entries  # False: position-only control
         self.phase, self.timer = 0, 0
 
     def __call__(self, obs: dict) -> np.ndarray:
         action = self.act(self.env.task_obs())
-        if not self.turns:
-            action = action[[0, 1, 2, 6]]
+        action = action[self.entries]
         if self.noise:
             action = action + self.noise * self.rng.standard_normal(action.shape)
         return np.clip(action, -1.0, 1.0)

@@ -54,6 +54,8 @@ ROOM = ((-2.1, -3.1, -0.05), (3.1, 3.1, 3.05))
 # positions (46:48). The others are joint velocities (21:28, 48:50) and accelerations (28:35).
 PROPRIO_POSE = (*range(0, 21), *range(35, 48))
 
+# The entries of OSC_POSE's (dx, dy, dz, rx, ry, rz, gripper) that each env.actions choice drives.
+ACTION_SPACES = {"all": None, "position_yaw": (0, 1, 2, 5, 6)}
 CONTROLLERS = ("OSC_POSE", "OSC_POSITION", "JOINT_VELOCITY", "JOINT_POSITION", "IK_POSE")
 NAMED_SETS = (3, 22)
 MODEL_SEED = 0  # robosuite's generator while it builds the model
@@ -74,6 +76,9 @@ class EnvConfig:
     # Keep the end effector in the task's hand box (TaskSpec.hand_box, around the table): position
     # steps of the OSC controllers that would leave it stop at its faces. Off in robosuite.
     hand_box: bool = False
+    # The agent's actions: "all" the controller's, or "position_yaw" (OSC_POSE only): hand position, turn about
+    # the vertical and gripper (5 actions); the other two rotation deltas are held at 0.
+    actions: str = "all"
     reward_shaping: bool = True
     hard_reset: bool = False  # False keeps resets at ~0.05 s; the door is still randomized
     render: RenderConfig = field(default_factory=RenderConfig)
@@ -90,6 +95,10 @@ class EnvConfig:
         if self.controller not in CONTROLLERS:
             raise UserError(f"unknown controller '{self.controller}'; valid: {', '.join(CONTROLLERS)}")
         resolve_views(self.views, self.task)
+        if self.actions not in ACTION_SPACES:
+            raise UserError(f"env.actions={self.actions}: valid: {', '.join(ACTION_SPACES)}")
+        if self.actions == "position_yaw" and self.controller != "OSC_POSE":
+            raise UserError(f"env.actions=position_yaw needs controller OSC_POSE, not {self.controller}")
         if self.hand_box and self.controller not in ("OSC_POSE", "OSC_POSITION"):
             raise UserError(f"env.hand_box needs an OSC controller (OSC_POSE, OSC_POSITION), not {self.controller}")
 
@@ -209,7 +218,10 @@ class ViewEnv:
         self._renderer: ViewRenderer | None = None
         self._steps = 0
         self._needs_reset = True
-        self.action_dim = self._env.action_spec[0].shape[0]
+        self.proprio_dim = self._env.observation_spec()["robot0_proprio-state"].shape[0]
+        self._driven = ACTION_SPACES[config.actions]
+        self._controller_dim = self._env.action_spec[0].shape[0]
+        self.action_dim = self._controller_dim if self._driven is None else len(self._driven)
         arm = controllers["body_parts"]["right"]
         self._position_scale = np.asarray(arm["output_max"], np.float64)[:3] / arm["input_max"]  # metres per unit
         self._hand_box = np.asarray(self.spec.hand_box, np.float64)  # (2, 3): lower and upper corner
@@ -234,6 +246,13 @@ class ViewEnv:
             size = self.config.image_size
             self._renderer = ViewRenderer(self.model, size, size, self.config.render)
         return self._renderer
+
+    @property
+    def pose_entries(self) -> tuple[int, ...]:
+        """Which entries of an OSC_POSE action (dx, dy, dz, rx, ry, rz, gripper) the agent's actions are."""
+        if self.config.controller == "OSC_POSITION":
+            return (0, 1, 2, 6)
+        return tuple(range(7)) if self._driven is None else self._driven
 
     @property
     def max_steps(self) -> int:
@@ -333,6 +352,10 @@ class ViewEnv:
         if action.shape != (self.action_dim,):
             raise ValueError(f"action must have shape ({self.action_dim},), got {action.shape}")
         action = np.clip(action, -1.0, 1.0)
+        if self._driven is not None:
+            full = np.zeros(self._controller_dim)
+            full[list(self._driven)] = action
+            action = full
         reward, success = 0.0, False
         for _ in range(self.config.action_repeat):
             obs, r, _, _ = self._env.step(self._in_hand_box(action) if self.config.hand_box else action)

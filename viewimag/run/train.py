@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -64,6 +65,8 @@ class TrainConfig:
     def validate(self) -> None:
         self.env.validate()
         self.agent.validate()
+        if self.prefill > self.steps:
+            raise UserError(f"prefill={self.prefill} > steps={self.steps}: the run would end before training")
         for key in ("steps", "train_every", "train_steps", "batch_size", "batch_length", "test_every",
                     "test_episodes"):
             if getattr(self, key) <= 0:
@@ -78,6 +81,9 @@ class TrainConfig:
         if self.batch_length > self.env.horizon // self.env.action_repeat + 1:
             raise UserError(f"batch_length={self.batch_length} is longer than an episode "
                             f"({self.env.horizon // self.env.action_repeat + 1} steps)")
+        if self.imagines and self.agent.proprio:
+            raise UserError("agent.proprio=true with view-imagination is not supported: the viewpoint policy and "
+                            "value learning embed views alone")
         if self.imagines:
             if len(resolve_views(self.env.views, self.env.task)) != 1:
                 raise UserError(f"env.views={self.env.views}: view-imagination takes one real view (e.g. front)")
@@ -128,15 +134,13 @@ VI_VARIANTS = {f"vi-{mode}-{n}": (mode, str(n)) for mode in ("learn", "random") 
 CPU_VI_CHANGES = {"agent.viewpoint.value_states": 16}  # states per value-learning step 32 -> 16
 
 
-# The budget of the CPU grid cpu-occluded (fig1-*-cpu's too, before the one below): a smoke-scale
-# comparison of 6,000 steps, 2,000 of them mixed prefill, that runs in 20-40 minutes on one core here
-# with the oracle synthesizer (one view in 0.024 s against the NeRF's 0.111 s). The paper: 1M steps.
-CPU_GRID_BUDGET = {"steps": 6000, "prefill": 2000, "model_warmup": 200, "test_every": 2000, "test_episodes": 2,
-                   "synthesis.name": "oracle"}
-# The Door grids of Figure 1 (12 runs, 2 seeds) at 6,000 steps took 175 min on 2 cores; time goes with
-# the updates (300 at the end of prefill, 100 per 1,000 steps after), so 4,000 steps (500 updates, not
-# 700) fit about two hours.
-FIG1_CPU_BUDGET = CPU_GRID_BUDGET | {"steps": 4000, "test_every": 1000}
+# The CPU budget at which the single-view agents learn (grid learn-cpu, docs/agent.md): 30,000 env steps
+# with the presets' own prefill (10,000 mixed) and world-model warm-up (1,000 updates), 8 test
+# episodes per point. The paper: 1M steps.
+LEARN_CPU_BUDGET = {"steps": 30_000, "test_episodes": 8}
+# The CPU comparison grids (cpu-occluded, fig1-*-cpu) run at that budget, imagining with the oracle
+# unless a grid file names a NeRF. Budgets never cut prefill or warm-up: runs without them collapsed.
+CPU_GRID_BUDGET = LEARN_CPU_BUDGET | {"synthesis.name": "oracle"}
 # The CPU-scale protocol on LiftOccluded (issue 7): Lift's CPU presets (their mixed prefill is the
 # same for every run of a comparison) at that budget. N = 22: the smallest set in which some candidate
 # sees the cube in >= 95% of states. Its fixed multi-view baseline is the front view plus v22_06, the
@@ -200,7 +204,7 @@ def run_episode(env: ViewEnv, agent: Dreamer, seed: int, mode: str, rng: np.rand
             steps["viewpoint"].append(v)
             steps["viewpoint_probs"].append(probs.astype(np.float32))
             steps["sim_state"].append(state)
-            steps["proprio"].append(obs["proprio"])
+        steps["proprio"].append(obs["proprio"])
         steps["images"].append(images)
         steps["c2w"].append(c2w)
         steps["action"].append(action)
@@ -215,7 +219,8 @@ def run_episode(env: ViewEnv, agent: Dreamer, seed: int, mode: str, rng: np.rand
             action = policy(obs).astype(np.float32)
         else:
             a, carry = agent.act(torch.from_numpy(steps["images"][-1][None]), torch.from_numpy(steps["c2w"][-1][None]),
-                                 carry, explore=mode == "explore", prior=prior)
+                                 carry, explore=mode == "explore", prior=prior,
+                                 proprio=torch.from_numpy(obs["proprio"][None]))
             action = a[0].float().cpu().numpy()
         obs, reward, terminated, truncated, info = env.step(action)
         observe(obs, action, reward, info["success"])
@@ -320,7 +325,7 @@ def build_agent(cfg: TrainConfig, env: ViewEnv) -> tuple[Dreamer, Imaginer | Non
     """The agent for a config, and its imaginer for view-imagination runs."""
     views = len(env.viewpoints) + (1 if cfg.imagines else 0)
     candidates = resolve_views(cfg.agent.viewpoint.candidates, cfg.env.task) if cfg.imagines else []
-    agent = Dreamer(views, env.action_dim, cfg.agent, len(candidates))
+    agent = Dreamer(views, env.action_dim, cfg.agent, len(candidates), env.proprio_dim)
     return agent, Imaginer(env, agent, candidates, cfg.synthesis) if cfg.imagines else None
 
 
@@ -393,7 +398,7 @@ class Run:
         """One training update: world model and (with ``behavior``) actor-critic and, for vi-learn,
         value learning."""
         sample = self.replay.sample(self.cfg.batch_size, self.cfg.batch_length, self.rng)
-        batch = self.agent.to_device({k: sample[k] for k in ("images", "c2w", "action", "reward")})
+        batch = self.agent.to_device({k: sample[k] for k in self.agent.batch_keys})
         metrics, post = self.agent.update(batch, behavior)
         if self.agent.viewpoint is not None and behavior:
             t0 = time.perf_counter()
@@ -410,8 +415,12 @@ class Run:
             for k, v in self.update(behavior).items():
                 sums[k] += v
         self.counters.updates += updates
-        self.logger.scalars(self.counters.env_steps, {k: v / updates for k, v in sums.items()}
-                            | {"train/updates": self.counters.updates})
+        means = {k: v / updates for k, v in sums.items()}
+        self.logger.scalars(self.counters.env_steps, means | {"train/updates": self.counters.updates})
+        if means.get("behavior/value_max", 0.0) > means.get("behavior/value_bound", math.inf):
+            self.log(f"[train] warning: the critic's largest value {means['behavior/value_max']:.1f} exceeds "
+                     f"{means['behavior/value_bound']:.1f}, the most the imagined rewards allow (max r / (1 - γ)): "
+                     "it extrapolates, and the actor may follow it")
 
     def test_phase(self) -> None:
         c = self.counters
@@ -430,7 +439,7 @@ class Run:
                                           "test/success": float(np.mean(successes))})
         if len(self.replay):
             batch = self.replay.sample(4, min(self.cfg.batch_length, 30), self.rng)
-            true, pred = self.agent.open_loop(self.agent.to_device({k: batch[k] for k in ("images", "c2w", "action")}))
+            true, pred = self.agent.open_loop(self.agent.to_device({k: batch[k] for k in self.agent.batch_keys}))
             strip = filmstrip(true.cpu().numpy(), pred.cpu().numpy())
             self.logger.image(c.env_steps, "openloop/true_pred_error", strip)
         self.log(f"[train] test at env step {c.env_steps:,}: return {np.mean(returns):.1f} ± {np.std(returns):.1f}, "
