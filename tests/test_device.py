@@ -31,3 +31,16 @@ def test_cpu_flags_are_read_from_this_machine():
     assert dev._cpu_flags() and dev._cpu_flags() <= set(text.split())
     with pytest.raises(UserError, match="precision=fp16: expected auto, fp32, bf16"):
         dev.resolve_precision("fp16", torch.device("cpu"))
+
+
+@pytest.mark.parametrize("visible", [0, 1, 4, 6])
+def test_cuda_rng_states_restore_onto_the_devices_visible_now(monkeypatch, visible):
+    """A run saved with 4 visible GPUs resumes with 1 (a Ray trial), none or more."""
+    restored = {}
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: visible > 0)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: visible)
+    monkeypatch.setattr(torch.cuda, "set_rng_state", lambda state, i: restored.__setitem__(i, state))
+    saved = [torch.full((4,), k, dtype=torch.uint8) for k in range(4)]
+    dev.restore_cuda_rng(saved)
+    assert sorted(restored) == list(range(min(visible, 4)))
+    assert all(torch.equal(restored[i], saved[i]) for i in restored)

@@ -66,11 +66,34 @@ def test_hand_box_keeps_the_hand_around_the_table():
         for env in (free, boxed):  # steps that stay inside are passed on unchanged
             env.reset(seed=1)
             for _ in range(3):
-                env.step(np.array([0.3, -0.5, -1.0, 1.0]))
+                *_, info = env.step(np.array([0.3, -0.5, -1.0, 1.0]))
+                assert not info["blocked"]
         np.testing.assert_array_equal(free.task_obs()["robot0_eef_pos"], boxed.task_obs()["robot0_eef_pos"])
+        boxed.reset(seed=1)  # straight down: the table-side face stops the hand, and the step says so
+        blocked = [boxed.step(np.array([0.0, 0.0, -1.0, 1.0]))[-1]["blocked"] for _ in range(30)]
+        assert not blocked[0] and blocked[-1]
+        assert boxed.task_obs()["robot0_eef_pos"][2] > TASKS["Lift"].hand_box[0][2] - 0.03
     finally:
         free.close()
         boxed.close()
+
+
+def test_position_yaw_actions_are_osc_pose_with_rx_ry_held_at_zero():
+    full = ViewEnv(EnvConfig(task="Door", views="", horizon=20))
+    reduced = ViewEnv(EnvConfig(task="Door", views="", horizon=20, actions="position_yaw"))
+    try:
+        assert (full.action_dim, reduced.action_dim) == (7, 5) and reduced.pose_entries == (0, 1, 2, 5, 6)
+        rng = np.random.default_rng(0)
+        full.reset(seed=3)
+        reduced.reset(seed=3)
+        for _ in range(4):
+            a = rng.uniform(-1, 1, 5)
+            full.step(np.array([a[0], a[1], a[2], 0.0, 0.0, a[3], a[4]]))
+            reduced.step(a)
+        np.testing.assert_array_equal(full.state(), reduced.state())
+    finally:
+        full.close()
+        reduced.close()
 
 
 def test_camera_matrices_for_the_observation_views(lift_env):
@@ -86,6 +109,8 @@ def test_camera_matrices_for_the_observation_views(lift_env):
     ({"controller": "OSC"}, "unknown controller 'OSC'"),
     ({"views": "front,nowhere"}, "unknown camera 'nowhere'"),
     ({"hand_box": True, "controller": "JOINT_VELOCITY"}, "env.hand_box needs an OSC controller"),
+    ({"actions": "yaw"}, "env.actions=yaw: valid: all, position_yaw"),
+    ({"actions": "position_yaw", "controller": "OSC_POSITION"}, "position_yaw needs controller OSC_POSE"),
 ])
 def test_bad_config(change, match):
     cfg = EnvConfig(**change)

@@ -577,9 +577,14 @@ def test_nerf_learns_and_checkpoints(small_data, tmp_path):
         assert imagined.shape == (2, 3, 64, 64, 3)
         true = torch.from_numpy(g["images"][:2]).float() / 255
         assert psnr(imagined.float() / 255, true) > psnr(torch.full_like(true, 0.5), true) + 3
-        # bf16 autocast (the default) changes the image by rounding only: compositing runs in fp32.
+        # bf16 autocast (auto's choice on bf16 hardware; emulated elsewhere) changes the image by rounding
+        # only: compositing and the occupancy grid's cell indices stay exact.
+        bf16 = make_synthesizer(SynthesisConfig("nerf", str(out / "nerf.pt"), {"precision": "bf16"}))
         fp32 = make_synthesizer(SynthesisConfig("nerf", str(out / "nerf.pt"), {"precision": "fp32"}))
-        assert (fp32.synthesize(scene, data.viewpoints).float() - imagined.float()).abs().mean() < 2.0
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # bf16 emulated on CPUs without bf16 units
+            in_bf16 = bf16.synthesize(scene, data.viewpoints)
+        assert (fp32.synthesize(scene, data.viewpoints).float() - in_bf16.float()).abs().mean() < 2.0
         # Rays and room segments are computed once per viewpoint, whatever set it is asked for in.
         fresh, calls = make_synthesizer(SynthesisConfig("nerf", str(out / "nerf.pt"), {"precision": "fp32"})), []
         segments = fresh.model.room_segments
@@ -846,3 +851,15 @@ def test_nerf_figure_takes_viewpoints_in_any_order_and_names_a_bad_one(small_dat
         cli.main(["nerf-figure", "--checkpoint", str(out / "nerf.pt"), "--data", str(small_data),
                   "--out", str(tmp_path / "f.png"), "--samples", "1"])
     assert "synthesis.options.samples=1: workspace samples per ray" in capsys.readouterr().err
+
+
+def test_occupancy_cell_indices_are_exact_under_bf16_autocast():
+    g = torch.Generator().manual_seed(0)
+    res = 32
+    cell = torch.rand(4096, 3, generator=g) * (res + 2) - 1  # inside the grid and a little outside
+    c = np.clip(np.floor(cell.numpy()), 0, res - 1).astype(np.int64)
+    expected = c[:, 0] * res * res + c[:, 1] * res + c[:, 2]
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        got = nerf.cell_index(cell, res)
+    np.testing.assert_array_equal(got.numpy(), expected)
+    assert got.max() <= res**3 - 1

@@ -70,3 +70,17 @@ def autocast(device: torch.device, precision: str):
     """bf16 autocast for ``precision`` bf16, or auto on a device with bf16 units; else a no-op."""
     check_precision(precision)
     return torch.autocast(device.type, dtype=torch.bfloat16, enabled=_uses_bf16(precision, device))
+
+
+def cuda_rng_states() -> list[torch.Tensor]:
+    """The RNG state of every visible CUDA device (none without CUDA), for a checkpoint."""
+    return torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []
+
+
+def restore_cuda_rng(states: list[torch.Tensor]) -> None:
+    """Restore the saved CUDA RNG states onto the devices visible now: a run saved with 4 visible GPUs
+    may resume with 1 (a Ray trial) or none (a CPU); devices beyond the saved ones keep their state."""
+    if not torch.cuda.is_available():
+        return
+    for i, state in enumerate(states[:torch.cuda.device_count()]):
+        torch.cuda.set_rng_state(state, i)

@@ -35,7 +35,7 @@ def update_times(task: str, n: int, updates: int) -> tuple[float, float, float]:
         agent, imaginer = build_agent(cfg, env)
     finally:
         env.close()
-    batch = random_batch(cfg.batch_size, cfg.batch_length, 2, env.action_dim)
+    batch = agent.to_device(random_batch(cfg.batch_size, cfg.batch_length, 2, env.action_dim))
     # the replay's pool: every pool_stride-th step of each episode has all N candidates imagined
     L, stride = cfg.batch_length, cfg.agent.viewpoint.pool_stride
     episodes = [{"reward": np.zeros(cfg.env.horizon // 2 + 1), "pool_t": np.arange(1, cfg.env.horizon // 2, stride),

@@ -356,9 +356,11 @@ class ViewEnv:
             full = np.zeros(self._controller_dim)
             full[list(self._driven)] = action
             action = full
-        reward, success = 0.0, False
+        reward, success, blocked = 0.0, False, False
         for _ in range(self.config.action_repeat):
-            obs, r, _, _ = self._env.step(self._in_hand_box(action) if self.config.hand_box else action)
+            executed = self._in_hand_box(action) if self.config.hand_box else action
+            blocked = blocked or executed is not action
+            obs, r, _, _ = self._env.step(executed)
             reward += float(r)
             self._steps += 1
             success = success or bool(self._env._check_success())
@@ -366,7 +368,8 @@ class ViewEnv:
                 break
         truncated = self._steps >= self.config.horizon
         self._needs_reset = truncated
-        return self._observe(obs, render), reward, False, truncated, {"success": success}
+        # blocked: the hand box shortened the hand's step (at one of its faces the action has no effect)
+        return self._observe(obs, render), reward, False, truncated, {"success": success, "blocked": blocked}
 
     def _in_hand_box(self, action: np.ndarray) -> np.ndarray:
         """The action with its position step shortened so that the goal stays in the hand box (the

@@ -28,6 +28,7 @@ from viewimag.agent.dreamer import AgentConfig, Dreamer
 from viewimag.analysis.curves import filmstrip, return_curve
 from viewimag.analysis.views import label_frames
 from viewimag.config import apply_overrides, config_changes, flat, from_dict
+from viewimag.device import cuda_rng_states, restore_cuda_rng
 from viewimag.envs.policies import POLICIES, expert_class, make_policy
 from viewimag.envs.tasks import EnvConfig, ViewEnv, resolve_views
 from viewimag.errors import UserError
@@ -190,7 +191,7 @@ def run_episode(env: ViewEnv, agent: Dreamer, seed: int, mode: str, rng: np.rand
     xml = env.episode_xml() if imaginer is not None else ""
     steps: dict[str, list] = defaultdict(list)
 
-    def observe(obs, action, reward, success):
+    def observe(obs, action, reward, success, blocked):
         nonlocal prior
         images, c2w = obs["images"], env.cameras()[0].astype(np.float32)
         prior = None if mode == "random" else agent.prior(carry)
@@ -210,8 +211,9 @@ def run_episode(env: ViewEnv, agent: Dreamer, seed: int, mode: str, rng: np.rand
         steps["action"].append(action)
         steps["reward"].append(np.float32(reward))
         steps["success"].append(success)
+        steps["blocked"].append(blocked)  # the hand box shortened the step's action
 
-    observe(obs, np.zeros(env.action_dim, np.float32), 0.0, info["success"])
+    observe(obs, np.zeros(env.action_dim, np.float32), 0.0, info["success"], False)
     policy = make_policy(prefill[0], env, rng, prefill[1]) if mode == "random" else None
     done = False
     while not done:
@@ -223,7 +225,7 @@ def run_episode(env: ViewEnv, agent: Dreamer, seed: int, mode: str, rng: np.rand
                                  proprio=torch.from_numpy(obs["proprio"][None]))
             action = a[0].float().cpu().numpy()
         obs, reward, terminated, truncated, info = env.step(action)
-        observe(obs, action, reward, info["success"])
+        observe(obs, action, reward, info["success"], info["blocked"])
         done = terminated or truncated
     episode = {k: np.stack(v) for k, v in steps.items()}
     if pool and imaginer is not None:
@@ -364,8 +366,7 @@ class Run:
             self.counters = Counters(**state["counters"])
             self.rng.bit_generator.state = state["rng"]["numpy"]
             torch.set_rng_state(state["rng"]["torch"])
-            if state["rng"].get("cuda") and torch.cuda.is_available():
-                torch.cuda.set_rng_state_all(state["rng"]["cuda"])
+            restore_cuda_rng(state["rng"].get("cuda", []))
             self.replay.restore(state["episodes"])
             self.trim_pools()
             log(f"[train] resumed {self.dir} at env step {self.counters.env_steps:,} "
@@ -382,7 +383,7 @@ class Run:
             "optim": {name: opt.state_dict() for name, opt in self.agent.optimizers().items()},
             "counters": dataclasses.asdict(self.counters),
             "rng": {"numpy": self.rng.bit_generator.state, "torch": torch.get_rng_state(),
-                    "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []},
+                    "cuda": cuda_rng_states()},
             "episodes": list(self.replay.names),
         }
         tmp = self.ckpt.with_suffix(".tmp")
@@ -424,19 +425,21 @@ class Run:
 
     def test_phase(self) -> None:
         c = self.counters
-        returns, successes = [], []
+        returns, successes, blocked = [], [], []
         for k in range(self.cfg.test_episodes):
             seed = episode_seed(self.cfg.seed, TEST_SEED_OFFSET + c.tests * self.cfg.test_episodes + k)
             episode = run_episode(self.env, self.agent, seed, "greedy", self.rng, self.imaginer)
             ret, success = summary(episode)
             returns.append(ret)
             successes.append(success)
+            blocked.append(episode["blocked"][1:].mean())
             if k == 0:
                 save_gif(episode_frames(episode, self.imaginer), self.dir / "videos" / f"test-{c.env_steps:08d}.gif")
         c.tests += 1
         self.logger.scalars(c.env_steps, {"test/return": float(np.mean(returns)),
                                           "test/return_std": float(np.std(returns)),
-                                          "test/success": float(np.mean(successes))})
+                                          "test/success": float(np.mean(successes)),
+                                          "test/hand_blocked": float(np.mean(blocked))})
         if len(self.replay):
             batch = self.replay.sample(4, min(self.cfg.batch_length, 30), self.rng)
             true, pred = self.agent.open_loop(self.agent.to_device({k: batch[k] for k in self.agent.batch_keys}))
@@ -459,7 +462,8 @@ class Run:
             c.env_steps += (len(episode["reward"]) - 1) * cfg.env.action_repeat
             ret, success = summary(episode)
             self.logger.scalars(c.env_steps, {"train/return": ret, "train/success": float(success),
-                                              "train/prefill": float(mode == "random")}
+                                              "train/prefill": float(mode == "random"),
+                                              "train/hand_blocked": float(episode["blocked"][1:].mean())}
                                 | viewpoint_stats(episode, self.imaginer))
             if c.env_steps >= cfg.prefill:
                 if c.trained_until < 0:  # pretraining on the prefill data, as DreamerV1

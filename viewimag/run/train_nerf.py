@@ -265,7 +265,9 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
     start = 0
     out_dir.mkdir(parents=True, exist_ok=True)
     if ckpt_path.exists():
-        blob = torch.load(ckpt_path, map_location=device, weights_only=False)
+        # to the CPU: the RNG states must stay there (set_rng_state refuses a CUDA tensor); the weights
+        # and the optimizer's state move to the model's device as they load
+        blob = torch.load(ckpt_path, map_location="cpu", weights_only=False)
         diffs = config_changes(flat(blob["train_config"]), flat(cfg), flat(NerfTrainConfig()), ("device", "precision"))
         if diffs:
             raise UserError(f"{ckpt_path}: was trained with another config: {diffs}; resume with its settings")

@@ -93,6 +93,14 @@ def ray_box(o: torch.Tensor, d: torch.Tensor, box: Box) -> tuple[torch.Tensor, t
     return near, far
 
 
+def cell_index(cell: torch.Tensor, res: int) -> torch.Tensor:
+    """Flat indices (...) into a res³ grid of continuous cell coordinates (..., 3), clamped to the grid.
+    Integer arithmetic: a matmul would run in bf16 under autocast, which holds integers exactly only up
+    to 256 and would send most points to a neighbouring cell, the top ones past the grid."""
+    c = cell.floor().clamp_(0, res - 1).long()
+    return (c[..., 0] * res + c[..., 1]) * res + c[..., 2]
+
+
 def stratified(near: torch.Tensor, far: torch.Tensor, n: int, jitter: bool) -> torch.Tensor:
     u = (torch.arange(n, device=near.device, dtype=near.dtype) + 0.5) / n
     if jitter:
@@ -459,8 +467,7 @@ class ViewNeRF(nn.Module):
         res = occupancy.shape[-1]
         scale = res / (self.workspace_hi - self.workspace_lo)
         cell = torch.addcmul(((o[0] - self.workspace_lo) * scale)[:, None], (d[0] * scale)[:, None], t[0, ..., None])
-        flat = cell.floor_().clamp_(0, res - 1) @ cell.new_tensor([res * res, res, 1])  # (R, S): exact integers
-        keep = occupancy.reshape(-1)[flat.long()] & hit[0, :, None]
+        keep = occupancy.reshape(-1)[cell_index(cell, res)] & hit[0, :, None]
         idx = keep.view(-1).nonzero()[:, 0]
         sigma, rgb = o.new_zeros(R * S), o.new_zeros(R * S, 3)
         if len(idx):
