@@ -851,6 +851,11 @@ def test_nerf_figure_takes_viewpoints_in_any_order_and_names_a_bad_one(small_dat
         cli.main(["nerf-figure", "--checkpoint", str(out / "nerf.pt"), "--data", str(small_data),
                   "--out", str(tmp_path / "f.png"), "--samples", "1"])
     assert "synthesis.options.samples=1: workspace samples per ray" in capsys.readouterr().err
+    if not torch.cuda.is_available():  # --device reaches the synthesizer
+        with pytest.raises(SystemExit):
+            cli.main(["nerf-figure", "--checkpoint", str(out / "nerf.pt"), "--data", str(small_data),
+                      "--out", str(tmp_path / "f.png"), "--device", "cuda"])
+        assert "--device=cuda: CUDA is not available on this machine" in capsys.readouterr().err
 
 
 def test_occupancy_cell_indices_are_exact_under_bf16_autocast():

@@ -81,13 +81,16 @@ def cmd_train_nerf(args: argparse.Namespace) -> None:
 
 
 def _synthesizer(args: argparse.Namespace):
+    from viewimag.device import resolve_device
     from viewimag.synthesis import make_synthesizer
     from viewimag.synthesis.base import SynthesisConfig
     from viewimag.synthesis.nerf import load_model
 
+    device = resolve_device(args.device, "--device")
     _, meta = load_model(args.checkpoint)  # the mean images and training views come with the NeRF
     options = {} if args.samples is None else {"samples": args.samples}
-    return make_synthesizer(SynthesisConfig(args.synthesizer, args.checkpoint, options)), meta
+    print(f"{args.synthesizer} synthesizer on {device}", flush=True)
+    return make_synthesizer(SynthesisConfig(args.synthesizer, args.checkpoint, options), device), meta
 
 
 def _eval_data(args: argparse.Namespace, meta):
@@ -417,6 +420,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--synthesizer", default="nerf", help="nerf, oracle, or package.module:Class")
         p.add_argument("--real-view", default="front")
         p.add_argument("--samples", type=int, help="nerf: workspace samples per ray (default: 1.5x as trained)")
+        p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda, cuda:1 ...")
         p.add_argument("--out", required=True, help=".json results" if name == "eval-nerf" else ".png or .pdf")
         if name == "eval-nerf":
             p.add_argument("--stride", type=int, default=5,
@@ -508,6 +512,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", help="nerf, vi: nerf.pt of a train-nerf run")
     p.add_argument("--data", help="nerf: held-out dataset to measure PSNR on")
     p.add_argument("--repeats", type=int, default=3, help="nerf: timed passes of our renderer (the median counts)")
+    p.add_argument("--device", default="auto", help="nerf: auto (CUDA when present), cpu, cuda, cuda:1 ...")
     p.set_defaults(func=cmd_bench)
     return parser
 

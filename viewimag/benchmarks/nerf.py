@@ -16,6 +16,7 @@ from pathlib import Path
 
 import torch
 
+from viewimag.device import resolve_device
 from viewimag.envs.dataset import MultiViewDataset
 from viewimag.errors import UserError
 from viewimag.synthesis.base import Scene, SynthesisConfig
@@ -23,11 +24,17 @@ from viewimag.synthesis.metrics import psnr
 from viewimag.synthesis.nerf import NerfSynthesizer, full_image_rays
 
 
-def _peak_reset() -> None:
-    Path("/proc/self/clear_refs").write_text("5")  # Linux: reset the peak resident set size
+def _peak_reset(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+    else:
+        Path("/proc/self/clear_refs").write_text("5")  # Linux: reset the peak resident set size
 
 
-def _peak_mib() -> float:
+def _peak_mib(device: torch.device) -> float:
+    """Peak CUDA memory allocated on a GPU, else the process's peak resident set size (MiB)."""
+    if device.type == "cuda":
+        return torch.cuda.max_memory_allocated(device) / 2**20
     for line in Path("/proc/self/status").read_text().splitlines():
         if line.startswith("VmHWM:"):
             return int(line.split()[1]) / 1024
@@ -39,10 +46,12 @@ def main(args: argparse.Namespace) -> None:
         raise UserError("bench nerf needs --checkpoint (nerf.pt) and --data (a held-out dataset)")
     if args.repeats < 1:
         raise UserError(f"--repeats {args.repeats}: at least one timed pass")
-    synth = NerfSynthesizer(SynthesisConfig("nerf", args.checkpoint, {"precision": "fp32"}))
-    synth_auto = NerfSynthesizer(SynthesisConfig("nerf", args.checkpoint))  # the default, precision=auto
+    device = resolve_device(args.device, "--device")
+    synth = NerfSynthesizer(SynthesisConfig("nerf", args.checkpoint, {"precision": "fp32"}), device)
+    synth_auto = NerfSynthesizer(SynthesisConfig("nerf", args.checkpoint), device)  # the default, precision=auto
     trained = synth.meta.config.workspace_samples  # the default renders with more samples than it trained with
-    synth_trained = NerfSynthesizer(SynthesisConfig("nerf", args.checkpoint, {"precision": "fp32", "samples": trained}))
+    synth_trained = NerfSynthesizer(SynthesisConfig("nerf", args.checkpoint, {"precision": "fp32", "samples": trained}),
+                                    device)
     model, size, samples = synth.model, synth.meta.image_size, synth.samples
     with MultiViewDataset(args.data) as data:
         names = data.viewpoint_names
@@ -61,18 +70,18 @@ def main(args: argparse.Namespace) -> None:
                      torch.from_numpy(K[None, real:real + 1]).float(), proprio=torch.from_numpy(proprio[None]))
 
     def ours(synth):
-        return lambda state, views: synth.synthesize(scene(*state), views)[0].float() / 255
+        return lambda state, views: synth.synthesize(scene(*state), views)[0].cpu().float() / 255
 
     @torch.no_grad()
     def naive(state, views):
         sc = scene(*state)
-        latent = model.encode(sc.images, sc.c2w, sc.K, None, sc.proprio)
+        latent = model.encode(sc.images.to(device), sc.c2w.to(device), sc.K.to(device), None, sc.proprio.to(device))
         c2w, K = synth.target_cameras(views)
         o, d = full_image_rays(c2w, K, size, size)
         o, d = o.reshape(1, -1, 3), d.reshape(1, -1, 3)
         out = torch.cat([model.render_naive(latent, o[:, i:i + 4096], d[:, i:i + 4096])
                          for i in range(0, o.shape[1], 4096)], 1)
-        return out.view(len(views), size, size, 3).clamp(0, 1)
+        return out.view(len(views), size, size, 3).clamp(0, 1).cpu()
 
     rows = []
     renderers = [(f"ours {samples}, fp32", ours(synth)), (f"ours {trained}, fp32", ours(synth_trained)),
@@ -92,17 +101,17 @@ def main(args: argparse.Namespace) -> None:
     for name, render in renderers:
         render(states[0], vps[:1])  # warm up (and build the candidate set's cached rays)
         render(states[0], vps)
-        _peak_reset()
+        _peak_reset(device)
         passes = 1 if name.startswith("naive") else args.repeats  # the naive one is ~50x slower: noise is small
         one, _ = timed(render, vps[:1], passes)
         all22, preds = timed(render, vps, passes)
         true = torch.stack([torch.from_numpy(s[0][targets]).float() / 255 for s in states])
-        rows.append((name, one, all22, psnr(torch.stack(preds), true), _peak_mib()))
+        rows.append((name, one, all22, psnr(torch.stack(preds), true), _peak_mib(device)))
     (_, o1, o22, opsnr, _), (_, n1, n22, npsnr, _) = rows[0], rows[-1]
-    print(f"\nNeRF synthesis, {size}x{size}, from the real view alone, {len(states)} held-out states; ours: median "
-          f"of {args.repeats} timed passes, naive: one")
+    print(f"\nNeRF synthesis on {device}, {size}x{size}, from the real view alone, {len(states)} held-out states; "
+          f"ours: median of {args.repeats} timed passes, naive: one")
     print(f"{'renderer':<16} {'ms (1 view)':>12} {'ms/view (22 batched)':>21} {'s (22 views)':>13} {'PSNR':>7} "
-          f"{'peak RSS MiB':>13}")
+          f"{'peak CUDA MiB' if device.type == 'cuda' else 'peak RSS MiB':>13}")
     for name, one, all22, p, mem in rows:
         per_view = all22 / len(vps)
         print(f"{name:<16} {one:>12.1f} {per_view:>21.1f} {all22 / 1000:>13.2f} {p:>7.2f} {mem:>13.0f}")
