@@ -32,3 +32,9 @@ pip=(.venv/bin/python -m pip install -q --disable-pip-version-check)
 .venv/bin/python -c 'import viewimag, robosuite, mujoco, h5py, torch' 2>/dev/null || { echo "setup: import check failed" >&2; exit 1; }
 touch .venv/.setup-done
 echo "setup: ready (.venv)"
+if command -v nvidia-smi >/dev/null 2>&1 && nvidia-smi -L >/dev/null 2>&1 \
+    && ! .venv/bin/python -c 'import sys, torch; sys.exit(not torch.cuda.is_available())' 2>/dev/null; then
+  echo "setup: a GPU is visible (nvidia-smi) but the installed torch $(.venv/bin/python -c 'import torch; print(torch.__version__)') cannot use it:" \
+       "everything will run on the CPU. Reinstall a CUDA build of torch 2.13.0 into .venv" \
+       "(.venv/bin/pip install --force-reinstall torch==2.13.0 --index-url <your CUDA wheel index>)" >&2
+fi

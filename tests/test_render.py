@@ -1,10 +1,13 @@
 """Rendering: broken-frame detection, visual geoms only, right side up, exact replay from state."""
 
+import os
+
 import numpy as np
 import pytest
 
 from viewimag.envs.cameras import Viewpoint
 from viewimag.envs.render import StateRenderer, frame_is_broken
+from viewimag.envs.tasks import EnvConfig, ViewEnv
 from viewimag.errors import RenderError
 
 FRONT = Viewpoint("front", "frontview")
@@ -81,3 +84,27 @@ def test_replay_from_saved_model_and_state_is_exact(door_env):
         assert np.abs(stale.render(door_env.state(), views).astype(int) - live).mean() > 1.0
         replay.close()
         stale.close()
+
+
+@pytest.mark.parametrize("visible, own, expect", [("3", None, "3"), ("2,5", None, "2"), ("", None, None),
+                                                  ("GPU-8a1f", None, None), ("3", "1", "1")])
+def test_egl_renders_on_the_gpu_the_process_was_given(monkeypatch, visible, own, expect):
+    from viewimag.gl import configure_gl
+
+    monkeypatch.setenv("MUJOCO_GL", "egl")
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", visible)
+    monkeypatch.setenv("MUJOCO_EGL_DEVICE_ID", own or "")  # restored (or removed) after the test
+    if own is None:
+        monkeypatch.delenv("MUJOCO_EGL_DEVICE_ID")
+    assert configure_gl() == "egl"
+    assert os.environ.get("MUJOCO_EGL_DEVICE_ID") == expect
+
+
+def test_the_gl_renderer_is_named():
+    env = ViewEnv(EnvConfig(views="front"))
+    try:
+        env.reset(seed=0)
+        name = env.renderer.gl_renderer()
+        assert name.startswith(f"MUJOCO_GL={os.environ['MUJOCO_GL']}") and "unknown" not in name
+    finally:
+        env.close()

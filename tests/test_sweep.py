@@ -154,3 +154,17 @@ def test_cpu_run_projection_from_an_update_rate():
     assert (p["steps"], p["updates"]) == (30_000, 3_100)
     assert p["update_min"] == pytest.approx(3_100 / 60)
     assert p["acting_min"] == pytest.approx((30_000 + 7 * 8 * 200) / 40 / 60)
+
+
+def test_local_runs_are_spread_over_the_gpus_and_a_run_given_none_sees_none(tmp_path):
+    from viewimag.run.sweep import LocalBackend, run_trial
+
+    show = [sys.executable, "-c", "import os, time; time.sleep(0.3); print(os.environ.get('CUDA_VISIBLE_DEVICES'))"]
+    backend = LocalBackend(2, 1, gpus=["2", "5"])
+    futures = [backend.submit(show, str(tmp_path / f"{k}.log")) for k in range(4)]
+    assert [f.result() for f in futures] == [0] * 4
+    backend.close()
+    seen = [(tmp_path / f"{k}.log").read_text().strip() for k in range(4)]
+    assert sorted(seen) == ["2", "2", "5", "5"]  # two workers, one GPU each, reused as runs finish
+    assert run_trial(show, str(tmp_path / "none.log"), 1, gpus="") == 0  # Ray gave the trial no GPU
+    assert (tmp_path / "none.log").read_text().strip() == ""

@@ -1,7 +1,8 @@
 """Choose MuJoCo's offscreen GL backend before mujoco is imported.
 
 EGL covers both an NVIDIA GPU and Mesa's software EGL; OSMesa is the fallback. A user's own
-``MUJOCO_GL`` always wins.
+``MUJOCO_GL`` (and ``MUJOCO_EGL_DEVICE_ID``) always wins; otherwise EGL renders on the first GPU in
+``CUDA_VISIBLE_DEVICES``.
 """
 
 import ctypes.util
@@ -19,6 +20,11 @@ def configure_gl() -> str:
         else:
             backend = "egl"  # the renderer reports the missing packages when it starts
         os.environ["MUJOCO_GL"] = backend
+    if backend == "egl" and "MUJOCO_EGL_DEVICE_ID" not in os.environ:
+        # render on the GPU this process was given (a Ray trial's, a sweep worker's), not always on device 0
+        visible = os.environ.get("CUDA_VISIBLE_DEVICES", "").split(",")[0].strip()
+        if visible.isdigit():
+            os.environ["MUJOCO_EGL_DEVICE_ID"] = visible
     os.environ.setdefault("PYOPENGL_PLATFORM", backend if backend in ("egl", "osmesa") else "")
     if not os.environ["PYOPENGL_PLATFORM"]:
         del os.environ["PYOPENGL_PLATFORM"]

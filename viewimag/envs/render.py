@@ -157,6 +157,19 @@ class ViewRenderer:
         return self._renderer.scene
 
     # -- images --------------------------------------------------------------------------
+    def gl_renderer(self) -> str:
+        """The backend and the GL renderer drawing the images (a GPU's name, or llvmpipe: Mesa's software)."""
+        backend = os.environ.get("MUJOCO_GL", "?")
+        try:
+            from OpenGL import GL
+
+            self._renderer._gl_context.make_current()
+            name = GL.glGetString(GL.GL_RENDERER).decode()
+        except Exception as e:  # noqa: BLE001  (the name is for the log; rendering itself already works)
+            name = f"unknown ({type(e).__name__})"
+        device = os.environ.get("MUJOCO_EGL_DEVICE_ID")
+        return f"MUJOCO_GL={backend}" + (f", EGL device {device}" if device else "") + f": {name}"
+
     def render(self, data: mujoco.MjData, viewpoints: list[Viewpoint]) -> np.ndarray:
         """RGB images (V, H, W, 3) uint8, right side up, each checked for broken frames."""
         out = np.empty((len(viewpoints), self.height, self.width, 3), dtype=np.uint8)

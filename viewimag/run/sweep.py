@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import queue
 import subprocess
 import sys
 import time
@@ -113,25 +114,50 @@ def tail(path: Path, lines: int = 5) -> str:
         return "(no log)"
 
 
-def run_trial(command: list[str], log: str, threads: int) -> int:
-    """One run as a subprocess with ``threads`` CPU threads; its output goes to ``log``."""
+def run_trial(command: list[str], log: str, threads: int, gpus: str | None = None) -> int:
+    """One run as a subprocess with ``threads`` CPU threads; its output goes to ``log``. ``gpus``: the
+    CUDA_VISIBLE_DEVICES it gets ("" for none: the run's ``auto`` device is then the CPU); None: as inherited."""
     env = dict(os.environ, OMP_NUM_THREADS=str(threads), VIEWIMAG_THREADS=str(threads))
+    if gpus is not None:
+        env["CUDA_VISIBLE_DEVICES"] = gpus
+        env.pop("MUJOCO_EGL_DEVICE_ID", None)  # chosen anew from the run's GPU (viewimag/gl.py)
     with open(log, "a") as f:
         return subprocess.run(command, stdout=f, stderr=subprocess.STDOUT, env=env).returncode
 
 
-class LocalBackend:
-    """Runs on this machine's cores: ``workers`` runs at a time, ``threads`` each, never more than the cores."""
+def visible_gpus() -> list[str]:
+    """The ids of the CUDA devices this process sees, as CUDA_VISIBLE_DEVICES names them."""
+    import torch
 
-    def __init__(self, workers: int, threads: int):
+    count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+    listed = [g.strip() for g in os.environ.get("CUDA_VISIBLE_DEVICES", "").split(",") if g.strip()]
+    return listed[:count] if listed else [str(i) for i in range(count)]
+
+
+class LocalBackend:
+    """Runs on this machine's cores: ``workers`` runs at a time, ``threads`` each, never more than the cores;
+    with GPUs, each run gets one of them, spread round-robin over the workers."""
+
+    def __init__(self, workers: int, threads: int, gpus: list[str] | None = None):
         cores = os.cpu_count() or 1
         if workers * threads > cores:
             raise UserError(f"{workers} workers x {threads} threads would oversubscribe the {cores} cores")
         self.pool = ThreadPoolExecutor(workers)
         self.threads = threads
+        gpus = visible_gpus() if gpus is None else gpus
+        self.slots: queue.Queue[str | None] = queue.Queue()
+        for i in range(workers):
+            self.slots.put(gpus[i % len(gpus)] if gpus else None)
+
+    def _run(self, command: list[str], log: str) -> int:
+        gpu = self.slots.get()
+        try:
+            return run_trial(command, log, self.threads, gpu)
+        finally:
+            self.slots.put(gpu)
 
     def submit(self, command: list[str], log: str) -> Future:
-        return self.pool.submit(run_trial, command, log, self.threads)
+        return self.pool.submit(self._run, command, log)
 
     def close(self) -> None:
         self.pool.shutdown()
@@ -167,9 +193,12 @@ class RayBackend:
         self.ray = ray
         self.task = ray.remote(num_cpus=cpus, num_gpus=gpus)(run_trial)
         self.threads = threads
+        # Ray sets CUDA_VISIBLE_DEVICES for a task it gave GPUs; one given none would otherwise see every GPU
+        # of its node and take cuda:0 unscheduled: it runs on the CPU
+        self.gpus = None if gpus else ""
 
     def submit(self, command: list[str], log: str) -> Future:
-        return self.task.remote(command, log, self.threads).future()
+        return self.task.remote(command, log, self.threads, self.gpus).future()
 
     def close(self) -> None:
         self.ray.shutdown()

@@ -374,6 +374,8 @@ class Run:
         else:
             self.replay.restore([])
         self.logger = RunLogger(self.dir, self.counters.env_steps if state else None)
+        log(f"[train] agent on {self.agent.device} in {self.agent.precision}; rendering with "
+            f"{self.env.renderer.gl_renderer()}")
 
     def checkpoint(self) -> None:
         state = {
