@@ -362,7 +362,7 @@ def test_world_model_with_proprioception_embeds_and_reconstructs_it():
     torch.manual_seed(2)
     loss, post, m = wm.loss(batch)
     by_hand = 0.5 * ((wm.proprio_decoder(feature(post)) - symlog(batch["proprio"])) ** 2).sum(-1).mean()
-    assert m["model/proprio_loss"] == pytest.approx(by_hand.item(), rel=1e-5)
+    assert m["model/proprio_loss"].item() == pytest.approx(by_hand.item(), rel=1e-5)
     losses = {}
     for proprio_dim in (0, 2):
         torch.manual_seed(0)
@@ -374,5 +374,5 @@ def test_world_model_with_proprioception_embeds_and_reconstructs_it():
             opt.zero_grad()
             loss.backward()
             opt.step()
-        losses[proprio_dim] = m["model/reward_loss"]
+        losses[proprio_dim] = m["model/reward_loss"].item()
     assert losses[2] < 0.3 * losses[0], losses  # a constant prediction scores 0.5 Var = 0.67

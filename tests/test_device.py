@@ -44,3 +44,12 @@ def test_cuda_rng_states_restore_onto_the_devices_visible_now(monkeypatch, visib
     dev.restore_cuda_rng(saved)
     assert sorted(restored) == list(range(min(visible, 4)))
     assert all(torch.equal(restored[i], saved[i]) for i in restored)
+
+
+@pytest.mark.parametrize("capability, expect", [((7, 0), "fp32"), ((7, 5), "fp32"), ((8, 0), "bf16"), ((9, 0), "bf16")])
+def test_auto_precision_on_a_gpu_takes_bf16_only_from_ampere_on(monkeypatch, capability, expect):
+    """V100 (7.0) and T4 (7.5) emulate bf16 (torch.cuda.is_bf16_supported() says True there): fp32."""
+    monkeypatch.setattr(torch.cuda, "get_device_capability", lambda device=None: capability)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert dev.resolve_precision("auto", torch.device("cuda")) == expect

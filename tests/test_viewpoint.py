@@ -114,9 +114,9 @@ def test_imagined_views_reach_the_actor_and_the_replay_unchanged(lift_env, monke
     seen = []
     act = agent.act
 
-    def spy(images, c2w, carry, explore, prior=None):
+    def spy(images, c2w, carry, explore, prior=None, proprio=None):
         seen.append((images.clone(), c2w.clone()))
-        return act(images, c2w, carry, explore, prior)
+        return act(images, c2w, carry, explore, prior, proprio)
 
     monkeypatch.setattr(agent, "act", spy)
     lift_env.config.horizon, horizon = 20, lift_env.config.horizon

@@ -12,15 +12,20 @@ from viewimag.errors import UserError
 
 
 def resolve_device(name: str, key: str = "device") -> torch.device:
-    """``auto`` → CUDA when present, else CPU; otherwise the named device, checked (``key`` names the setting)."""
+    """``auto`` → CUDA when present, else CPU; otherwise the named device, checked (``key`` names the setting).
+    On CUDA, fp32 matmuls and convolutions may use TF32 tensor cores (Ampere and later)."""
     if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        device = torch.device(name)
-    except RuntimeError as e:
-        raise UserError(f"{key}={name}: {e}") from None
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise UserError(f"{key}={name}: CUDA is not available on this machine")
+        device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    else:
+        try:
+            device = torch.device(name)
+        except RuntimeError as e:
+            raise UserError(f"{key}={name}: {e}") from None
+        if device.type == "cuda" and not torch.cuda.is_available():
+            raise UserError(f"{key}={name}: CUDA is not available on this machine")
+    if device.type == "cuda":
+        torch.backends.cuda.matmul.allow_tf32 = True
+        torch.backends.cudnn.allow_tf32 = True
     return device
 
 
@@ -38,11 +43,10 @@ def _cpu_flags() -> frozenset[str]:
 
 
 def native_bf16(device: torch.device) -> bool:
-    """Whether ``device`` computes bf16 in hardware: a CUDA GPU that supports it, or a CPU with AMX-BF16 or
-    AVX512-BF16. Elsewhere bf16 is emulated: a NeRF training iteration took 1.4x as long as in fp32 on a Xeon
-    without them."""
-    if device.type == "cuda":
-        return torch.cuda.is_bf16_supported()
+    """Whether ``device`` computes bf16 in hardware: a CUDA GPU of compute capability 8.0 or later, or a CPU
+    with AMX-BF16 or AVX512-BF16. Elsewhere bf16 is emulated, and slower than fp32."""
+    if device.type == "cuda":  # bf16 tensor cores from Ampere (compute capability 8.0); V100 and T4 emulate it
+        return torch.cuda.get_device_capability(device) >= (8, 0)
     return device.type == "cpu" and bool(_cpu_flags() & {"amx_bf16", "avx512_bf16"})
 
 
@@ -84,3 +88,12 @@ def restore_cuda_rng(states: list[torch.Tensor]) -> None:
         return
     for i, state in enumerate(states[:torch.cuda.device_count()]):
         torch.cuda.set_rng_state(state, i)
+
+
+def to_floats(metrics: dict[str, torch.Tensor | float]) -> dict[str, float]:
+    """Scalar metrics as floats, with one device-to-host copy for all tensors (one sync on a GPU, not one each)."""
+    keys = [k for k, v in metrics.items() if isinstance(v, torch.Tensor)]
+    if not keys:
+        return {k: float(v) for k, v in metrics.items()}
+    values = torch.stack([metrics[k].detach().float().reshape(()) for k in keys]).tolist()
+    return {k: float(v) for k, v in metrics.items()} | dict(zip(keys, values, strict=True))

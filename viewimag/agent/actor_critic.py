@@ -187,8 +187,9 @@ class ActorCritic(nn.Module):
                 t.lerp_(p, self.cfg.target_ema)
 
     def update(self, start, dynamics, reward_fn, frozen_modules: tuple[nn.Module, ...] = (),
-               autocast=contextlib.nullcontext) -> dict[str, float]:
-        """One actor and one value step on trajectories imagined from the (detached) ``start`` states."""
+               autocast=contextlib.nullcontext) -> dict[str, torch.Tensor]:
+        """One actor and one value step on trajectories imagined from the (detached) ``start`` states; the
+        metrics stay tensors (``device.to_floats`` copies them to the host together)."""
         cfg = self.cfg
         if cfg.target_every:
             if self.updates % cfg.target_every == 0:
@@ -229,10 +230,10 @@ class ActorCritic(nn.Module):
         self._follow_target()
         # No discounted sum of imagined rewards exceeds max(r) / (1 − γ): a value above it is extrapolation.
         bound = reward.detach().max().clamp(min=0) / (1 - cfg.gamma)
-        return {"behavior/actor_loss": actor_loss.item(), "behavior/value_loss": value_loss.item(),
-                "behavior/imagined_reward": reward.mean().item(), "behavior/value": value.mean().item(),
-                "behavior/value_max": value.max().item(), "behavior/value_bound": bound.item(),
-                "behavior/actor_grad_norm": actor_norm.item(), "behavior/value_grad_norm": value_norm.item(),
-                "behavior/action_saturation": traj.saturation.item(), "behavior/actor_std": traj.std.item(),
-                "behavior/entropy": traj.entropy.mean().item()} | (
-                    {"behavior/return_scale": float(scale)} if cfg.return_norm else {})
+        return {"behavior/actor_loss": actor_loss, "behavior/value_loss": value_loss,
+                "behavior/imagined_reward": reward.mean(), "behavior/value": value.mean(),
+                "behavior/value_max": value.max(), "behavior/value_bound": bound,
+                "behavior/actor_grad_norm": actor_norm, "behavior/value_grad_norm": value_norm,
+                "behavior/action_saturation": traj.saturation, "behavior/actor_std": traj.std,
+                "behavior/entropy": traj.entropy.mean()} | (
+                    {"behavior/return_scale": scale} if cfg.return_norm else {})

@@ -15,7 +15,7 @@ from viewimag.agent.actor_critic import ActorCritic, BehaviorConfig
 from viewimag.agent.rssm import State
 from viewimag.agent.viewpoint import ViewpointConfig, ViewpointPolicy
 from viewimag.agent.world_model import WorldModel, WorldModelConfig
-from viewimag.device import autocast, check_precision, resolve_device, resolve_precision
+from viewimag.device import autocast, check_precision, resolve_device, resolve_precision, to_floats
 
 
 @dataclass
@@ -76,7 +76,10 @@ class Dreamer(nn.Module):
         return autocast(self.device, self.precision)
 
     def to_device(self, batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
-        return {k: torch.as_tensor(v, device=self.device) for k, v in batch.items()}
+        """Arrays as tensors on the agent's device; to a GPU through pinned memory, without waiting for the copy."""
+        if self.device.type != "cuda":
+            return {k: torch.as_tensor(v) for k, v in batch.items()}
+        return {k: torch.as_tensor(v).pin_memory().to(self.device, non_blocking=True) for k, v in batch.items()}
 
     def update(self, batch: dict[str, torch.Tensor], behavior: bool = True) -> tuple[dict[str, float], State]:
         """One world-model step and (with ``behavior``) one actor-critic step on a batch of
@@ -86,13 +89,16 @@ class Dreamer(nn.Module):
             loss, post, metrics = self.wm.loss(batch)
         self.model_opt.zero_grad(set_to_none=True)
         loss.backward()
-        metrics["model/grad_norm"] = nn.utils.clip_grad_norm_(self.wm.parameters(), self.cfg.model.grad_clip).item()
+        metrics["model/grad_norm"] = nn.utils.clip_grad_norm_(self.wm.parameters(), self.cfg.model.grad_clip)
         self.model_opt.step()
+        if self.device.type == "cuda":  # for the timings only: the world model's share of the update
+            torch.cuda.synchronize(self.device)
         t1 = time.perf_counter()
         post = post.map(lambda x: x.detach())
         if behavior:
             start = post.map(lambda x: x.reshape(-1, x.shape[-1]))
             metrics |= self.ac.update(start, self.wm.rssm, self.wm.predict_reward, (self.wm,), self.autocast)
+        metrics = to_floats(metrics)  # the update's one host sync (a GPU runs ahead until here)
         t2 = time.perf_counter()
         metrics |= {"time/model_s": t1 - t0, "time/behavior_s": t2 - t1}
         return metrics, post

@@ -82,5 +82,5 @@ def value_learning_step(policy: ViewpointPolicy, s: torch.Tensor, values: torch.
     policy.opt.step()
     probs = logits.detach().softmax(-1)
     entropy = -(probs * probs.clamp_min(1e-12).log()).sum(-1).mean()
-    return {"viewpoint/value_loss": loss.item(), "viewpoint/policy_entropy": entropy.item(),
-            "viewpoint/agreement": (logits.argmax(-1) == target).float().mean().item()}
+    return {"viewpoint/value_loss": loss.detach(), "viewpoint/policy_entropy": entropy.detach(),
+            "viewpoint/agreement": (logits.argmax(-1) == target).float().mean()}

@@ -74,7 +74,7 @@ class WorldModel(nn.Module):
         """Mean images (..., V, 3, H, W) in [-0.5, 0.5] for the views with poses c2w (..., V, 4, 4)."""
         return self.decoder(feat, pose_features(c2w)).float()
 
-    def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, State, dict[str, float]]:
+    def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, State, dict[str, torch.Tensor]]:
         """ELBO loss of a batch of sequences: images (B, T, V, H, W, 3), c2w (B, T, V, 4, 4),
         action (B, T, A) (the action that led to each step), reward (B, T) and, for a model that takes it,
         proprio (B, T, P)."""
@@ -86,11 +86,10 @@ class WorldModel(nn.Module):
         reward_loss = self.reward_head.nll(self.reward(feat), batch["reward"])
         kl_term, kl = kl_loss(post, prior, self.cfg.free_nats, self.cfg.kl_balance)
         loss = self.cfg.kl_scale * kl_term + image_loss.mean() + reward_loss.mean()
-        metrics = {"model/image_loss": image_loss.mean().item(), "model/reward_loss": reward_loss.mean().item(),
-                   "model/kl": kl.item()}
+        metrics = {"model/image_loss": image_loss.mean(), "model/reward_loss": reward_loss.mean(), "model/kl": kl}
         if self.proprio_dim:
             proprio_loss = 0.5 * ((self.proprio_decoder(feat).float() - symlog(batch["proprio"].float())) ** 2).sum(-1)
             loss = loss + proprio_loss.mean()
-            metrics["model/proprio_loss"] = proprio_loss.mean().item()
-        metrics["model/loss"] = loss.item()
-        return loss, post, metrics
+            metrics["model/proprio_loss"] = proprio_loss.mean()
+        metrics["model/loss"] = loss
+        return loss, post, {k: v.detach() for k, v in metrics.items()}

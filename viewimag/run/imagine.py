@@ -88,7 +88,8 @@ class Imaginer:
         values_sum = torch.zeros(self.n)
         for _ in range(cfg.value_steps):
             pick = torch.from_numpy(rng.permutation(len(pool["b"]))[:cfg.value_states])
-            b, t, cand = pool["b"][pick], pool["t"][pick], pool["images"][pick]
+            b, t = pool["b"][pick.to(pool["b"].device)], pool["t"][pick.to(pool["t"].device)]
+            cand = pool["images"][pick].to(agent.device, non_blocking=True)  # only the states used go to the GPU
             S = len(pick)
             with torch.no_grad(), agent.autocast():
                 prev = post.map(lambda x, b=b, t=t: x[b, t - 1])
@@ -106,7 +107,8 @@ class Imaginer:
 
     def pool_of_batch(self, sample: dict[str, np.ndarray], episodes: list[dict[str, np.ndarray]],
                       length: int) -> dict[str, torch.Tensor]:
-        """The pool states that fall inside the sampled sequences (at position >= 1 of the sequence)."""
+        """The pool states that fall inside the sampled sequences (at position >= 1 of the sequence); their
+        images stay in host memory, and value learning moves the ``value_states`` it draws."""
         rows, steps, images = [], [], []
         for b, (e, start) in enumerate(zip(sample["_episode"], sample["_start"], strict=True)):
             ep = episodes[e]
@@ -120,7 +122,7 @@ class Imaginer:
         device = self.agent.device
         return {"b": torch.tensor(rows, dtype=torch.long, device=device),
                 "t": torch.tensor(steps, dtype=torch.long, device=device),
-                "images": torch.from_numpy(np.stack(images)).to(device) if images else torch.zeros(0)}
+                "images": torch.from_numpy(np.stack(images)) if images else torch.zeros(0)}  # host: see value_learning
 
 
 def inspect_viewpoints(agent: Dreamer, imaginer: Imaginer, episode: dict[str, np.ndarray], real_K: np.ndarray,

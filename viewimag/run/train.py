@@ -28,7 +28,7 @@ from viewimag.agent.dreamer import AgentConfig, Dreamer
 from viewimag.analysis.curves import filmstrip, return_curve
 from viewimag.analysis.views import label_frames
 from viewimag.config import apply_overrides, config_changes, flat, from_dict
-from viewimag.device import cuda_rng_states, restore_cuda_rng
+from viewimag.device import cuda_rng_states, restore_cuda_rng, to_floats
 from viewimag.envs.policies import POLICIES, expert_class, make_policy
 from viewimag.envs.tasks import EnvConfig, ViewEnv, resolve_views
 from viewimag.errors import UserError
@@ -406,7 +406,7 @@ class Run:
         if self.agent.viewpoint is not None and behavior:
             t0 = time.perf_counter()
             pool = self.imaginer.pool_of_batch(sample, self.replay.episodes, self.cfg.batch_length)
-            metrics |= self.imaginer.value_learning(batch, post, pool, self.rng) or {}
+            metrics |= to_floats(self.imaginer.value_learning(batch, post, pool, self.rng) or {})
             metrics["time/value_s"] = time.perf_counter() - t0
         return metrics
 
