@@ -3,7 +3,7 @@
 VENV := .venv/bin
 DEMO := demo
 
-.PHONY: setup demo test test-all bench lint clean cpu-occluded fig1-door-cpu nerf-door-cpu
+.PHONY: setup demo test test-all bench cuda-smoke lint clean cpu-occluded fig1-door-cpu nerf-door-cpu
 
 setup: .venv/.setup-done
 
@@ -121,6 +121,10 @@ test-all: setup
 bench: setup
 	$(VENV)/viewimag bench env
 	$(VENV)/viewimag bench agent
+
+# Every GPU-node path at a tiny size (a few minutes; the CPU where there is no GPU): a table, non-zero on failure.
+cuda-smoke: setup
+	$(VENV)/viewimag smoke --out runs/smoke
 
 lint: setup
 	$(VENV)/ruff check viewimag tests

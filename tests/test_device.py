@@ -53,3 +53,13 @@ def test_auto_precision_on_a_gpu_takes_bf16_only_from_ampere_on(monkeypatch, cap
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         assert dev.resolve_precision("auto", torch.device("cuda")) == expect
+
+
+def test_metrics_reach_the_host_as_floats_in_one_copy():
+    w = torch.tensor(2.0, requires_grad=True)
+    metrics = {"a": w * 3, "b": 0.5, "c": torch.tensor(7, dtype=torch.long), "d": torch.ones(1, dtype=torch.bfloat16)}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no "converting a tensor with requires_grad" warning
+        out = dev.to_floats(metrics)
+    assert out == {"a": 6.0, "b": 0.5, "c": 7.0, "d": 1.0} and all(type(v) is float for v in out.values())
+    assert dev.to_floats({"x": 1}) == {"x": 1.0}

@@ -153,6 +153,12 @@ def cmd_nerf_figure(args: argparse.Namespace) -> None:
     print(true_vs_imagined_figure(rows, [names[i] for i in picks], args.out, title))
 
 
+def cmd_smoke(args: argparse.Namespace) -> None:
+    from viewimag.benchmarks import smoke
+
+    smoke.main(args)
+
+
 def cmd_train(args: argparse.Namespace) -> None:
     from viewimag.config import apply_overrides
     from viewimag.run.process import apply_thread_limit
@@ -497,6 +503,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run", help="instead: how often this view-imagination run's chosen viewpoint sees the target "
                    "in --episodes greedy test episodes, against the visibility oracle")
     p.set_defaults(func=cmd_visibility)
+
+    p = sub.add_parser("smoke", help="every GPU-node path at a tiny size in minutes: a table, non-zero exit on failure")
+    p.add_argument("--out", default="runs/smoke", help="working directory (data, runs, logs, smoke.md)")
+    p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda, cuda:1 ...")
+    p.set_defaults(func=cmd_smoke)
 
     p = sub.add_parser("bench", help="benchmarks that print a table against a baseline run alongside")
     p.add_argument("what", choices=["env", "nerf", "agent", "vi", "expert"])

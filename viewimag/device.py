@@ -96,4 +96,4 @@ def to_floats(metrics: dict[str, torch.Tensor | float]) -> dict[str, float]:
     if not keys:
         return {k: float(v) for k, v in metrics.items()}
     values = torch.stack([metrics[k].detach().float().reshape(()) for k in keys]).tolist()
-    return {k: float(v) for k, v in metrics.items()} | dict(zip(keys, values, strict=True))
+    return {k: float(v) for k, v in metrics.items() if k not in keys} | dict(zip(keys, values, strict=True))

@@ -26,9 +26,9 @@ def random_batch(batch: int, length: int, views: int, action_dim: int, size: int
             "reward": torch.rand(batch, length, generator=g)}
 
 
-def time_updates(preset_name: str, precision: str, updates: int) -> dict[str, float]:
+def time_updates(preset_name: str, precision: str, updates: int, device: str = "auto") -> dict[str, float]:
     cfg = preset(preset_name)
-    cfg.agent.precision = precision
+    cfg.agent.precision, cfg.agent.device = precision, device
     torch.manual_seed(0)
     agent = Dreamer(1, 7, cfg.agent)
     batch = agent.to_device(random_batch(cfg.batch_size, cfg.batch_length, 1, 7))

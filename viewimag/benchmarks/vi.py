@@ -74,7 +74,7 @@ def step_times(task: str, checkpoint: str | None, repeats: int) -> dict[str, flo
             real, (c2w, K) = env.render(), env.cameras()
             state, xml = env.state()[None], env.episode_xml()
             for targets, label in (([0], "1 view"), (list(range(imaginer.n)), f"all {imaginer.n} views")):
-                def imagine(im=imaginer, args=(real, c2w, K, state, xml, targets)):
+                def imagine(im=imaginer, args=(real, c2w, K, state, xml, targets, obs["proprio"][None])):
                     return im.imagine(*args)
 
                 imagine()  # warm-up: caches, model load
