@@ -78,6 +78,34 @@ def test_hand_box_keeps_the_hand_around_the_table():
         boxed.close()
 
 
+def test_hand_box_penalty_charges_the_shortened_part_of_the_step():
+    plain = ViewEnv(EnvConfig(task="Lift", views="", horizon=200, controller="OSC_POSITION", hand_box=True))
+    charged = ViewEnv(EnvConfig(task="Lift", views="", horizon=200, controller="OSC_POSITION", hand_box=True,
+                                hand_box_penalty=0.5))
+    try:
+        for env in (plain, charged):
+            env.reset(seed=1)
+        down = np.array([0.2, 0.0, -1.0, 1.0])  # straight into the table-side face
+        for _ in range(30):
+            eef = charged.task_obs()["robot0_eef_pos"].copy()
+            _, r_plain, *_ = plain.step(down)
+            _, r, _, _, info = charged.step(down)
+            np.testing.assert_array_equal(plain.state(), charged.state())  # the penalty changes nothing else
+            assert info["task_reward"] == r_plain
+            # by hand, for the first of the two control steps (the second starts where it ended)
+            step = down[:3] * charged._position_scale
+            short = np.abs(down[:3] - np.clip((np.clip(eef + step, *charged._hand_box) - eef)
+                                              / charged._position_scale, -1, 1)).sum()
+            if info["blocked"]:
+                assert r < r_plain and r_plain - r >= 0.5 * short - 1e-9
+            else:
+                assert r == r_plain
+        assert info["blocked"]
+    finally:
+        plain.close()
+        charged.close()
+
+
 def test_position_yaw_actions_are_osc_pose_with_rx_ry_held_at_zero():
     full = ViewEnv(EnvConfig(task="Door", views="", horizon=20))
     reduced = ViewEnv(EnvConfig(task="Door", views="", horizon=20, actions="position_yaw"))
@@ -110,6 +138,7 @@ def test_camera_matrices_for_the_observation_views(lift_env):
     ({"views": "front,nowhere"}, "unknown camera 'nowhere'"),
     ({"hand_box": True, "controller": "JOINT_VELOCITY"}, "env.hand_box needs an OSC controller"),
     ({"actions": "yaw"}, "env.actions=yaw: valid: all, position_yaw"),
+    ({"hand_box_penalty": 0.1}, "env.hand_box_penalty=0.1: must be >= 0, and needs env.hand_box"),
     ({"actions": "position_yaw", "controller": "OSC_POSITION"}, "position_yaw needs controller OSC_POSE"),
 ])
 def test_bad_config(change, match):

@@ -76,6 +76,9 @@ class EnvConfig:
     # Keep the end effector in the task's hand box (TaskSpec.hand_box, around the table): position
     # steps of the OSC controllers that would leave it stop at its faces. Off in robosuite.
     hand_box: bool = False
+    # With hand_box: a reward of −penalty × the summed |shortening| of the hand's step (0..3 per control step),
+    # so that pushing into a face, which does nothing, is not free either. info["task_reward"] keeps the task's.
+    hand_box_penalty: float = 0.0
     # The agent's actions: "all" the controller's, or "position_yaw" (OSC_POSE only): hand position, turn about
     # the vertical and gripper (5 actions); the other two rotation deltas are held at 0.
     actions: str = "all"
@@ -95,6 +98,8 @@ class EnvConfig:
         if self.controller not in CONTROLLERS:
             raise UserError(f"unknown controller '{self.controller}'; valid: {', '.join(CONTROLLERS)}")
         resolve_views(self.views, self.task)
+        if self.hand_box_penalty < 0 or (self.hand_box_penalty and not self.hand_box):
+            raise UserError(f"env.hand_box_penalty={self.hand_box_penalty}: must be >= 0, and needs env.hand_box")
         if self.actions not in ACTION_SPACES:
             raise UserError(f"env.actions={self.actions}: valid: {', '.join(ACTION_SPACES)}")
         if self.actions == "position_yaw" and self.controller != "OSC_POSE":
@@ -356,10 +361,12 @@ class ViewEnv:
             full = np.zeros(self._controller_dim)
             full[list(self._driven)] = action
             action = full
-        reward, success, blocked = 0.0, False, False
+        reward, penalty, success, blocked = 0.0, 0.0, False, False
         for _ in range(self.config.action_repeat):
             executed = self._in_hand_box(action) if self.config.hand_box else action
-            blocked = blocked or executed is not action
+            if executed is not action:
+                blocked = True
+                penalty += self.config.hand_box_penalty * float(np.abs(action[:3] - executed[:3]).sum())
             obs, r, _, _ = self._env.step(executed)
             reward += float(r)
             self._steps += 1
@@ -369,7 +376,8 @@ class ViewEnv:
         truncated = self._steps >= self.config.horizon
         self._needs_reset = truncated
         # blocked: the hand box shortened the hand's step (at one of its faces the action has no effect)
-        return self._observe(obs, render), reward, False, truncated, {"success": success, "blocked": blocked}
+        info = {"success": success, "blocked": blocked, "task_reward": reward}
+        return self._observe(obs, render), reward - penalty, False, truncated, info
 
     def _in_hand_box(self, action: np.ndarray) -> np.ndarray:
         """The action with its position step shortened so that the goal stays in the hand box (the

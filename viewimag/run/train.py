@@ -191,7 +191,7 @@ def run_episode(env: ViewEnv, agent: Dreamer, seed: int, mode: str, rng: np.rand
     xml = env.episode_xml() if imaginer is not None else ""
     steps: dict[str, list] = defaultdict(list)
 
-    def observe(obs, action, reward, success, blocked):
+    def observe(obs, action, reward, success, blocked, task_reward):
         nonlocal prior
         images, c2w = obs["images"], env.cameras()[0].astype(np.float32)
         prior = None if mode == "random" else agent.prior(carry)
@@ -209,11 +209,12 @@ def run_episode(env: ViewEnv, agent: Dreamer, seed: int, mode: str, rng: np.rand
         steps["images"].append(images)
         steps["c2w"].append(c2w)
         steps["action"].append(action)
-        steps["reward"].append(np.float32(reward))
+        steps["reward"].append(np.float32(reward))  # what the agent learns from
+        steps["task_reward"].append(np.float32(task_reward))  # what it is scored on (without shaping penalties)
         steps["success"].append(success)
         steps["blocked"].append(blocked)  # the hand box shortened the step's action
 
-    observe(obs, np.zeros(env.action_dim, np.float32), 0.0, info["success"], False)
+    observe(obs, np.zeros(env.action_dim, np.float32), 0.0, info["success"], False, 0.0)
     policy = make_policy(prefill[0], env, rng, prefill[1]) if mode == "random" else None
     done = False
     while not done:
@@ -225,7 +226,7 @@ def run_episode(env: ViewEnv, agent: Dreamer, seed: int, mode: str, rng: np.rand
                                  proprio=torch.from_numpy(obs["proprio"][None]))
             action = a[0].float().cpu().numpy()
         obs, reward, terminated, truncated, info = env.step(action)
-        observe(obs, action, reward, info["success"], info["blocked"])
+        observe(obs, action, reward, info["success"], info["blocked"], info["task_reward"])
         done = terminated or truncated
     episode = {k: np.stack(v) for k, v in steps.items()}
     if pool and imaginer is not None:
@@ -248,7 +249,8 @@ def plot_run(run_dir: Path, metrics: list[dict], prefill_policy: str) -> Path:
 
 
 def summary(episode: dict[str, np.ndarray]) -> tuple[float, bool]:
-    return float(episode["reward"].sum()), bool(episode["success"].any())
+    """The episode's task return (without env.hand_box_penalty) and whether it succeeded."""
+    return float(episode.get("task_reward", episode["reward"]).sum()), bool(episode["success"].any())
 
 
 def viewpoint_stats(episode: dict[str, np.ndarray], imaginer: Imaginer | None) -> dict[str, float]:
