@@ -187,3 +187,9 @@ def test_training_warns_when_the_critic_exceeds_the_imagined_reward_bound():
         run.train_phase(4)
         assert any("exceeds 78.0" in line for line in lines) == warned, lines
         assert run.logger.values["behavior/value_max"] == value_max and run.logger.values["train/updates"] > 0
+    # a metric reported by some updates only (value learning, on updates whose batch holds pool states) is
+    # averaged over those updates
+    reports = iter([{"viewpoint/value_loss": 2.0}, {}, {"viewpoint/value_loss": 4.0}, {}])
+    run.update = lambda behavior: next(reports)
+    run.train_phase(4)
+    assert run.logger.values["viewpoint/value_loss"] == 3.0

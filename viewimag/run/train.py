@@ -414,13 +414,15 @@ class Run:
 
     def train_phase(self, updates: int, behavior: bool = True) -> None:
         sums: dict[str, float] = defaultdict(float)
+        counts: dict[str, int] = defaultdict(int)  # value learning reports only on updates with pool states
         for i in range(updates):
             if not behavior and i % 100 == 0:
                 self.log(f"[train] world-model warm-up: update {i:,}/{updates:,}")
             for k, v in self.update(behavior).items():
                 sums[k] += v
+                counts[k] += 1
         self.counters.updates += updates
-        means = {k: v / updates for k, v in sums.items()}
+        means = {k: v / counts[k] for k, v in sums.items()}
         self.logger.scalars(self.counters.env_steps, means | {"train/updates": self.counters.updates})
         if means.get("behavior/value_max", 0.0) > means.get("behavior/value_bound", math.inf):
             self.log(f"[train] warning: the critic's largest value {means['behavior/value_max']:.1f} exceeds "

@@ -25,7 +25,7 @@ class Scene:
 
     ``states`` and ``model_xml`` (the simulator's state of each step and its episode's MJCF) are
     there for the oracle; learned synthesizers must not use them. ``proprio`` is the robot's
-    proprioception at each step, which the agent observes (robosuite's robot0_proprio-state).
+    proprioception at each step, which the environment gives beside the camera (robosuite's robot0_proprio-state).
     """
 
     images: torch.Tensor  # (B, V, H, W, 3) uint8

@@ -3,7 +3,8 @@
 Encoder Ω: each input view and its camera (pose and intrinsics) is embedded by a CNN and an MLP;
 the embeddings are averaged over views, so any number of views (one, at run time) gives one
 latent z per time step. With ``proprio`` (on in the ``cpu`` training preset; off, as in the paper, in
-``paper-gpu``), the step's proprioception, which the agent observes beside its camera, is embedded and added to z.
+``paper-gpu``), the step's proprioception, which the environment gives beside the camera, is embedded
+and added to z.
 
 Decoder f(z, x, d) → (c, σ): z is decoded once per time step into three axis-aligned feature
 planes over the workspace box (a tri-plane); a point's features are read from the planes, and
@@ -64,8 +65,8 @@ class NerfConfig:
     room_res: tuple[int, int, int] = (96, 112, 56)  # x, y, z cells of the static room grid
     pixel_channels: int = 16  # pixel-aligned features read from the input views (0: none)
     # Add the step's proprioception (joint angles, gripper, end-effector pose: robosuite's robot0_proprio-state,
-    # which the agent observes) to z: the arm's pose without inferring it from one view. Off: the paper's encoder
-    # (the cpu training preset turns it on).
+    # which the environment gives beside the camera) to z: the arm's pose without inferring it from one view.
+    # Off: the paper's encoder (the cpu training preset turns it on).
     proprio: bool = False
     workspace: Box = ((-0.7, -0.8, 0.75), (0.4, 0.45, 1.7))
     room: Box = ((-2.1, -3.1, -0.05), (3.1, 3.1, 3.05))
