@@ -60,3 +60,14 @@ def test_views_picture(tmp_path):
 def test_help_lists_subcommands():
     r = viewimag("--help")
     assert r.returncode == 0 and all(c in r.stdout for c in ("collect", "views", "bench"))
+
+
+def test_presets_lists_every_preset_with_a_line_each():
+    from viewimag.run import train, train_nerf
+
+    r = viewimag("presets")
+    assert r.returncode == 0
+    lines = {line.split()[0]: line for line in r.stdout.splitlines() if line.startswith("  ")}
+    assert set(lines) == set(train.PRESETS) | set(train_nerf.PRESETS)
+    assert "Lift, the front view + one imagined view, learned viewpoint of 22" in lines["lift-vi-learn-22-cpu"]
+    assert "DreamerV1 as published" in lines["door-multi-front-side"]

@@ -153,6 +153,17 @@ def cmd_nerf_figure(args: argparse.Namespace) -> None:
     print(true_vs_imagined_figure(rows, [names[i] for i in picks], args.out, title))
 
 
+def cmd_presets(args: argparse.Namespace) -> None:
+    from viewimag.run import train, train_nerf
+
+    print("train --preset NAME (key=value overrides on top)")
+    for name in train.PRESETS:
+        print(f"  {name:<34} {train.describe(name)}")
+    print("\ntrain-nerf --preset NAME")
+    for name in train_nerf.PRESETS:
+        print(f"  {name:<34} {train_nerf.DESCRIPTIONS[name]}")
+
+
 def cmd_smoke(args: argparse.Namespace) -> None:
     from viewimag.benchmarks import smoke
 
@@ -503,6 +514,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run", help="instead: how often this view-imagination run's chosen viewpoint sees the target "
                    "in --episodes greedy test episodes, against the visibility oracle")
     p.set_defaults(func=cmd_visibility)
+
+    p = sub.add_parser("presets", help="every preset of train and train-nerf, one line each")
+    p.set_defaults(func=cmd_presets)
 
     p = sub.add_parser("smoke", help="every GPU-node path at a tiny size in minutes: a table, non-zero exit on failure")
     p.add_argument("--out", default="runs/smoke", help="working directory (data, runs, logs, smoke.md)")

@@ -169,9 +169,21 @@ PRESETS = {f"{task.lower()}-{name}{'-cpu' if cpu else ''}": (task, name, cpu)
 PRESETS |= {f"liftoccluded-{name}-cpu": ("LiftOccluded", name, True) for name in (*OCCLUDED_VIEWS, *OCCLUDED_VI)}
 
 
+def describe(name: str) -> str:
+    """One line on what a preset runs."""
+    task, variant, cpu = PRESETS[name]
+    if variant in VI_VARIANTS:
+        mode, n = VI_VARIANTS[variant]
+        seen = f"the front view + one imagined view, {'learned' if mode == 'learn' else 'uniform'} viewpoint of {n}"
+    else:
+        seen = f"real views {(BASELINE_VIEWS | OCCLUDED_VIEWS)[variant]}"
+    size = "CPU size, DreamerV3 behaviour learning (README: what -cpu changes)" if cpu else "DreamerV1 as published"
+    return f"{task}, {seen}; {size}"
+
+
 def preset(name: str) -> TrainConfig:
     if name not in PRESETS:
-        raise UserError(f"unknown preset '{name}'; valid: {', '.join(PRESETS)}")
+        raise UserError(f"unknown preset '{name}'; valid: {', '.join(PRESETS)} (viewimag presets describes each)")
     return _preset(*PRESETS[name])
 
 

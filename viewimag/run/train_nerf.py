@@ -99,9 +99,13 @@ PRESETS = {
 }
 
 
+DESCRIPTIONS = {"cpu": "the paper's encoder + the step's proprioception, CPU size (about 1 h on 2 AMX cores)",
+                "paper-gpu": "the paper's encoder at the paper's size, for a GPU"}
+
+
 def preset(name: str) -> NerfTrainConfig:
     if name not in PRESETS:
-        raise UserError(f"unknown preset '{name}'; valid: {', '.join(PRESETS)}")
+        raise UserError(f"unknown preset '{name}'; valid: {', '.join(PRESETS)} (viewimag presets describes each)")
     return dataclasses.replace(PRESETS[name], model=dataclasses.replace(PRESETS[name].model))
 
 
