@@ -71,3 +71,14 @@ def test_presets_lists_every_preset_with_a_line_each():
     assert set(lines) == set(train.PRESETS) | set(train_nerf.PRESETS)
     assert "Lift, the front view + one imagined view, learned viewpoint of 22" in lines["lift-vi-learn-22-cpu"]
     assert "DreamerV1 as published" in lines["door-multi-front-side"]
+
+
+def test_each_benchmark_takes_its_own_options():
+    expert = viewimag("bench", "expert", "--help")
+    assert expert.returncode == 0 and "--noise" in expert.stdout and "--paper-updates" not in expert.stdout
+    agent = viewimag("bench", "agent", "--help")
+    assert "--paper-updates" in agent.stdout and "--noise" not in agent.stdout
+    r = viewimag("bench", "agent", "--noise", "0.1")
+    assert r.returncode == 2 and "unrecognized arguments: --noise" in r.stderr
+    r = viewimag("bench", "nerf")
+    assert r.returncode == 2 and "--checkpoint" in r.stderr

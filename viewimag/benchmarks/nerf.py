@@ -42,8 +42,6 @@ def _peak_mib(device: torch.device) -> float:
 
 
 def main(args: argparse.Namespace) -> None:
-    if not args.checkpoint or not args.data:
-        raise UserError("bench nerf needs --checkpoint (nerf.pt) and --data (a held-out dataset)")
     if args.repeats < 1:
         raise UserError(f"--repeats {args.repeats}: at least one timed pass")
     device = resolve_device(args.device, "--device")
