@@ -288,11 +288,11 @@ def _greedy_episode(run: str, seed: int):
     """A run's agent, imaginer, config and one test episode with the deterministic actor."""
     import numpy as np
 
-    from viewimag.run.train import TEST_SEED_OFFSET, episode_seed, open_run, run_episode
+    from viewimag.run.train import episode_seed, open_run, run_episode
 
     cfg, state, env, agent, imaginer = open_run(run)
     try:
-        episode = run_episode(env, agent, episode_seed(cfg.seed, 3 * TEST_SEED_OFFSET + seed), "greedy",
+        episode = run_episode(env, agent, episode_seed(cfg.seed, seed, "saliency"), "greedy",
                               np.random.default_rng(seed), imaginer)
         extra = {"real_K": env.cameras()[1][0], "xml": env.episode_xml(), "env_steps": state["counters"]["env_steps"]}
     finally:
@@ -354,7 +354,7 @@ def _choice_visibility(args: argparse.Namespace) -> None:
     import numpy as np
 
     from viewimag.analysis.visibility import choice_summary, episode_visibility
-    from viewimag.run.train import TEST_SEED_OFFSET, episode_seed, open_run, run_episode
+    from viewimag.run.train import episode_seed, open_run, run_episode
 
     cfg, state, env, agent, imaginer = open_run(args.run)
     try:
@@ -362,7 +362,7 @@ def _choice_visibility(args: argparse.Namespace) -> None:
             raise UserError(f"{args.run}: not a view-imagination run (agent.viewpoint.mode=none)")
         seen, chosen = [], []
         for k in range(args.episodes):
-            episode = run_episode(env, agent, episode_seed(cfg.seed, 4 * TEST_SEED_OFFSET + k), "greedy",
+            episode = run_episode(env, agent, episode_seed(cfg.seed, k, "visibility"), "greedy",
                                   np.random.default_rng(k), imaginer)
             seen.append(episode_visibility(env, episode, imaginer.candidates))
             chosen.append(episode["viewpoint"])

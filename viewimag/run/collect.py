@@ -54,9 +54,15 @@ class CollectConfig:
             raise UserError(f"unknown policy '{self.policy}'; valid: {', '.join(POLICIES)}")
 
 
-def episode_seed(seed: int, k: int) -> int:
-    """Episode k's seed: the same whether it is collected first, last, or after a resume."""
-    return int(np.random.SeedSequence([seed, k]).generate_state(1)[0])
+def episode_seed(seed: int, k: int, stream: str = "train") -> int:
+    """Episode k's seed in one of the run's named streams: the same whether it is collected first, last,
+    or after a resume, and never one of another stream's."""
+    return int(np.random.SeedSequence([seed, SEED_STREAMS[stream] + k]).generate_state(1)[0])
+
+
+# Disjoint ranges of episode indices, one per use of a run's episodes: training (and collection), the
+# tests during training, eval, saliency and visibility.
+SEED_STREAMS = {"train": 0, "test": 2**31, "eval": 2 * 2**31, "saliency": 3 * 2**31, "visibility": 4 * 2**31}
 
 
 def depth_names(cfg: CollectConfig, view_names: list[str]) -> list[str]:

@@ -39,7 +39,6 @@ from viewimag.run.replay import EpisodeReplay
 from viewimag.synthesis.base import SynthesisConfig
 
 DONE = "done.json"  # written when a run reaches its ``steps``
-TEST_SEED_OFFSET = 2**31  # test episode k has seed episode_seed(seed, TEST_SEED_OFFSET + k)
 RESUMABLE_CHANGES = ("steps", "test_episodes", "agent.device")  # may differ when a run resumes
 
 
@@ -191,12 +190,14 @@ def preset(name: str) -> TrainConfig:
 def run_episode(env: ViewEnv, agent: Dreamer, seed: int, mode: str, rng: np.random.Generator,
                 imaginer: Imaginer | None = None, pool: bool = False, prefill: tuple[str, float] = ("random", 0.0),
                 ) -> dict[str, np.ndarray]:
-    """One episode with the ``random`` mode's ``prefill`` policy (name, noise), the ``explore``-ing
-    actor or the ``greedy`` one.
+    """One episode of ``mode``: ``prefill`` (the data policy ``prefill`` = (name, noise): random, expert
+    or mixed), ``explore`` (the actor's samples plus exploration noise) or ``greedy`` (the actor's mode).
 
     With an ``imaginer`` (view-imagination) every observation is the real view plus the view
     imagined at the chosen viewpoint, and the choice is recorded; ``pool`` adds the value-learning
     pool (all candidates imagined at every ``pool_stride``-th step)."""
+    if mode not in ("prefill", "explore", "greedy"):
+        raise ValueError(f"run_episode: mode {mode!r} is not prefill, explore or greedy")
     obs, info = env.reset(seed=seed)
     carry, prior = agent.initial(), None
     real_K = env.cameras()[1].astype(np.float32)
@@ -206,7 +207,7 @@ def run_episode(env: ViewEnv, agent: Dreamer, seed: int, mode: str, rng: np.rand
     def observe(obs, action, reward, success, blocked, task_reward):
         nonlocal prior
         images, c2w = obs["images"], env.cameras()[0].astype(np.float32)
-        prior = None if mode == "random" else agent.prior(carry)
+        prior = None if mode == "prefill" else agent.prior(carry)
         if imaginer is not None:
             sample = imaginer.cfg.sample_train if mode == "explore" else imaginer.cfg.sample_test
             v, probs = imaginer.choose(prior, images[0], c2w[0], sample, rng)
@@ -227,7 +228,7 @@ def run_episode(env: ViewEnv, agent: Dreamer, seed: int, mode: str, rng: np.rand
         steps["blocked"].append(blocked)  # the hand box shortened the step's action
 
     observe(obs, np.zeros(env.action_dim, np.float32), 0.0, info["success"], False, 0.0)
-    policy = make_policy(prefill[0], env, rng, prefill[1]) if mode == "random" else None
+    policy = make_policy(prefill[0], env, rng, prefill[1]) if mode == "prefill" else None
     done = False
     while not done:
         if policy is not None:
@@ -445,7 +446,7 @@ class Run:
         c = self.counters
         returns, successes, blocked = [], [], []
         for k in range(self.cfg.test_episodes):
-            seed = episode_seed(self.cfg.seed, TEST_SEED_OFFSET + c.tests * self.cfg.test_episodes + k)
+            seed = episode_seed(self.cfg.seed, c.tests * self.cfg.test_episodes + k, "test")
             episode = run_episode(self.env, self.agent, seed, "greedy", self.rng, self.imaginer)
             ret, success = summary(episode)
             returns.append(ret)
@@ -470,7 +471,7 @@ class Run:
         cfg, c = self.cfg, self.counters
         start_time, start_steps = time.time(), c.env_steps
         while c.env_steps < cfg.steps:
-            mode = "random" if c.env_steps < cfg.prefill else "explore"
+            mode = "prefill" if c.env_steps < cfg.prefill else "explore"
             episode = run_episode(self.env, self.agent, episode_seed(cfg.seed, c.episodes), mode, self.rng,
                                   self.imaginer, pool=self.agent.viewpoint is not None,
                                   prefill=(cfg.prefill_policy, cfg.prefill_noise))
@@ -480,7 +481,7 @@ class Run:
             c.env_steps += (len(episode["reward"]) - 1) * cfg.env.action_repeat
             ret, success = summary(episode)
             self.logger.scalars(c.env_steps, {"train/return": ret, "train/success": float(success),
-                                              "train/prefill": float(mode == "random"),
+                                              "train/prefill": float(mode == "prefill"),
                                               "train/hand_blocked": float(episode["blocked"][1:].mean())}
                                 | viewpoint_stats(episode, self.imaginer))
             if c.env_steps >= cfg.prefill:
@@ -501,7 +502,7 @@ class Run:
             rate = (c.env_steps - start_steps) / max(time.time() - start_time, 1e-9)
             eta = (cfg.steps - c.env_steps) / max(rate, 1e-9)
             self.log(f"[train] env step {c.env_steps:,}/{cfg.steps:,} ({c.env_steps / cfg.steps:.0%}), "
-                     f"episode {c.episodes} ({cfg.prefill_policy if mode == 'random' else mode}) return {ret:.1f}, "
+                     f"episode {c.episodes} ({cfg.prefill_policy if mode == 'prefill' else mode}) return {ret:.1f}, "
                      f"{c.updates:,} updates, "
                      f"{rate:.1f} env steps/s, ETA {eta / 60:.0f} min")
         return self.dir
@@ -545,10 +546,10 @@ def evaluate(run_dir: str | Path, episodes: int, log=print, policy: str = "agent
     cfg, state, env, agent, imaginer = open_run(run_dir)
     try:
         rng = np.random.default_rng(cfg.seed)
-        mode, prefill = ("greedy", ("random", 0.0)) if policy == "agent" else ("random", (policy, cfg.prefill_noise))
+        mode, prefill = ("greedy", ("random", 0.0)) if policy == "agent" else ("prefill", (policy, cfg.prefill_noise))
         returns, successes = [], []
         for k in range(episodes):
-            ret, success = summary(run_episode(env, agent, episode_seed(cfg.seed, 2 * TEST_SEED_OFFSET + k),
+            ret, success = summary(run_episode(env, agent, episode_seed(cfg.seed, k, "eval"),
                                                mode, rng, imaginer, prefill=prefill))
             returns.append(ret)
             successes.append(success)
