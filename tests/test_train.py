@@ -44,8 +44,11 @@ def straight_run(tmp_path_factory):
 
 def test_run_trains_tests_and_writes_its_artifacts(straight_run):
     run = straight_run
-    for name in ("config.yaml", "checkpoint.pt", "metrics.jsonl", "returns.png"):
+    for name in ("config.yaml", "checkpoint.pt", "metrics.jsonl", "returns.png", "provenance.jsonl"):
         assert (run / name).is_file(), name
+    started = json.loads((run / "provenance.jsonl").read_text().splitlines()[0])
+    assert started["argv"][1:3] == ["train", "--preset"] and started["commit"] and started["env_steps"] == 0
+    assert json.loads((run / "done.json").read_text())["wall_min"] > 0
     assert (run / "config.yaml").read_text().startswith("# ran on cpu in fp32\n")  # as asked by TINY
     assert len(list((run / "episodes").glob("episode-*.npz"))) == 7
     assert sorted(p.name for p in (run / "videos").iterdir()) == ["test-00000080.gif", "test-00000160.gif",

@@ -42,6 +42,19 @@ def _cpu_flags() -> frozenset[str]:
     return frozenset(next((line.split(":", 1)[1].split() for line in lines if line.startswith("flags")), []))
 
 
+def cpu_name() -> str:
+    """The CPU's model name and its widest matrix/vector units (AMX, AVX-512, AVX2), for benchmark tables."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+        model = next(line.split(":", 1)[1].strip() for line in text.splitlines() if line.startswith("model name"))
+    except (OSError, StopIteration):
+        model = "unknown CPU"
+    flags = _cpu_flags()
+    units = [name for name, flag in (("AMX-BF16", "amx_bf16"), ("AVX-512", "avx512f"), ("AVX2", "avx2"))
+             if flag in flags]
+    return f"{model} ({', '.join(units) or 'no AVX2'})"
+
+
 def native_bf16(device: torch.device) -> bool:
     """Whether ``device`` computes bf16 in hardware: a CUDA GPU of compute capability 8.0 or later, or a CPU
     with AMX-BF16 or AVX512-BF16. Elsewhere bf16 is emulated, and slower than fp32."""

@@ -28,7 +28,7 @@ from viewimag.agent.dreamer import AgentConfig, Dreamer
 from viewimag.analysis.curves import filmstrip, return_curve
 from viewimag.analysis.views import label_frames
 from viewimag.config import apply_overrides, config_changes, flat, from_dict
-from viewimag.device import cuda_rng_states, restore_cuda_rng, to_floats
+from viewimag.device import cpu_name, cuda_rng_states, restore_cuda_rng, to_floats
 from viewimag.envs.policies import POLICIES, expert_class, make_policy
 from viewimag.envs.tasks import EnvConfig, ViewEnv, resolve_views
 from viewimag.errors import UserError
@@ -295,6 +295,21 @@ def save_gif(frames: np.ndarray, path: Path, fps: int = 10) -> Path:
 
 
 # -- the run directory --------------------------------------------------------------------------
+def provenance() -> dict:
+    """The command, the code's commit (with '+dirty' for uncommitted changes) and the CPU, for results files."""
+    import platform
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[2]
+    try:
+        commit = subprocess.run(["git", "-C", str(root), "describe", "--always", "--dirty=+dirty", "--abbrev=12"],
+                                capture_output=True, text=True, timeout=10).stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        commit = "unknown"
+    return {"started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "argv": sys.argv, "commit": commit,
+            "cpu": cpu_name(), "machine": platform.machine()}
+
 @dataclass
 class Counters:
     env_steps: int = 0
@@ -389,8 +404,12 @@ class Run:
         else:
             self.replay.restore([])
         self.logger = RunLogger(self.dir, self.counters.env_steps if state else None)
-        log(f"[train] agent on {self.agent.device} in {self.agent.precision}; rendering with "
-            f"{self.env.renderer.gl_renderer()}")
+        self.wall_s = state.get("wall_s", 0.0) if state else 0.0  # seconds in the training loop, resumes included
+        gl = self.env.renderer.gl_renderer()
+        log(f"[train] agent on {self.agent.device} in {self.agent.precision}; rendering with {gl}")
+        with open(self.dir / "provenance.jsonl", "a") as f:  # one line per start: what made this run, where
+            f.write(json.dumps(provenance() | {"env_steps": self.counters.env_steps, "device": str(self.agent.device),
+                                               "precision": self.agent.precision, "gl": gl}) + "\n")
 
     def checkpoint(self) -> None:
         state = {
@@ -402,6 +421,7 @@ class Run:
             "rng": {"numpy": self.rng.bit_generator.state, "torch": torch.get_rng_state(),
                     "cuda": cuda_rng_states()},
             "episodes": list(self.replay.names),
+            "wall_s": self.wall_s,
         }
         tmp = self.ckpt.with_suffix(".tmp")
         torch.save(state, tmp)
@@ -470,6 +490,7 @@ class Run:
     def train(self) -> Path:
         cfg, c = self.cfg, self.counters
         start_time, start_steps = time.time(), c.env_steps
+        last = start_time
         while c.env_steps < cfg.steps:
             mode = "prefill" if c.env_steps < cfg.prefill else "explore"
             episode = run_episode(self.env, self.agent, episode_seed(cfg.seed, c.episodes), mode, self.rng,
@@ -498,6 +519,8 @@ class Run:
                     self.test_phase()
                     c.next_test = c.env_steps + cfg.test_every
                     plot_run(self.dir, self.logger.read(), cfg.prefill_policy)
+            now = time.time()
+            self.wall_s, last = self.wall_s + now - last, now
             self.checkpoint()
             rate = (c.env_steps - start_steps) / max(time.time() - start_time, 1e-9)
             eta = (cfg.steps - c.env_steps) / max(rate, 1e-9)
@@ -517,7 +540,8 @@ def train(run_dir: str | Path, cfg: TrainConfig, log=print) -> Path:
     try:
         out = run.train()
         plot_run(run.dir, run.logger.read(), cfg.prefill_policy)
-        (run.dir / DONE).write_text(json.dumps({"steps": cfg.steps, "env_steps": run.counters.env_steps}))
+        (run.dir / DONE).write_text(json.dumps({"steps": cfg.steps, "env_steps": run.counters.env_steps,
+                                                "wall_min": round(run.wall_s / 60, 1)}))
         return out
     finally:
         run.close()
