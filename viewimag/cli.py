@@ -153,6 +153,13 @@ def cmd_nerf_figure(args: argparse.Namespace) -> None:
     print(true_vs_imagined_figure(rows, [names[i] for i in picks], args.out, title))
 
 
+def cmd_learning(args: argparse.Namespace) -> None:
+    from viewimag.analysis.learning import report
+
+    for path in report(args.runs, args.out):
+        print(path)
+
+
 def cmd_presets(args: argparse.Namespace) -> None:
     from viewimag.run import train, train_nerf
 
@@ -514,6 +521,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run", help="instead: how often this view-imagination run's chosen viewpoint sees the target "
                    "in --episodes greedy test episodes, against the visibility oracle")
     p.set_defaults(func=cmd_visibility)
+
+    p = sub.add_parser("learning", help="whether agents learn: every seed's test curve against the random policy, "
+                       "saturation and critic bound (table and figure)")
+    p.add_argument("--runs", nargs="+", required=True, help="training runs or sweep directories")
+    p.add_argument("--out", required=True, help="directory for learning.md, learning.json and learning.png")
+    p.set_defaults(func=cmd_learning)
 
     p = sub.add_parser("presets", help="every preset of train and train-nerf, one line each")
     p.set_defaults(func=cmd_presets)

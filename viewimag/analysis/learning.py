@@ -1,0 +1,133 @@
+"""Whether agents learn: every seed's test curve against the random policy, and the signs of collapse
+(saturated actions, a critic above what the imagined rewards allow), from run directories.
+
+``viewimag learning --runs DIR ...`` takes training runs or sweep directories (every ``<preset>/seed<k>``
+run in them); each run's random baseline is its ``eval-random.json`` (``viewimag eval --policy random``)
+or, for a run without one, the first one found among the runs of the same preset.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from viewimag.analysis.views import pyplot, save
+from viewimag.errors import UserError
+from viewimag.run.logger import read_metrics
+
+
+def find_runs(paths: list[str | Path]) -> list[Path]:
+    """Training run directories: the paths themselves, or the ``*/seed*`` runs of sweep directories."""
+    runs = []
+    for path in map(Path, paths):
+        if (path / "metrics.jsonl").exists():
+            runs.append(path)
+        else:
+            found = sorted(p.parent for p in path.glob("*/seed*/metrics.jsonl"))
+            if not found:
+                raise UserError(f"{path}: neither a training run (metrics.jsonl) nor a sweep of them")
+            runs += found
+    return runs
+
+
+def load(run: Path) -> dict:
+    metrics = read_metrics(run / "metrics.jsonl")
+    tests = [m for m in metrics if "test/return" in m]
+    phases = [m for m in metrics if "behavior/action_saturation" in m]
+    done = json.loads((run / "done.json").read_text()) if (run / "done.json").exists() else {}
+    random = json.loads((run / "eval-random.json").read_text()) if (run / "eval-random.json").exists() else None
+    name = run.parent.name if run.name.startswith("seed") else run.name
+    return {"run": str(run), "preset": name, "seed": run.name, "done": bool(done), "wall_min": done.get("wall_min"),
+            "steps": np.array([m["step"] for m in tests]), "returns": np.array([m["test/return"] for m in tests]),
+            "success": np.array([m["test/success"] for m in tests]),
+            "test_episodes": yaml.safe_load((run / "config.yaml").read_text())["test_episodes"],
+            "phase_steps": np.array([m["step"] for m in phases]),
+            "saturation": np.array([m["behavior/action_saturation"] for m in phases]),
+            "value_max": np.array([m.get("behavior/value_max", np.nan) for m in phases]),
+            "value_bound": np.array([m.get("behavior/value_bound", np.nan) for m in phases]),
+            "random": random}
+
+
+def summarise(run: dict, random_return: float) -> dict:
+    r, steps = run["returns"], run["steps"]
+    best = int(np.argmax(r)) if len(r) else 0
+    # after its best point, did the curve fall below half of it?
+    fell = bool(len(r) and (r[best:] < 0.5 * r[best]).any())
+    return {"preset": run["preset"], "seed": run["seed"], "test_episodes": run["test_episodes"],
+            "env_steps": int(steps[-1]) if len(steps) else 0,
+            "finished": run["done"], "final_return": float(r[-1]) if len(r) else float("nan"),
+            "best_return": float(r[best]) if len(r) else float("nan"),
+            "best_at": int(steps[best]) if len(r) else 0, "random_return": random_return,
+            "final_vs_random": float(r[-1] / random_return) if len(r) and random_return > 0 else float("nan"),
+            "final_success": float(run["success"][-1]) if len(r) else float("nan"),
+            "best_success": float(run["success"].max()) if len(r) else float("nan"),
+            "fell_below_half_best": fell,
+            "max_saturation": float(run["saturation"].max()) if len(run["saturation"]) else float("nan"),
+            "critic_above_bound": int(np.sum(run["value_max"] > run["value_bound"])),
+            "phases": len(run["phase_steps"]), "wall_min": run["wall_min"]}
+
+
+def baselines(runs: list[dict]) -> dict[str, float]:
+    """The random policy's mean test return per preset (the first run of the preset that has one)."""
+    out: dict[str, float] = {}
+    for run in runs:
+        if run["random"] is not None:
+            out.setdefault(run["preset"], run["random"]["return_mean"])
+    return out
+
+
+def report(paths: list[str | Path], out: str | Path) -> tuple[Path, Path, Path]:
+    """The per-seed table (markdown and json) and the figure of a set of runs, written to ``out``/."""
+    runs = [load(p) for p in find_runs(paths)]
+    random = baselines(runs)
+    missing = sorted({r["preset"] for r in runs} - set(random))
+    if missing:
+        raise UserError(f"no random-policy baseline for {', '.join(missing)}: run viewimag eval --run RUN "
+                        "--policy random --episodes 20 on one of its runs")
+    rows = [summarise(r, random[r["preset"]]) for r in runs]
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    lines = ["| preset | seed | env steps | final test return | × random | best (at step) | final / best success "
+             "| fell below half its best | max saturated share | critic above bound (phases) | wall min |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['preset']} | {r['seed']}{'' if r['finished'] else ' (running)'} | {r['env_steps']:,} "
+                     f"| {r['final_return']:.1f} | {r['final_vs_random']:.1f}× | {r['best_return']:.1f} "
+                     f"({r['best_at']:,}) | {r['final_success']:.0%} / {r['best_success']:.0%} "
+                     f"| {'yes' if r['fell_below_half_best'] else 'no'} | {r['max_saturation']:.2f} "
+                     f"| {r['critic_above_bound']} of {r['phases']} "
+                     f"| {'-' if r['wall_min'] is None else r['wall_min']} |")
+    episodes = sorted({r["test_episodes"] for r in rows})
+    lines += ["", f"Test episodes per point: {', '.join(map(str, episodes))}. Random policy (mean test return, "
+              "`eval-random.json`): " + ", ".join(f"{k} {v:.2f}" for k, v in random.items())]
+    md, js = out / "learning.md", out / "learning.json"
+    md.write_text("\n".join(lines) + "\n")
+    js.write_text(json.dumps(rows, indent=2))
+    return md, js, figure(runs, random, out / "learning.png")
+
+
+def figure(runs: list[dict], random: dict[str, float], out: Path) -> Path:
+    """Per preset: every seed's test return (top) and saturated share (bottom), with the random policy's
+    return and 10x / 20x of it."""
+    plt = pyplot()
+    presets = list(dict.fromkeys(r["preset"] for r in runs))
+    fig, axes = plt.subplots(2, len(presets), figsize=(5.5 * len(presets), 6.5), squeeze=False, sharex="col")
+    for col, preset in enumerate(presets):
+        top, bottom = axes[0, col], axes[1, col]
+        for run in (r for r in runs if r["preset"] == preset):
+            line, = top.plot(run["steps"], run["returns"], marker="o", lw=1.2, label=run["seed"])
+            bottom.plot(run["phase_steps"], run["saturation"], color=line.get_color(), lw=1.0)
+        for k, style in ((1, "-"), (10, "--"), (20, ":")):
+            top.axhline(k * random[preset], color="grey", ls=style, lw=0.8,
+                        label="random policy" if k == 1 else f"{k}x random")
+        top.set_title(preset)
+        top.set_ylabel("test return")
+        top.legend(fontsize=7)
+        bottom.axhline(0.2, color="grey", ls="--", lw=0.8)
+        bottom.set_ylabel("saturated share of imagined actions")
+        bottom.set_xlabel("env steps")
+        bottom.set_ylim(0, 1)
+    return save(fig, out)
