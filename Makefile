@@ -3,7 +3,7 @@
 VENV := .venv/bin
 DEMO := demo
 
-.PHONY: setup demo test test-all bench cuda-smoke lint clean cpu-occluded fig1-door-cpu nerf-door-cpu
+.PHONY: setup demo test test-all bench cuda-smoke learn-cpu lint clean cpu-occluded fig1-door-cpu nerf-door-cpu
 
 setup: .venv/.setup-done
 
@@ -32,7 +32,8 @@ $(DEMO)/vi/returns.png: $(DEMO)/nerf/nerf.pt
 	$(VENV)/viewimag train --preset lift-vi-learn-3-cpu --run $(DEMO)/vi synthesis.checkpoint=$< \
 		steps=3000 prefill=1000 env.horizon=100 train_every=500 train_steps=25 test_every=1000 test_episodes=2
 
-# Issue 7's CPU-scale protocol on LiftOccluded, hours on 2 cores (every step resumes or is skipped when
+# The CPU-scale protocol on LiftOccluded, at the learn-cpu budget (30,000 steps a run; about 70 min per
+# single-view run on one core, more with the NeRF), every step resuming or skipped when
 # done): the visibility table, the oracle grid and a random policy's return, a NeRF trained on mixed
 # LiftOccluded data with its held-out evaluation and pictures, vi-learn-22 with that NeRF, then
 # Figure 1, the table and every run's metrics and config under results/cpu-occluded/.
@@ -47,7 +48,7 @@ cpu-occluded: setup $(OCC)/visibility.json
 	$(VENV)/viewimag plot --runs runs/cpu-occluded runs/cpu-occluded-nerf --out results/cpu-occluded/figure1
 	scripts/keep-results.sh results/cpu-occluded runs/cpu-occluded runs/cpu-occluded-nerf
 
-# Issue 6: Figure 1 middle and right at the CPU budget of the fig1-door-cpu grid (about two hours here),
+# Figure 1 middle and right at the learn-cpu budget (14 runs of 30,000 steps: most of a day on 2 cores),
 # the saliency of single-front and vi-learn-22, and the HTML report ($(FIG1)/report.html).
 FIG1 := runs/fig1-door-cpu
 fig1-door-cpu: setup
@@ -58,7 +59,7 @@ fig1-door-cpu: setup
 	$(VENV)/viewimag report --runs $(FIG1)
 	scripts/keep-results.sh results/fig1-door-cpu $(FIG1)
 
-# Issue 3's protocol on Door (about 35 min of collection and 1-2 h of training on two cores; every step
+# The view-synthesis protocol on Door (about 35 min of collection and 1-2 h of training on two cores; every step
 # resumes or is skipped when done): 80 random-policy episodes recorded every 5th step, the cpu-preset NeRF,
 # its held-out evaluation from the front view, Figure 2 (left) and the renderer benchmark, under $(NERF)/.
 DOOR_ENV := --task Door --views front,22
@@ -121,6 +122,17 @@ test-all: setup
 bench: setup
 	$(VENV)/viewimag bench env
 	$(VENV)/viewimag bench agent
+
+# The single-view agents at the CPU budget (docs/agent.md): 3 seeds of Lift and Door single-front, 30,000
+# steps each (about 70 min a run on one core here, two at a time), their random baselines, the per-seed
+# table and figure, and every run's small files under results/learn-cpu/.
+LEARN := runs/learn-cpu
+learn-cpu: setup
+	$(VENV)/viewimag sweep --grid learn-cpu --seeds 3 --workers 2 --threads 1 --out $(LEARN)
+	for preset in lift-single-front-cpu door-single-front-cpu; do test -e $(LEARN)/$$preset/seed0/eval-random.json || \
+	  $(VENV)/viewimag eval --run $(LEARN)/$$preset/seed0 --policy random --episodes 20 || exit 1; done
+	$(VENV)/viewimag learning --runs $(LEARN) --out results/learn-cpu
+	scripts/keep-results.sh results/learn-cpu $(LEARN)
 
 # Every GPU-node path at a tiny size (a few minutes; the CPU where there is no GPU): a table, non-zero on failure.
 cuda-smoke: setup

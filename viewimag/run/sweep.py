@@ -33,7 +33,7 @@ GRIDS["fig1-door-cpu"] = list(dict.fromkeys(GRIDS["fig1-middle-cpu"] + GRIDS["fi
 PANELS = {"fig1-door-cpu": ["fig1-middle-cpu", "fig1-right-cpu"]}
 CPU_GRID_OVERRIDES = [f"{k}={v}" for k, v in CPU_GRID_BUDGET.items()]
 GRID_OVERRIDES = {name: CPU_GRID_OVERRIDES for name in ("fig1-middle-cpu", "fig1-right-cpu", "fig1-door-cpu")}
-# Issue 7's CPU-scale protocol (vi-learn-22 with the oracle; the NeRF run adds
+# The LiftOccluded protocol (vi-learn-22 with the oracle; the NeRF run adds
 # synthesis.name=nerf synthesis.checkpoint=PATH as grid overrides in a grid file).
 # The single-view agents learning at the CPU budget.
 GRIDS["learn-cpu"] = ["lift-single-front-cpu", "door-single-front-cpu"]

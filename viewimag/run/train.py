@@ -141,7 +141,7 @@ LEARN_CPU_BUDGET = {"steps": 30_000, "test_episodes": 8}
 # The CPU comparison grids (cpu-occluded, fig1-*-cpu) run at that budget, imagining with the oracle
 # unless a grid file names a NeRF. Budgets never cut prefill or warm-up: runs without them collapsed.
 CPU_GRID_BUDGET = LEARN_CPU_BUDGET | {"synthesis.name": "oracle"}
-# The CPU-scale protocol on LiftOccluded (issue 7): Lift's CPU presets (their mixed prefill is the
+# The CPU-scale protocol on LiftOccluded: Lift's CPU presets (their mixed prefill is the
 # same for every run of a comparison) at that budget. N = 22: the smallest set in which some candidate
 # sees the cube in >= 95% of states. Its fixed multi-view baseline is the front view plus v22_06, the
 # candidate that sees the cube in the most states (results/cpu-occluded/visibility.md).
