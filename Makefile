@@ -139,7 +139,7 @@ cuda-smoke: setup
 	$(VENV)/viewimag smoke --out runs/smoke
 
 lint: setup
-	$(VENV)/ruff check viewimag tests
+	$(VENV)/ruff check viewimag tests scripts
 
 clean:
 	rm -rf $(DEMO) .pytest_cache
