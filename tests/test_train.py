@@ -184,15 +184,37 @@ def test_training_warns_when_the_critic_exceeds_the_imagined_reward_bound():
     lines = []
     run = Run.__new__(Run)  # the training phase alone, with updates that report given metrics
     run.counters, run.logger, run.log = Counters(), Logger(), lines.append
+    run.batches = lambda updates: [None] * updates
     for value_max, warned in ((50.0, False), (120.0, True)):
         lines.clear()
-        run.update = lambda behavior, v=value_max: {"behavior/value_max": v, "behavior/value_bound": 78.0}
+        run.update = lambda drawn, behavior, v=value_max: {"behavior/value_max": v, "behavior/value_bound": 78.0}
         run.train_phase(4)
         assert any("exceeds 78.0" in line for line in lines) == warned, lines
         assert run.logger.values["behavior/value_max"] == value_max and run.logger.values["train/updates"] > 0
     # a metric reported by some updates only (value learning, on updates whose batch holds pool states) is
     # averaged over those updates
     reports = iter([{"viewpoint/value_loss": 2.0}, {}, {"viewpoint/value_loss": 4.0}, {}])
-    run.update = lambda behavior: next(reports)
+    run.update = lambda drawn, behavior: next(reports)
     run.train_phase(4)
     assert run.logger.values["viewpoint/value_loss"] == 3.0
+
+
+@pytest.mark.parametrize("device", ["cpu", "cuda"])
+def test_a_phase_draws_its_batches_in_order_and_none_past_its_end(device):
+    """On a GPU the next batch is drawn while the update before it runs (a thread); either way a phase
+    draws exactly its updates' batches from the batch stream, in order, so that a checkpoint after the
+    phase leaves no batch half-drawn."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from viewimag.run.train import Run
+
+    run = Run.__new__(Run)
+    run.agent = SimpleNamespace(device=torch.device(device))
+    run.batch_rng = np.random.default_rng(5)
+    run.draw = lambda: run.batch_rng.integers(1 << 30)  # stands in for sampling a batch
+    got = list(run.batches(6))
+    reference = np.random.default_rng(5)
+    assert got == [reference.integers(1 << 30) for _ in range(6)]
+    assert run.batch_rng.bit_generator.state == reference.bit_generator.state  # nothing drawn ahead

@@ -17,6 +17,7 @@ import json
 import math
 import time
 from collections import defaultdict
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -383,6 +384,7 @@ class Run:
 
         torch.manual_seed(cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
+        self.batch_rng = np.random.default_rng([cfg.seed, 1])  # the replay batches' own stream (see batches)
         self.env = ViewEnv(cfg.env)
         self.agent, self.imaginer = build_agent(cfg, self.env)
         # The config keeps device and precision as asked (auto resolves anew wherever the run is loaded);
@@ -395,6 +397,8 @@ class Run:
             restore_agent(self.agent, state, self.ckpt)
             self.counters = Counters(**state["counters"])
             self.rng.bit_generator.state = state["rng"]["numpy"]
+            if "batches" in state["rng"]:
+                self.batch_rng.bit_generator.state = state["rng"]["batches"]
             torch.set_rng_state(state["rng"]["torch"])
             restore_cuda_rng(state["rng"].get("cuda", []))
             self.replay.restore(state["episodes"])
@@ -418,7 +422,8 @@ class Run:
             "agent": self.agent.state_dict(),
             "optim": {name: opt.state_dict() for name, opt in self.agent.optimizers().items()},
             "counters": dataclasses.asdict(self.counters),
-            "rng": {"numpy": self.rng.bit_generator.state, "torch": torch.get_rng_state(),
+            "rng": {"numpy": self.rng.bit_generator.state, "batches": self.batch_rng.bit_generator.state,
+                    "torch": torch.get_rng_state(),
                     "cuda": cuda_rng_states()},
             "episodes": list(self.replay.names),
             "wall_s": self.wall_s,
@@ -432,11 +437,30 @@ class Run:
         for episode in self.replay.episodes[:-self.cfg.agent.viewpoint.pool_episodes]:
             episode.pop("pool_images", None)
 
-    def update(self, behavior: bool = True) -> dict[str, float]:
-        """One training update: world model and (with ``behavior``) actor-critic and, for vi-learn,
-        value learning."""
-        sample = self.replay.sample(self.cfg.batch_size, self.cfg.batch_length, self.rng)
-        batch = self.agent.to_device({k: sample[k] for k in self.agent.batch_keys})
+    def draw(self) -> tuple[dict[str, np.ndarray], dict[str, torch.Tensor]]:
+        """A replay batch: the sampled arrays and their tensors on the agent's device."""
+        sample = self.replay.sample(self.cfg.batch_size, self.cfg.batch_length, self.batch_rng)
+        return sample, self.agent.to_device({k: sample[k] for k in self.agent.batch_keys})
+
+    def batches(self, updates: int):
+        """The batches of a training phase. On a GPU each is sampled and copied while the update before it
+        runs; from their own random stream, so that a phase draws the same batches either way."""
+        if self.agent.device.type != "cuda":
+            for _ in range(updates):
+                yield self.draw()
+            return
+        with ThreadPoolExecutor(1) as pool:
+            ahead = pool.submit(self.draw)
+            for i in range(updates):
+                drawn = ahead.result()
+                if i + 1 < updates:  # never past the phase: a checkpoint follows it
+                    ahead = pool.submit(self.draw)
+                yield drawn
+
+    def update(self, drawn: tuple[dict, dict], behavior: bool = True) -> dict[str, float]:
+        """One training update on a drawn batch: world model and (with ``behavior``) actor-critic and, for
+        vi-learn, value learning."""
+        sample, batch = drawn
         metrics, post = self.agent.update(batch, behavior)
         if self.agent.viewpoint is not None and behavior:
             t0 = time.perf_counter()
@@ -448,10 +472,10 @@ class Run:
     def train_phase(self, updates: int, behavior: bool = True) -> None:
         sums: dict[str, float] = defaultdict(float)
         counts: dict[str, int] = defaultdict(int)  # value learning reports only on updates with pool states
-        for i in range(updates):
+        for i, drawn in enumerate(self.batches(updates)):
             if not behavior and i % 100 == 0:
                 self.log(f"[train] world-model warm-up: update {i:,}/{updates:,}")
-            for k, v in self.update(behavior).items():
+            for k, v in self.update(drawn, behavior).items():
                 sums[k] += v
                 counts[k] += 1
         self.counters.updates += updates
