@@ -197,7 +197,11 @@ def smoke(out: Path, device_name: str = "auto", log=print) -> Check:
                                   stdout=f, stderr=subprocess.STDOUT, env=env, timeout=600).returncode
         if code:
             raise RuntimeError(f"exit {code}; see {log_file}")
-        return next((line for line in log_file.read_text().splitlines() if line.startswith("| 22 |")), "ran")
+        row = next((line for line in log_file.read_text().splitlines() if line.startswith("| 22 |")), None)
+        if row is None:
+            raise RuntimeError(f"no N = 22 row in its table; see {log_file}")
+        _, update, value, _, added = (c.strip() for c in row.strip("| ").split("|"))
+        return f"N = 22: update {update} s, value learning {value} s ({added})"
 
     def agent_resume() -> str:
         base = ["train", "--preset", "lift-vi-learn-3-cpu", "--run", str(vi),
