@@ -44,7 +44,7 @@ def load_sweep(directory: str | Path) -> dict:
 
 def panels(sweep: dict) -> list[dict]:
     """A sweep as figure panels: one, or one per paper panel its grid combines (fig1-door-cpu)."""
-    from viewimag.run.sweep import GRIDS, PANELS
+    from viewimag.run.grids import GRIDS, PANELS
 
     return [sweep | {"grid": name, "presets": [p for p in sweep["presets"] if p in GRIDS[name]],
                      "curves": {p: c for p, c in sweep["curves"].items() if p in GRIDS[name]}}

@@ -14,7 +14,7 @@ from viewimag.agent.dreamer import Dreamer
 from viewimag.config import apply_overrides
 from viewimag.device import resolve_precision
 from viewimag.envs.tasks import ViewEnv
-from viewimag.run.sweep import GRID_OVERRIDES, GRIDS
+from viewimag.run.grids import GRID_OVERRIDES, GRIDS
 from viewimag.run.train import preset
 
 

@@ -19,27 +19,8 @@ import yaml
 
 from viewimag.config import apply_overrides
 from viewimag.errors import UserError
-from viewimag.run.train import CPU_GRID_BUDGET, DONE, LEARN_CPU_BUDGET, preset
-
-# The paper's Figure 1 panels; "-cpu" grids use the CPU presets of the same runs.
-GRIDS: dict[str, list[str]] = {
-    "fig1-left": ["lift-single-front", "lift-single-side", "lift-single-bird"],
-    "fig1-middle": ["door-single-front", "door-multi-front-side", "door-vi-learn-22", "door-vi-learn-3"],
-    "fig1-right": ["door-vi-learn-22", "door-vi-learn-3", "door-vi-random-22", "door-vi-random-3"],
-}
-GRIDS |= {f"{name}-cpu": [f"{p}-cpu" for p in presets] for name, presets in list(GRIDS.items())}
-# Figure 1 middle and right share two runs: one sweep of the union draws both panels.
-GRIDS["fig1-door-cpu"] = list(dict.fromkeys(GRIDS["fig1-middle-cpu"] + GRIDS["fig1-right-cpu"]))
-PANELS = {"fig1-door-cpu": ["fig1-middle-cpu", "fig1-right-cpu"]}
-CPU_GRID_OVERRIDES = [f"{k}={v}" for k, v in CPU_GRID_BUDGET.items()]
-GRID_OVERRIDES = {name: CPU_GRID_OVERRIDES for name in ("fig1-middle-cpu", "fig1-right-cpu", "fig1-door-cpu")}
-# The LiftOccluded protocol (vi-learn-22 with the oracle; the NeRF run adds
-# synthesis.name=nerf synthesis.checkpoint=PATH as grid overrides in a grid file).
-# The single-view agents learning at the CPU budget.
-GRIDS["learn-cpu"] = ["lift-single-front-cpu", "door-single-front-cpu"]
-GRID_OVERRIDES["learn-cpu"] = [f"{k}={v}" for k, v in LEARN_CPU_BUDGET.items()]
-GRIDS["cpu-occluded"] = [f"liftoccluded-{p}-cpu" for p in
-                         ("single-front", "multi-front-best", "vi-random-22", "vi-learn-22")]
+from viewimag.run.grids import GRID_OVERRIDES, GRIDS
+from viewimag.run.train import DONE, preset
 
 
 @dataclass

@@ -34,6 +34,7 @@ from viewimag.envs.policies import POLICIES, expert_class, make_policy
 from viewimag.envs.tasks import EnvConfig, ViewEnv, resolve_views
 from viewimag.errors import UserError
 from viewimag.run.collect import episode_seed
+from viewimag.run.grids import CPU_GRID_BUDGET
 from viewimag.run.imagine import Imaginer
 from viewimag.run.logger import RunLogger
 from viewimag.run.replay import EpisodeReplay
@@ -135,13 +136,6 @@ VI_VARIANTS = {f"vi-{mode}-{n}": (mode, str(n)) for mode in ("learn", "random") 
 CPU_VI_CHANGES = {"agent.viewpoint.value_states": 16}  # states per value-learning step 32 -> 16
 
 
-# The CPU budget at which the single-view agents learn (grid learn-cpu, docs/agent.md): 30,000 env steps
-# with the presets' own prefill (10,000 mixed) and world-model warm-up (1,000 updates), 8 test
-# episodes per point. The paper: 1M steps.
-LEARN_CPU_BUDGET = {"steps": 30_000, "test_episodes": 8}
-# The CPU comparison grids (cpu-occluded, fig1-*-cpu) run at that budget, imagining with the oracle
-# unless a grid file names a NeRF. Budgets never cut prefill or warm-up: runs without them collapsed.
-CPU_GRID_BUDGET = LEARN_CPU_BUDGET | {"synthesis.name": "oracle"}
 # The CPU-scale protocol on LiftOccluded: Lift's CPU presets (their mixed prefill is the
 # same for every run of a comparison) at that budget. N = 22: the smallest set in which some candidate
 # sees the cube in >= 95% of states. Its fixed multi-view baseline is the front view plus v22_06, the
