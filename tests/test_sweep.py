@@ -169,3 +169,13 @@ def test_local_runs_are_spread_over_the_gpus_and_a_run_given_none_sees_none(tmp_
     assert sorted(seen) == ["2", "2", "5", "5"]  # two workers, one GPU each, reused as runs finish
     assert run_trial(show, str(tmp_path / "none.log"), 1, gpus="") == 0  # Ray gave the trial no GPU
     assert (tmp_path / "none.log").read_text().strip() == ""
+
+
+def test_bench_vi_moves_its_batch_to_the_agents_device(monkeypatch):
+    from viewimag.agent.dreamer import Dreamer
+    from viewimag.benchmarks import vi
+
+    moved, to_device = [], Dreamer.to_device
+    monkeypatch.setattr(Dreamer, "to_device", lambda self, b: moved.append(sorted(b)) or to_device(self, b))
+    vi.update_times("Lift", 3, 1)
+    assert ["action", "c2w", "images", "reward"] in moved

@@ -868,3 +868,18 @@ def test_occupancy_cell_indices_are_exact_under_bf16_autocast():
         got = nerf.cell_index(cell, res)
     np.testing.assert_array_equal(got.numpy(), expected)
     assert got.max() <= res**3 - 1
+
+
+def test_resume_loads_the_checkpoint_to_the_cpu_whatever_the_training_device(small_data, tmp_path, monkeypatch):
+    """The saved RNG states must reach set_rng_state as CPU tensors: a checkpoint mapped to the training
+    device (CUDA) made torch.set_rng_state raise on resume."""
+    from viewimag.run import train_nerf as tn
+
+    out, cfg = tmp_path / "run", tiny_config(20)
+    cfg.checkpoint_every = 10
+    train_nerf(str(small_data), str(out), cfg)
+    (out / "nerf.pt").unlink()
+    maps, load = [], torch.load
+    monkeypatch.setattr(tn.torch, "load", lambda *a, **k: maps.append(k.get("map_location")) or load(*a, **k))
+    train_nerf(str(small_data), str(out), cfg, resume=True)
+    assert maps[0] == "cpu"  # not the training device (torch.device("cpu") here, "cuda" on a GPU)

@@ -78,7 +78,7 @@ class Dreamer(nn.Module):
     def to_device(self, batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
         """Arrays as tensors on the agent's device; to a GPU through pinned memory, without waiting for the copy."""
         if self.device.type != "cuda":
-            return {k: torch.as_tensor(v) for k, v in batch.items()}
+            return {k: torch.as_tensor(v, device=self.device) for k, v in batch.items()}
         return {k: torch.as_tensor(v).pin_memory().to(self.device, non_blocking=True) for k, v in batch.items()}
 
     def update(self, batch: dict[str, torch.Tensor], behavior: bool = True) -> tuple[dict[str, float], State]:
