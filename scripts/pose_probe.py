@@ -1,7 +1,7 @@
 """Probe: how well does a CNN recover the arm's pose entries (PROPRIO_POSE) from the front 64x64 image alone?
 
 Trained on the front images of data/door_train80e5.h5, scored (R² per entry, then averaged) on every 2nd step of
-data/door_eval.h5. Run from the repository root: `.venv/bin/python results/pose-probe/pose_probe.py 30`.
+data/door_eval.h5. Run from the repository root: `.venv/bin/python scripts/pose_probe.py 30`.
 The same computation as the run logged in probe.log, reformatted for ruff. The image shifts are not seeded.
 """
 
