@@ -181,7 +181,7 @@ class ActorCritic(nn.Module):
 
     @torch.no_grad()
     def _follow_target(self) -> None:
-        """The target's step: a copy every ``target_every`` updates (before it) or an EMA (after it)."""
+        """The EMA target's step after each value update (``target_every``'s copies happen before the update)."""
         if self.cfg.target_ema:
             for t, p in zip(self.target.parameters(), self.value.parameters(), strict=True):
                 t.lerp_(p, self.cfg.target_ema)
