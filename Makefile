@@ -10,14 +10,18 @@ setup: .venv/.setup-done
 .venv/.setup-done: scripts/setup.sh pyproject.toml constraints.txt
 	bash scripts/setup.sh
 
-# The main job at a small built-in default on Lift (about 30 minutes on two cores): collect a
-# multi-view dataset, train a small NeRF, train vi-learn-3 briefly, write the pictures to demo/.
+# The main job at a small built-in default on Lift (minutes on two cores): collect a multi-view dataset,
+# train a tiny NeRF, train a tiny vi-learn-3 run with it, and draw what each imagines and chooses; beside
+# them, the trained single-view agent that comes with the project (models/) plays a test episode.
 DEMO_ENV := --task Lift --views front,3 --horizon 100
+DEMO_MODEL := models/lift-single-front-cpu
 demo: setup $(DEMO)/vi/returns.png
 	$(VENV)/viewimag nerf-figure --checkpoint $(DEMO)/nerf/nerf.pt --data $(DEMO)/lift_eval.h5 --out $(DEMO)/real_vs_imagined.png
 	$(VENV)/viewimag viewpoints --run $(DEMO)/vi --out $(DEMO)/viewpoints.png
 	cp $(DEMO)/vi/returns.png $(DEMO)/returns.png
-	@echo "demo: pictures in $(DEMO)/: real_vs_imagined.png viewpoints.png returns.png; run in $(DEMO)/vi"
+	$(VENV)/viewimag eval --run $(DEMO_MODEL) --episodes 2 --out $(DEMO)/trained_agent.json --video $(DEMO)/trained_agent.gif
+	@echo "demo: in $(DEMO)/: the tiny run's real_vs_imagined.png, viewpoints.png, returns.png (run in $(DEMO)/vi);"
+	@echo "      trained_agent.png/.gif: $(DEMO_MODEL) (30,000 env steps, see models/README.md) lifting the cube"
 
 $(DEMO)/lift.h5: | setup
 	$(VENV)/viewimag collect $(DEMO_ENV) --episodes 6 --out $@ --resume
@@ -28,9 +32,12 @@ $(DEMO)/lift_eval.h5: | setup
 $(DEMO)/nerf/nerf.pt: $(DEMO)/lift.h5 $(DEMO)/lift_eval.h5
 	$(VENV)/viewimag train-nerf --data $< --eval-data $(DEMO)/lift_eval.h5 --out $(DEMO)/nerf --resume iterations=300
 
+# 2,000 env steps, 1,000 of them mixed prefill, 175 updates (100 of world-model warm-up): the pipeline
+# end to end, not an agent that learns (that takes the learn-cpu budget).
 $(DEMO)/vi/returns.png: $(DEMO)/nerf/nerf.pt
 	$(VENV)/viewimag train --preset lift-vi-learn-3-cpu --run $(DEMO)/vi synthesis.checkpoint=$< \
-		steps=3000 prefill=1000 env.horizon=100 train_every=500 train_steps=25 test_every=1000 test_episodes=2
+		steps=2000 prefill=1000 model_warmup=100 env.horizon=100 train_every=500 train_steps=25 \
+		test_every=1000 test_episodes=1
 
 # The CPU-scale protocol on LiftOccluded, at the learn-cpu budget (30,000 steps a run; about 70 min per
 # single-view run on one core, more with the NeRF), every step resuming or skipped when

@@ -26,6 +26,7 @@ from viewimag.synthesis.nerf import (
     NerfConfig,
     PixelEncoder,
     ViewNeRF,
+    composite,
     full_image_rays,
     load_model,
     ray_box,
@@ -236,13 +237,14 @@ def test_volume_rendering_integral_by_hand():
     t = torch.linspace(0, 2.0, 51)[:-1][None]
     sigma = torch.full_like(t, 0.7)
     rgb = torch.tensor([0.2, 0.5, 0.9]).expand(1, 50, 3)
-    color, trans, dist = ViewNeRF._segment(t, sigma, rgb, torch.tensor([2.0]))
+    color, trans, dist, w = composite(t, sigma, rgb, torch.tensor([2.0]))
     assert float(trans) == pytest.approx(math.exp(-1.4), rel=1e-5)
     np.testing.assert_allclose(color[0].numpy(), (1 - math.exp(-1.4)) * np.array([0.2, 0.5, 0.9]), rtol=1e-5)
     # Σ wᵢtᵢ in closed form: wᵢ = exp(−σ·iδ)·(1 − exp(−σδ)) at tᵢ = iδ.
     i, delta = np.arange(50), 0.04
     weights = np.exp(-0.7 * i * delta) * (1 - math.exp(-0.7 * delta))
     assert float(dist) == pytest.approx(float((weights * i * delta).sum()), rel=1e-5)
+    np.testing.assert_allclose(w[0].numpy(), weights, rtol=1e-4)
 
 
 def test_expected_depth_of_an_opaque_floor_and_an_opaque_box():
@@ -433,9 +435,9 @@ def test_rendering_through_the_occupancy_grid_is_the_dense_render_with_empty_cel
     assert (sparse[0] - model.render(latent, o, d)).abs().max() > 1e-2  # the skipped cells did hold density
     # Both kinds of ray that enter the box: through some occupied cells, and through none (no MLP sample at all).
     room = model.room_segments(o, d)
-    t = stratified(room["near"], room["far"], model.cfg.workspace_samples, jitter=False)
-    crossing = occupied(o[..., None, :] + d[..., None, :] * t[..., None]).any(-1) & room["hit"]
-    assert 0 < crossing.sum() < room["hit"].sum()
+    t = stratified(room.near, room.far, model.cfg.workspace_samples, jitter=False)
+    crossing = occupied(o[..., None, :] + d[..., None, :] * t[..., None]).any(-1) & room.hit
+    assert 0 < crossing.sum() < room.hit.sum()
 
 
 def test_rendering_steps_and_rays_in_passes_changes_nothing():
@@ -490,7 +492,7 @@ def test_the_room_grid_split_over_cpu_threads_gives_the_single_pass_values_and_g
             torch.set_num_threads(before)
         return sigma.detach(), rgb.detach(), model.room.grad.clone()
 
-    monkeypatch.setattr(nerf, "ROOM_SPLIT", 300)  # 1,001 points: three batch entries of 334, the last padded
+    monkeypatch.setattr(nerf.field, "ROOM_SPLIT", 300)  # 1,001 points: three batch entries of 334, the last padded
     for a, b in zip(run(1), run(3), strict=True):
         torch.testing.assert_close(a, b)
 
@@ -504,17 +506,17 @@ def test_the_pre_box_penalty_clears_the_room_in_front_of_the_box_only():
     c2w = torch.tensor(free_c2w((-0.15, -0.2, 1.0), 1.5, 120.0, -30.0), dtype=torch.float32)[None]
     o, d = full_image_rays(c2w, torch.tensor(intrinsics(45, 16, 16), dtype=torch.float32)[None], 16, 16)
     room = model.room_segments(o, d)
-    hit = room["hit"][0]
-    assert hit.float().mean() > 0.7 and model.pre_box_opacity(room).item() > 0.9
+    hit = room.hit[0]
+    assert hit.float().mean() > 0.7 and room.pre_box_opacity().item() > 0.9
     _, exit_ = ray_box(o, d, model.cfg.workspace)
     behind = (o + d * (exit_ + 0.5)[..., None])[:, hit]  # half a metre behind the box
     before = model.room_field(behind)[0].detach()
     opt = torch.optim.Adam([model.room], lr=0.5)
     for _ in range(60):
         opt.zero_grad()
-        model.pre_box_opacity(model.room_segments(o, d)).backward()
+        model.room_segments(o, d).pre_box_opacity().backward()
         opt.step()
-    assert model.pre_box_opacity(model.room_segments(o, d)).item() < 0.05
+    assert model.room_segments(o, d).pre_box_opacity().item() < 0.05
     torch.testing.assert_close(model.room_field(behind)[0].detach(), before)
 
 
@@ -744,7 +746,7 @@ def test_interrupted_training_resumes(small_data, tmp_path):
         train_nerf(str(small_data), str(out), cfg)
     other = tiny_config(30)
     other.checkpoint_every = 10
-    with pytest.raises(UserError, match=r"another config: iterations \(run: 20, now: 30\); resume with its"):
+    with pytest.raises(UserError, match=r"another config: iterations \(run: 20, now: 30\); resume it with its own"):
         train_nerf(str(small_data), str(out), other, resume=True)
     logs = []
     cfg.device = "cpu"  # the device may change on resume (auto before)
@@ -823,6 +825,22 @@ def test_bad_checkpoints(small_data, tmp_path):
     torch.save(blob, tmp_path / "other.pt")
     with pytest.raises(UserError, match=r"weights do not fit this architecture \(size mismatch for .*retrained"):
         load_model(tmp_path / "other.pt")
+
+
+def test_eval_nerf_records_its_sample_count_and_provenance(small_data, tmp_path):
+    from viewimag import cli
+
+    out = tmp_path / "run"
+    train_nerf(str(small_data), str(out), tiny_config(1))
+    for samples, expected in ((None, load_model(out / "nerf.pt")[0].inference_samples), (5, 5)):
+        flags = [] if samples is None else ["--samples", str(samples)]
+        cli.main(["eval-nerf", "--checkpoint", str(out / "nerf.pt"), "--data", str(small_data),
+                  "--out", str(tmp_path / "eval.json"), *flags])
+        saved = json.loads((tmp_path / "eval.json").read_text())
+        assert saved["samples"] == expected
+        assert saved["provenance"]["argv"] and saved["provenance"]["commit"]
+    started = [json.loads(line) for line in (out / "provenance.jsonl").read_text().splitlines()]
+    assert [s["iteration"] for s in started] == [0]
 
 
 def test_nerf_figure_takes_viewpoints_in_any_order_and_names_a_bad_one(small_data, tmp_path, monkeypatch, capsys):

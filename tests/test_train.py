@@ -118,6 +118,28 @@ def test_eval_reports_return_and_success(straight_run, tmp_path):
     assert r.returncode == 2 and "unknown policy 'greedy'; valid: agent, random, expert, mixed" in r.stderr
 
 
+def test_an_exported_policy_acts_as_its_run_in_a_few_files_and_cannot_be_trained_on(straight_run, tmp_path):
+    from viewimag.run.train import TRAINING_ONLY, load_checkpoint
+
+    policy = tmp_path / "policy"
+    r = viewimag("export", "--run", str(straight_run), "--out", str(policy))
+    assert r.returncode == 0, r.stderr
+    full, small = (load_checkpoint(d / "checkpoint.pt") for d in (straight_run, policy))
+    assert set(small["agent"]) == {k for k in full["agent"] if not k.startswith(TRAINING_ONLY)} < set(full["agent"])
+    assert (policy / "checkpoint.pt").stat().st_size < (straight_run / "checkpoint.pt").stat().st_size / 2
+    results = []
+    for run in (straight_run, policy):  # the same greedy actions: the same returns, episode by episode
+        out = tmp_path / f"{run.name}.json"
+        r = viewimag("eval", "--run", str(run), "--episodes", "2", "--out", str(out),
+                     "--video", str(tmp_path / "v.gif"))
+        assert r.returncode == 0, r.stderr
+        results.append(json.loads(out.read_text()))
+    assert results[0]["returns"] == results[1]["returns"] and results[1]["env_steps"] == STEPS
+    assert (tmp_path / "v.gif").stat().st_size > 0 and (tmp_path / "v.png").stat().st_size > 0
+    r = viewimag(*_train_args(policy, "steps=400"))
+    assert r.returncode == 2 and "an exported policy (viewimag export), which acts but cannot be trained on" in r.stderr
+
+
 @pytest.mark.parametrize("extra,says", [
     (["agent.model.depth=3"], "unknown config key 'agent.model.depth'"),
     (["batch_size=many"], "batch_size=many: expected a value of type int"),

@@ -114,21 +114,20 @@ def _view_indices(data, names: list[str], flag: str) -> list[int]:
 
 def cmd_eval_nerf(args: argparse.Namespace) -> None:
     from viewimag.analysis import nerf_eval
+    from viewimag.run.logger import provenance
 
     synth, meta = _synthesizer(args)
     with _eval_data(args, meta) as data:
         results = nerf_eval.evaluate(synth, data, meta.mean_images, args.real_view, args.stride,
                                      episodes=args.episodes)
-    results.update(checkpoint=args.checkpoint, data=args.data, synthesizer=args.synthesizer)
+    results.update(checkpoint=args.checkpoint, data=args.data, synthesizer=args.synthesizer,
+                   samples=getattr(synth, "samples", None), provenance=provenance())
     print(nerf_eval.table(results))
     print(nerf_eval.write(results, args.out))
 
 
 def cmd_nerf_figure(args: argparse.Namespace) -> None:
-    import torch
-
-    from viewimag.analysis.views import true_vs_imagined_figure
-    from viewimag.synthesis.base import Scene
+    from viewimag.analysis.views import imagined_rows, true_vs_imagined_figure
 
     synth, meta = _synthesizer(args)
     with _eval_data(args, meta) as data:
@@ -136,20 +135,10 @@ def cmd_nerf_figure(args: argparse.Namespace) -> None:
         (real,) = _view_indices(data, [args.real_view], "--real-view")
         picks = _view_indices(data, args.views.split(","), "--views") if args.views else \
             [i for i in range(len(names)) if i != real][:: max(1, (len(names) - 1) // 4)][:4]
-        rows = []
-        for e in range(min(2, len(data))):
-            g = data.group(e)
-            t = g["images"].shape[0] // 2
-            images = torch.from_numpy(g["images"][t:t + 1, real:real + 1])
-            c2w = torch.from_numpy(g["c2w"][()][None, real:real + 1]).float()
-            K = torch.from_numpy(g["intrinsics"][()][None, real:real + 1]).float()
-            scene = Scene(images, c2w, K, g["states"][t:t + 1], [str(g.attrs["model_xml"])],
-                          torch.from_numpy(g["proprio"][t:t + 1]))
-            imagined = synth.synthesize(scene, [data.viewpoints[i] for i in picks])[0].cpu().numpy()
-            step = int(g["frames"][t]) if "frames" in g else t  # data collected --every k labels agent steps
-            rows.append((f"sequence {e + 1}, step {step}", g["images"][t][picks], imagined))  # picks in any order
+        rows = imagined_rows(synth, data, real, picks)
     given = "view and the proprioception" if meta.proprio_dim else "view alone"
-    title = f"{meta.task}: true (top) and imagined from the {args.real_view} {given} (bottom)"
+    trained = f", a NeRF of {meta.extra['iterations']:,} iterations" if "iterations" in meta.extra else ""
+    title = f"{meta.task}: true (top) and imagined from the {args.real_view} {given} (bottom){trained}"
     print(true_vs_imagined_figure(rows, [names[i] for i in picks], args.out, title))
 
 
@@ -202,13 +191,21 @@ def cmd_eval(args: argparse.Namespace) -> None:
 
     if args.episodes <= 0:
         raise UserError(f"--episodes {args.episodes}: must be positive")
-    result = evaluate(args.run, args.episodes, log=lambda line: print(line, flush=True), policy=args.policy)
+    result = evaluate(args.run, args.episodes, log=lambda line: print(line, flush=True), policy=args.policy,
+                      video=args.video)
     out = Path(args.out or Path(args.run) / ("eval.json" if args.policy == "agent" else f"eval-{args.policy}.json"))
     out.write_text(json.dumps(result, indent=2))
     if args.policy != "agent" and not args.out:  # the run's return curve shows the baseline from now on
         plot_run(Path(args.run), read_metrics(Path(args.run) / "metrics.jsonl"), result["prefill_policy"])
     print(f"return {result['return_mean']:.1f} ± {result['return_std']:.1f}, success {result['success_rate']:.0%} "
           f"over {args.episodes} episodes at env step {result['env_steps']:,}; {out}")
+
+
+def cmd_export(args: argparse.Namespace) -> None:
+    from viewimag.run.train import export_policy
+
+    path = export_policy(args.run, args.out)
+    print(f"{path} ({path.stat().st_size / 1e6:.1f} MB): eval, viewpoints and saliency take --run {args.out}")
 
 
 def cmd_viewpoints(args: argparse.Namespace) -> None:
@@ -218,10 +215,11 @@ def cmd_viewpoints(args: argparse.Namespace) -> None:
 
     from viewimag.analysis.viewpoints import viewpoint_figure
     from viewimag.run.imagine import inspect_viewpoints
+    from viewimag.run.train import greedy_episode
 
     if args.states <= 0:
         raise UserError(f"--states {args.states}: must be positive")
-    agent, imaginer, cfg, episode, extra = _greedy_episode(args.run, args.seed)
+    agent, imaginer, cfg, episode, extra = greedy_episode(args.run, args.seed)
     if imaginer is None:
         raise UserError(f"{args.run}: not a view-imagination run (agent.viewpoint.mode=none)")
     T = len(episode["reward"])
@@ -291,48 +289,14 @@ def _plot_nerf_runs(args: argparse.Namespace) -> None:
     print(heldout_table(runs))
 
 
-def _greedy_episode(run: str, seed: int):
-    """A run's agent, imaginer, config and one test episode with the deterministic actor."""
-    import numpy as np
-
-    from viewimag.run.train import episode_seed, open_run, run_episode
-
-    cfg, state, env, agent, imaginer = open_run(run)
-    try:
-        episode = run_episode(env, agent, episode_seed(cfg.seed, seed, "saliency"), "greedy",
-                              np.random.default_rng(seed), imaginer)
-        extra = {"real_K": env.cameras()[1][0], "xml": env.episode_xml(), "env_steps": state["counters"]["env_steps"]}
-    finally:
-        env.close()
-    return agent, imaginer, cfg, episode, extra
-
-
 def cmd_saliency(args: argparse.Namespace) -> None:
     from pathlib import Path
 
-    import numpy as np
+    from viewimag.analysis.saliency import run_panel, saliency_figure
 
-    from viewimag.analysis.saliency import saliency_figure, saliency_maps
-    from viewimag.envs.tasks import resolve_views
-
-    panels = []
-    for run in [r for r in (args.baseline, args.run) if r]:
-        agent, imaginer, cfg, episode, _ = _greedy_episode(run, args.seed)
-        T = len(episode["reward"])
-        steps = [int(t) for t in np.linspace(1, T - 1, args.states).round()]
-        prior = agent.step_priors(episode, steps)
-        labels = [v.name for v in resolve_views(cfg.env.views, cfg.env.task)]
-        if imaginer is not None:
-            labels.append("imagined")
-        maps = {m: saliency_maps(agent, prior, episode["images"][steps], episode["c2w"][steps], m)
-                for m in ("gradient", "occlusion")}
-        path = Path(run).resolve()
-        name = f"{path.parent.name}/{path.name}" if path.name.startswith("seed") else path.name  # <preset>/seed<k>
-        panels.append({"name": name, "labels": labels, "steps": steps, "images": episode["images"][steps],
-                       "maps": maps})
+    panels = [run_panel(run, args.seed, args.states) for run in (args.baseline, args.run) if run]
     out = args.out or Path(args.run) / "saliency.png"
-    title = "saliency of the actor's output (red) on each input view"
-    print(saliency_figure(panels, out, title))
+    print(saliency_figure(panels, out, "saliency of the actor's output (red) on each input view"))
 
 
 def cmd_report(args: argparse.Namespace) -> None:
@@ -358,28 +322,11 @@ def _choice_visibility(args: argparse.Namespace) -> None:
     import json
     from pathlib import Path
 
-    import numpy as np
+    from viewimag.analysis.visibility import run_choices
 
-    from viewimag.analysis.visibility import choice_summary, episode_visibility
-    from viewimag.run.train import episode_seed, open_run, run_episode
-
-    cfg, state, env, agent, imaginer = open_run(args.run)
-    try:
-        if imaginer is None:
-            raise UserError(f"{args.run}: not a view-imagination run (agent.viewpoint.mode=none)")
-        seen, chosen = [], []
-        for k in range(args.episodes):
-            episode = run_episode(env, agent, episode_seed(cfg.seed, k, "visibility"), "greedy",
-                                  np.random.default_rng(k), imaginer)
-            seen.append(episode_visibility(env, episode, imaginer.candidates))
-            chosen.append(episode["viewpoint"])
-            print(f"  visibility: episode {k + 1}/{args.episodes}", flush=True)
-    finally:
-        env.close()
-    result = choice_summary(np.concatenate(seen), np.concatenate(chosen), [v.name for v in imaginer.candidates])
-    result |= {"run": str(args.run), "env_steps": state["counters"]["env_steps"]}
+    result = run_choices(args.run, args.episodes, log=lambda line: print(line, flush=True))
     print(f"{args.run} at env step {result['env_steps']:,}, {result['steps']} steps of {args.episodes} test episodes: "
-          f"the chosen viewpoint sees the {env.spec.target_body} in {result['chosen_sees']:.0%} of steps; some "
+          f"the chosen viewpoint sees the {result['target']} in {result['chosen_sees']:.0%} of steps; some "
           f"candidate in {result['oracle_sees']:.0%}; a uniformly random one in {result['uniform_sees']:.0%}; the best "
           f"fixed one ({result['best_fixed']}) in {result['best_fixed_sees']:.0%}")
     out = Path(args.out) if args.out else Path(args.run) / "choice_visibility.json"
@@ -466,7 +413,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", default="agent", help="agent (the checkpoint's deterministic actor), or a baseline "
                    "on the same environment and episodes: random, expert, mixed")
     p.add_argument("--out", help="results .json (default: <run>/eval.json, <run>/eval-<policy>.json)")
+    p.add_argument("--video", help="a .gif of the episodes (and beside it a .png of eight frames of each)")
     p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("export", help="a training run's acting weights and config, a few MB, as a run directory")
+    p.add_argument("--run", required=True, help="run directory of viewimag train")
+    p.add_argument("--out", required=True, help="directory for config.yaml and checkpoint.pt")
+    p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("viewpoints", help="critic value of every candidate viewpoint for states of an episode")
     p.add_argument("--run", required=True, help="run directory of a vi-learn / vi-random training run")

@@ -135,3 +135,12 @@ def config_changes(saved: dict, now: dict, defaults: dict, allowed: tuple[str, .
     saved = with_added_defaults(saved, now, defaults)
     changed = [k for k in sorted(saved) if saved[k] != now.get(k) and k not in allowed]
     return ", ".join(f"{k} (run: {saved.get(k)!r}, now: {now.get(k)!r})" for k in changed[:6])
+
+
+def check_unchanged(saved: dict, cfg, allowed: tuple[str, ...], where: str) -> None:
+    """Refuse to resume the run at ``where`` with ``cfg`` (a config dataclass) if it differs from ``saved``, the
+    run's own config (a nested dict), in more than the ``allowed`` keys."""
+    diffs = config_changes(flat(saved), flat(cfg), flat(type(cfg)()), allowed)
+    if diffs:
+        raise UserError(f"{where} holds a run with another config: {diffs}; resume it with its own config "
+                        "or choose another directory")

@@ -77,3 +77,23 @@ def saliency_figure(panels: list[dict], out: str | Path, title: str = "") -> Pat
     fig.suptitle(title, fontsize=8)
     fig.tight_layout()
     return save(fig, out)
+
+
+def run_panel(run: str | Path, seed: int, states: int) -> dict:
+    """One run's panel of :func:`saliency_figure`: both maps of ``states`` steps, evenly spaced, of a greedy
+    episode of its agent (the analysis episode ``seed``)."""
+    from viewimag.envs.tasks import resolve_views
+    from viewimag.run.train import greedy_episode
+
+    agent, imaginer, cfg, episode, _ = greedy_episode(run, seed)
+    T = len(episode["reward"])
+    steps = [int(t) for t in np.linspace(1, T - 1, states).round()]
+    prior = agent.step_priors(episode, steps)
+    labels = [v.name for v in resolve_views(cfg.env.views, cfg.env.task)]
+    if imaginer is not None:
+        labels.append("imagined")
+    maps = {m: saliency_maps(agent, prior, episode["images"][steps], episode["c2w"][steps], m)
+            for m in ("gradient", "occlusion")}
+    path = Path(run).resolve()
+    name = f"{path.parent.name}/{path.name}" if path.name.startswith("seed") else path.name  # <preset>/seed<k>
+    return {"name": name, "labels": labels, "steps": steps, "images": episode["images"][steps], "maps": maps}

@@ -82,3 +82,27 @@ def label_frames(frames: np.ndarray, labels: list[str], scale: int = 2) -> np.nd
         ImageDraw.Draw(canvas).text((3, img.height + 1), label, fill="black")
         out.append(np.asarray(canvas))
     return np.stack(out)
+
+
+def imagined_rows(synth, data, real: int, picks: list[int],
+                  episodes: int = 2) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """(label, true images, imagined images) of the middle step of the first ``episodes`` episodes of a
+    dataset: the views ``picks`` imagined by ``synth`` from view ``real`` of that step (its camera,
+    state and proprioception), beside the recorded ones."""
+    import torch
+
+    from viewimag.synthesis.base import Scene
+
+    rows = []
+    for e in range(min(episodes, len(data))):
+        g = data.group(e)
+        t = g["images"].shape[0] // 2
+        images = torch.from_numpy(g["images"][t:t + 1, real:real + 1])
+        c2w = torch.from_numpy(g["c2w"][()][None, real:real + 1]).float()
+        K = torch.from_numpy(g["intrinsics"][()][None, real:real + 1]).float()
+        scene = Scene(images, c2w, K, g["states"][t:t + 1], [str(g.attrs["model_xml"])],
+                      torch.from_numpy(g["proprio"][t:t + 1]))
+        imagined = synth.synthesize(scene, [data.viewpoints[i] for i in picks])[0].cpu().numpy()
+        step = int(g["frames"][t]) if "frames" in g else t  # data collected --every k labels agent steps
+        rows.append((f"sequence {e + 1}, step {step}", g["images"][t][picks], imagined))  # picks in any order
+    return rows

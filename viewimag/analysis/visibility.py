@@ -20,6 +20,7 @@ from viewimag.envs.cameras import Viewpoint
 from viewimag.envs.policies import make_policy
 from viewimag.envs.render import set_state
 from viewimag.envs.tasks import MIN_PIXELS, EnvConfig, ViewEnv, resolve_views
+from viewimag.errors import UserError
 from viewimag.run.collect import episode_seed
 
 
@@ -123,3 +124,25 @@ def visibility_table(env_cfg: EnvConfig, sets: list[str], policies: list[str], e
         Path(out).write_text(json.dumps(result, indent=1))
         Path(out).with_suffix(".md").write_text(table + "\n")
     return result
+
+
+def run_choices(run: str | Path, episodes: int, log=print) -> dict:
+    """:func:`choice_summary` of a view-imagination run's chosen viewpoints over ``episodes`` greedy test
+    episodes of its checkpoint, with the run, its env steps and the target's name."""
+    from viewimag.run.train import open_run, run_episode
+
+    cfg, state, env, agent, imaginer = open_run(run)
+    try:
+        if imaginer is None:
+            raise UserError(f"{run}: not a view-imagination run (agent.viewpoint.mode=none)")
+        seen, chosen = [], []
+        for k in range(episodes):
+            episode = run_episode(env, agent, episode_seed(cfg.seed, k, "visibility"), "greedy",
+                                  np.random.default_rng(k), imaginer)
+            seen.append(episode_visibility(env, episode, imaginer.candidates))
+            chosen.append(episode["viewpoint"])
+            log(f"  visibility: episode {k + 1}/{episodes}")
+    finally:
+        env.close()
+    result = choice_summary(np.concatenate(seen), np.concatenate(chosen), [v.name for v in imaginer.candidates])
+    return result | {"run": str(run), "env_steps": state["counters"]["env_steps"], "target": env.spec.target_body}

@@ -5,31 +5,33 @@ from __future__ import annotations
 
 import json
 import os
+import time
 from pathlib import Path
 
 import numpy as np
 
 
 class RunLogger:
-    def __init__(self, run_dir: Path, resume_step: int | None = None):
+    def __init__(self, run_dir: Path, resume_step: int | None = None, key: str = "step"):
         """``resume_step``: the checkpoint's step, after which the rows logged go (None: a fresh run, whose
-        leftovers all go)."""
+        leftovers all go); ``key``: the name of the step in the rows (an agent's env step, a NeRF's iteration)."""
         from torch.utils.tensorboard import SummaryWriter
 
-        self.path = run_dir / "metrics.jsonl"
+        self.path, self.key = run_dir / "metrics.jsonl", key
         if resume_step is None:
             self.path.unlink(missing_ok=True)
         else:
-            keep_metrics_upto(self.path, "step", resume_step)
+            keep_metrics_upto(self.path, key, resume_step)
         self._file = open(self.path, "a")
         # TensorBoard hides events at steps >= purge_step: those of the checkpoint's step stay
         self._tb = SummaryWriter(str(run_dir / "tb"), purge_step=0 if resume_step is None else resume_step + 1)
 
-    def scalars(self, step: int, values: dict[str, float]) -> None:
-        self._file.write(json.dumps({"step": step, **values}) + "\n")
+    def scalars(self, step: int, values: dict[str, float], group: str = "") -> None:
+        """One row of metrics.jsonl; in TensorBoard each value under ``group/`` (its key without ``group_``)."""
+        self._file.write(json.dumps({self.key: step, **values}) + "\n")
         self._file.flush()
         for key, value in values.items():
-            self._tb.add_scalar(key, value, step)
+            self._tb.add_scalar(f"{group}/{key.removeprefix(group + '_')}" if group else key, value, step)
 
     def image(self, step: int, tag: str, image: np.ndarray) -> None:
         """An (H, W, 3) uint8 picture."""
@@ -65,3 +67,27 @@ def keep_metrics_upto(path: Path, key: str, last: int) -> None:
     part = path.with_suffix(".part")
     part.write_text("".join(json.dumps(row) + "\n" for row in kept))
     os.replace(part, path)
+
+
+def provenance() -> dict:
+    """The command, the code's commit (with '+dirty' for uncommitted changes) and the CPU, for results files."""
+    import platform
+    import subprocess
+    import sys
+
+    from viewimag.device import cpu_name
+
+    root = Path(__file__).resolve().parents[2]
+    try:
+        commit = subprocess.run(["git", "-C", str(root), "describe", "--always", "--dirty=+dirty", "--abbrev=12"],
+                                capture_output=True, text=True, timeout=10).stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        commit = "unknown"
+    return {"started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "argv": sys.argv, "commit": commit,
+            "cpu": cpu_name(), "machine": platform.machine()}
+
+
+def record_start(run_dir: Path, **extra) -> None:
+    """A line of the run's ``provenance.jsonl`` for this start or resume: what made the run, and where."""
+    with open(run_dir / "provenance.jsonl", "a") as f:
+        f.write(json.dumps(provenance() | extra) + "\n")

@@ -28,15 +28,15 @@ import yaml
 from viewimag.agent.dreamer import AgentConfig, Dreamer
 from viewimag.analysis.curves import filmstrip, return_curve
 from viewimag.analysis.views import label_frames
-from viewimag.config import apply_overrides, config_changes, flat, from_dict
-from viewimag.device import cpu_name, cuda_rng_states, restore_cuda_rng, to_floats
+from viewimag.config import apply_overrides, check_unchanged, from_dict
+from viewimag.device import cuda_rng_states, restore_cuda_rng, to_floats
 from viewimag.envs.policies import POLICIES, expert_class, make_policy
 from viewimag.envs.tasks import EnvConfig, ViewEnv, resolve_views
 from viewimag.errors import UserError
 from viewimag.run.collect import episode_seed
 from viewimag.run.grids import CPU_GRID_BUDGET
 from viewimag.run.imagine import Imaginer
-from viewimag.run.logger import RunLogger
+from viewimag.run.logger import RunLogger, record_start
 from viewimag.run.replay import EpisodeReplay
 from viewimag.synthesis.base import SynthesisConfig
 
@@ -290,21 +290,6 @@ def save_gif(frames: np.ndarray, path: Path, fps: int = 10) -> Path:
 
 
 # -- the run directory --------------------------------------------------------------------------
-def provenance() -> dict:
-    """The command, the code's commit (with '+dirty' for uncommitted changes) and the CPU, for results files."""
-    import platform
-    import subprocess
-    import sys
-
-    root = Path(__file__).resolve().parents[2]
-    try:
-        commit = subprocess.run(["git", "-C", str(root), "describe", "--always", "--dirty=+dirty", "--abbrev=12"],
-                                capture_output=True, text=True, timeout=10).stdout.strip() or "unknown"
-    except (OSError, subprocess.SubprocessError):
-        commit = "unknown"
-    return {"started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "argv": sys.argv, "commit": commit,
-            "cpu": cpu_name(), "machine": platform.machine()}
-
 @dataclass
 class Counters:
     env_steps: int = 0
@@ -320,23 +305,45 @@ def check_resumable(run: Path, cfg: TrainConfig) -> None:
     if not path.exists():
         return
     try:
-        saved = flat(yaml.safe_load(path.read_text()))
+        saved = yaml.safe_load(path.read_text())
     except yaml.YAMLError as e:
         raise UserError(f"{path}: unreadable ({e})") from None
-    diffs = config_changes(saved, flat(cfg), flat(TrainConfig()), RESUMABLE_CHANGES)
-    if diffs:
-        raise UserError(f"{run} holds a run with another config: {diffs}; resume it with its own config "
-                        "or choose another --run directory")
+    check_unchanged(saved, cfg, RESUMABLE_CHANGES, str(run))
 
 
-def load_checkpoint(path: Path) -> dict:
+# What an exported policy leaves out: the parts only training reads (the decoders, the reward head, the target
+# critic). The critic stays: `viewpoints` shows its value of every candidate.
+TRAINING_ONLY = ("wm.decoder.", "wm.proprio_decoder.", "wm.reward.", "ac.target.")
+KINDS = ("viewimag-dreamer", "viewimag-policy")  # a training checkpoint; a policy export (acting only)
+
+
+def load_checkpoint(path: Path, kinds: tuple[str, ...] = KINDS) -> dict:
     try:
         state = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as e:  # noqa: BLE001  (any unpickling failure means the same thing here)
         raise UserError(f"{path}: corrupt or unreadable checkpoint ({type(e).__name__}: {e})") from None
-    if not isinstance(state, dict) or state.get("kind") != "viewimag-dreamer":
+    if not isinstance(state, dict) or state.get("kind") not in KINDS:
         raise UserError(f"{path}: not a viewimag agent checkpoint")
+    if state["kind"] not in kinds:
+        raise UserError(f"{path}: an exported policy (viewimag export), which acts but cannot be trained on; "
+                        "train in another --run directory")
     return state
+
+
+def export_policy(run: str | Path, out: str | Path) -> Path:
+    """A run's acting weights (its checkpoint without ``TRAINING_ONLY``, optimizers, RNGs and replay) with its
+    config, as a run directory that ``eval``, ``viewpoints`` and ``saliency`` take."""
+    run, out = Path(run), Path(out)
+    cfg, state = load_run(run)
+    if state["kind"] != "viewimag-dreamer":
+        raise UserError(f"{run}: already an exported policy")
+    out.mkdir(parents=True, exist_ok=True)
+    weights = {k: v for k, v in state["agent"].items() if not k.startswith(TRAINING_ONLY)}
+    torch.save({"kind": "viewimag-policy", "config": state["config"], "agent": weights, "counters": state["counters"],
+                "source": {"run": str(run), **(json.loads((run / DONE).read_text()) if (run / DONE).exists() else {})}},
+               out / "checkpoint.pt")
+    (out / "config.yaml").write_text((run / "config.yaml").read_text())
+    return out / "checkpoint.pt"
 
 
 def load_run(run: str | Path) -> tuple[TrainConfig, dict]:
@@ -357,7 +364,13 @@ def build_agent(cfg: TrainConfig, env: ViewEnv) -> tuple[Dreamer, Imaginer | Non
 
 
 def restore_agent(agent: Dreamer, state: dict, path: Path) -> None:
+    """The agent's weights (and optimizers' states, from a training checkpoint) as saved."""
     try:
+        if state["kind"] == "viewimag-policy":
+            missing, unexpected = agent.load_state_dict(state["agent"], strict=False)
+            if unexpected or any(not k.startswith(TRAINING_ONLY) for k in missing):
+                raise RuntimeError(f"missing {missing[:3]}, unexpected {unexpected[:3]}")
+            return
         agent.load_state_dict(state["agent"])
         for name, opt in agent.optimizers().items():
             opt.load_state_dict(state["optim"][name])
@@ -374,7 +387,7 @@ class Run:
         check_resumable(self.dir, cfg)
         self.dir.mkdir(parents=True, exist_ok=True)
         self.ckpt = self.dir / "checkpoint.pt"
-        state = load_checkpoint(self.ckpt) if self.ckpt.exists() else None
+        state = load_checkpoint(self.ckpt, ("viewimag-dreamer",)) if self.ckpt.exists() else None
 
         torch.manual_seed(cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
@@ -405,9 +418,8 @@ class Run:
         self.wall_s = state.get("wall_s", 0.0) if state else 0.0  # seconds in the training loop, resumes included
         gl = self.env.renderer.gl_renderer()
         log(f"[train] agent on {self.agent.device} in {self.agent.precision}; rendering with {gl}")
-        with open(self.dir / "provenance.jsonl", "a") as f:  # one line per start: what made this run, where
-            f.write(json.dumps(provenance() | {"env_steps": self.counters.env_steps, "device": str(self.agent.device),
-                                               "precision": self.agent.precision, "gl": gl}) + "\n")
+        record_start(self.dir, env_steps=self.counters.env_steps, device=str(self.agent.device),
+                     precision=self.agent.precision, gl=gl)
 
     def checkpoint(self) -> None:
         state = {
@@ -576,29 +588,67 @@ def open_run(run_dir: str | Path) -> tuple[TrainConfig, dict, ViewEnv, Dreamer, 
     except BaseException:
         env.close()
         raise
+    torch.manual_seed(cfg.seed)  # the posterior's samples: every process that opens the run acts alike
     return cfg, state, env, agent, imaginer
 
 
-def evaluate(run_dir: str | Path, episodes: int, log=print, policy: str = "agent") -> dict:
+def greedy_episode(run_dir: str | Path, seed: int):
+    """A run's agent, imaginer and config with one episode of its deterministic actor (the analysis
+    episode ``seed``), and what pictures of it need: the real camera's intrinsics, the episode's MJCF and
+    the run's env steps."""
+    cfg, state, env, agent, imaginer = open_run(run_dir)
+    try:
+        episode = run_episode(env, agent, episode_seed(cfg.seed, seed, "saliency"), "greedy",
+                              np.random.default_rng(seed), imaginer)
+        extra = {"real_K": env.cameras()[1][0], "xml": env.episode_xml(), "env_steps": state["counters"]["env_steps"]}
+    finally:
+        env.close()
+    return agent, imaginer, cfg, episode, extra
+
+
+def evaluate(run_dir: str | Path, episodes: int, log=print, policy: str = "agent",
+             video: str | Path | None = None) -> dict:
     """Test return and success over ``episodes`` episodes of a run's checkpoint (deterministic
     actor) or, as its baseline on the same environment and episode seeds, of a data ``policy``
-    (random, expert, mixed)."""
+    (random, expert, mixed). ``video``: a GIF of the episodes there, one after the other, and beside it
+    a PNG of eight frames of each (a row per episode, the first four)."""
     if policy != "agent" and policy not in POLICIES:
         raise UserError(f"unknown policy '{policy}'; valid: agent, {', '.join(POLICIES)}")
     cfg, state, env, agent, imaginer = open_run(run_dir)
     try:
         rng = np.random.default_rng(cfg.seed)
         mode, prefill = ("greedy", ("random", 0.0)) if policy == "agent" else ("prefill", (policy, cfg.prefill_noise))
-        returns, successes = [], []
+        returns, successes, frames = [], [], []
         for k in range(episodes):
-            ret, success = summary(run_episode(env, agent, episode_seed(cfg.seed, k, "eval"),
-                                               mode, rng, imaginer, prefill=prefill))
+            episode = run_episode(env, agent, episode_seed(cfg.seed, k, "eval"), mode, rng, imaginer, prefill=prefill)
+            ret, success = summary(episode)
             returns.append(ret)
             successes.append(success)
             log(f"[eval] episode {k + 1}/{episodes}: return {ret:.1f}, success {success}")
+            if video:
+                frames.append(episode_frames(episode, imaginer))
     finally:
         env.close()
+    if video:
+        save_episodes(frames, returns, successes, Path(video),
+                      f"{run_dir}: {policy} at env step {state['counters']['env_steps']:,}")
     return {"run": str(run_dir), "policy": policy, "prefill_policy": cfg.prefill_policy,
             "env_steps": state["counters"]["env_steps"], "episodes": episodes,
             "return_mean": float(np.mean(returns)), "return_std": float(np.std(returns)),
             "success_rate": float(np.mean(successes)), "returns": returns}
+
+
+def save_episodes(frames: list[np.ndarray], returns: list[float], successes: list[bool], gif: Path,
+                  title: str) -> None:
+    """Episodes' frames (each (T, H, W, 3)) as one GIF, and a PNG beside it of eight frames of each of the
+    first four episodes, captioned with their return and success."""
+    import imageio.v2 as imageio
+
+    save_gif(np.concatenate(frames), gif)
+    rows = []
+    for k, (f, ret, success) in enumerate(list(zip(frames, returns, successes, strict=True))[:4]):
+        picks = np.linspace(0, len(f) - 1, 8).round().astype(int)
+        row = np.concatenate(list(label_frames(f[picks], [f"step {t}" for t in picks])), 1)
+        caption = f"{title}, episode {k + 1}: return {ret:.1f}, {'success' if success else 'no success'}"
+        rows.append(label_frames(row[None], [caption], scale=1)[0])
+    imageio.imwrite(gif.with_suffix(".png"), np.concatenate(rows, 0))

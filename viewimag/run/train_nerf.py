@@ -29,13 +29,13 @@ import numpy as np
 import torch
 
 from viewimag.analysis.curves import heldout_curve
-from viewimag.config import config_changes, flat
+from viewimag.config import check_unchanged
 from viewimag.device import autocast, resolve_device, resolve_precision
 from viewimag.envs.cameras import rays_through
 from viewimag.envs.dataset import MultiViewDataset
 from viewimag.envs.tasks import ROOM, task_spec
 from viewimag.errors import UserError
-from viewimag.run.logger import keep_metrics_upto, read_metrics
+from viewimag.run.logger import RunLogger, read_metrics, record_start
 from viewimag.synthesis.metrics import moving_gain, moving_mask, psnr
 from viewimag.synthesis.nerf import NerfCheckpoint, NerfConfig, ViewNeRF, full_image_rays, load_model, to_uint8
 
@@ -54,22 +54,20 @@ class NerfTrainConfig:
     lr_final: float = 2e-4
     room_lr_scale: float = 50.0  # the room grid's learning rate relative to lr (grids learn fast)
     # Weight of a penalty on the room's opacity between the camera and the workspace box (mean over rays
-    # that enter the box; nothing static stands there). Without it the room grid learns a translucent
-    # copy of each viewpoint's mean image there (21-49% opacity on the Door views). 0.1 removed it and
-    # gained +0.12 dB at iteration 2,000, but with 8,000 iterations gave +3.05 dB against +3.29 for the
-    # 11,000-iteration preset without it (results/nerf-door-cpu-prebox/), so it is off by default.
+    # that enter the box; nothing static stands there). Without it the room grid learns a translucent copy
+    # of each viewpoint's mean image there; with it, a full run scored lower (docs/view-synthesis-experiments.md),
+    # so it is off by default.
     pre_box_opacity: float = 0.0
     # Decay per iteration of the weights' moving average (0: none; 0.998 averages the last ~500 iterations,
-    # less early in a run). Seed 1 of this preset: +0.04 dB moving-pixel gain over its last weights (−0.03 to +0.15
-    # per viewpoint, 18 of 22 up; results/nerf-door-cpu-seed1/).
+    # less early in a run); what it gains: docs/view-synthesis-experiments.md.
     ema: float = 0.998
     # Decoupled (AdamW) weight decay of the networks, not the room grid (0: plain Adam).
     weight_decay: float = 0.0
     # Weight of an L1 loss (per metre) between each ray's expected distance and the true one, on the target rays
     # of the viewpoints whose depth the dataset records (viewimag collect --depth front); 0: off.
     depth_weight: float = 0.0
-    # bf16 autocast of the networks, compositing in fp32 (1.4x faster with AMX; emulated, without bf16 units, 1.4x
-    # slower than fp32); auto: bf16 where the device has bf16 units, else fp32.
+    # bf16 autocast of the networks, compositing in fp32 (faster with AMX or a GPU; slower where the CPU emulates
+    # bf16); auto: bf16 where the device has bf16 units, else fp32.
     precision: str = "auto"
     device: str = "auto"  # auto (CUDA when present), cpu, cuda, cuda:1 ...
     seed: int = 0
@@ -83,11 +81,8 @@ class NerfTrainConfig:
 
 PRESETS = {
     # The paper's encoder plus the step's proprioception (model.proprio; model.proprio=false gives the paper's
-    # encoder alone): on held-out Door, from the front view, it is the only configuration measured to clear the
-    # +3 dB moving-pixel goal on all 22 viewpoints (three seeds, results/nerf-door80e5-11k-proprio*/); the
-    # paper's encoder reached +2.22 dB on its weakest viewpoint at best. Time: 57-59 min at 3.1-3.2 it/s on a
-    # 2-core CPU with AMX (measured without proprio, which costs an iteration nothing); in fp32 without bf16 units,
-    # 96-106 min at 1.6-1.9 it/s on a 2-core AMD EPYC, about 3 h at 1.0 it/s on a 2-core Xeon (without proprio).
+    # encoder alone): on held-out Door, from the front view, the only configuration measured to clear the +3 dB
+    # moving-pixel goal on all 22 viewpoints (docs/view-synthesis.md; results/nerf-door80e5-11k-proprio*/).
     "cpu": NerfTrainConfig(model=NerfConfig(proprio=True)),
     # The paper-size model for a GPU, with the paper's encoder (not yet run): finer tri-planes, a wider MLP, more
     # samples and rays.
@@ -220,103 +215,115 @@ def heldout_scores(model: ViewNeRF, data: StepData, mean: torch.Tensor, real: in
             "heldout_psnr": psnr(pred, true)}
 
 
-def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = False, eval_data: str | None = None,
-               log=print) -> Path:
-    device = resolve_device(cfg.device)  # both settings are checked before any work
-    cfg.precision = resolve_precision(cfg.precision, device)  # config.json records what ran
+RESUMABLE_CHANGES = ("device", "precision")  # may differ when a run resumes
+
+
+def _validate(cfg: NerfTrainConfig) -> None:
     if not 0.0 <= cfg.ema < 1.0:
         raise UserError(f"ema={cfg.ema}: the moving average's decay must lie in [0, 1)")
     if cfg.weight_decay < 0 or cfg.depth_weight < 0 or cfg.eval_every < 0 or cfg.eval_states < 1:
         raise UserError(f"weight_decay={cfg.weight_decay}, depth_weight={cfg.depth_weight}, "
                         f"eval_every={cfg.eval_every}, eval_states={cfg.eval_states}: weight_decay, depth_weight and "
                         "eval_every must be at least 0 and eval_states at least 1")
-    out_dir = Path(out)
-    ckpt_path, final_path = out_dir / "checkpoint.pt", out_dir / "nerf.pt"
-    if final_path.exists():
-        raise UserError(f"{out_dir} holds a finished run ({final_path.name}); choose another --out")
-    if ckpt_path.exists() and not resume:
-        raise UserError(f"{out_dir} holds an interrupted run; pass --resume to continue it, or choose another --out")
-    with MultiViewDataset(data_path) as data:
-        spec = task_spec(data.task)
-        cfg.model.workspace, cfg.model.room = spec.workspace, ROOM
-        if cfg.depth_weight and not data.depth_views:
-            raise UserError(f"{data_path}: depth_weight={cfg.depth_weight} needs depth images, and this dataset has "
-                            "none; collect one with viewimag collect --depth front, or set depth_weight=0")
-        steps = StepData(data, depth=bool(cfg.depth_weight))
-        first = data.episode(0)
-        meta = NerfCheckpoint(cfg.model, data.image_size[0], data.task, data.viewpoints, first.c2w, first.intrinsics,
-                              (steps.mean + 0.5).byte().numpy(), extra={"data": str(data_path)},
-                              proprio_dim=steps.proprio.shape[1] if cfg.model.proprio else 0)
-    held = None
-    if eval_data:
-        with MultiViewDataset(eval_data) as ev:
-            if ev.viewpoint_names != steps.names:
-                raise UserError(f"{eval_data}: its viewpoints differ from {data_path}'s")
-            held = StepData(ev)
 
-    torch.manual_seed(cfg.seed)
-    model = ViewNeRF(cfg.model, meta.image_size, meta.proprio_dim).to(device)
-    if cfg.model.proprio:
-        model.encoder.standardise_proprio(steps.proprio)
-    grid = [model.room, model.beyond]
-    rest = [p for p in model.parameters() if all(p is not g for g in grid)]
-    opt = torch.optim.Adam([{"params": rest, "scale": 1.0, "weight_decay": cfg.weight_decay},
-                            {"params": grid, "scale": cfg.room_lr_scale, "weight_decay": 0.0}], lr=cfg.lr,
-                           decoupled_weight_decay=True, fused=True)  # fused: one kernel for all tensors, also on a CPU
-    gen = torch.Generator().manual_seed(cfg.seed)
-    names, weights = zip(*((n, p) for n, p in model.named_parameters()), strict=True)
-    average = [w.detach().clone() for w in weights] if cfg.ema else None
-    start = 0
-    out_dir.mkdir(parents=True, exist_ok=True)
-    if ckpt_path.exists():
+
+class NerfRun:
+    """Everything a NeRF training run holds on disk and restores on resume: its data, the model, the
+    optimizer, the batch generator and the weights' moving average."""
+
+    def __init__(self, data_path: str, out: str, cfg: NerfTrainConfig, resume: bool, eval_data: str | None, log):
+        self.device = resolve_device(cfg.device)  # both settings are checked before any work
+        cfg.precision = resolve_precision(cfg.precision, self.device)  # config.json records what ran
+        _validate(cfg)
+        self.cfg, self.log, self.dir = cfg, log, Path(out)
+        self.ckpt_path, self.final_path = self.dir / "checkpoint.pt", self.dir / "nerf.pt"
+        if self.final_path.exists():
+            raise UserError(f"{self.dir} holds a finished run ({self.final_path.name}); choose another --out")
+        if self.ckpt_path.exists() and not resume:
+            raise UserError(f"{self.dir} holds an interrupted run; pass --resume to continue it, or choose another "
+                            "--out")
+        self.steps, self.meta = self._load_data(data_path)
+        self.held = None
+        if eval_data:
+            with MultiViewDataset(eval_data) as ev:
+                if ev.viewpoint_names != self.steps.names:
+                    raise UserError(f"{eval_data}: its viewpoints differ from {data_path}'s")
+                self.held = StepData(ev)
+
+        torch.manual_seed(cfg.seed)
+        self.model = ViewNeRF(cfg.model, self.meta.image_size, self.meta.proprio_dim).to(self.device)
+        if cfg.model.proprio:
+            self.model.encoder.standardise_proprio(self.steps.proprio)
+        grid = [self.model.room, self.model.beyond]
+        rest = [p for p in self.model.parameters() if all(p is not g for g in grid)]
+        self.opt = torch.optim.Adam([{"params": rest, "scale": 1.0, "weight_decay": cfg.weight_decay},
+                                     {"params": grid, "scale": cfg.room_lr_scale, "weight_decay": 0.0}], lr=cfg.lr,
+                                    decoupled_weight_decay=True, fused=True)  # fused: one kernel, also on a CPU
+        self.gen = torch.Generator().manual_seed(cfg.seed)
+        self.names, self.weights = zip(*((n, p) for n, p in self.model.named_parameters()), strict=True)
+        self.average = [w.detach().clone() for w in self.weights] if cfg.ema else None
+        self.dir.mkdir(parents=True, exist_ok=True)
+        resumed = self.ckpt_path.exists()
+        self.start = self._restore() if resumed else 0
+        (self.dir / "config.json").write_text(json.dumps({"data": str(data_path), **dataclasses.asdict(cfg)},
+                                                         indent=2))
+        self.logger = RunLogger(self.dir, self.start if resumed else None, key="iteration")
+        record_start(self.dir, iteration=self.start, device=str(self.device), precision=cfg.precision)
+        names = self.steps.names
+        self.real = names.index(cfg.real_view) if cfg.real_view in names else 0
+        self.show = [i for i in range(len(names)) if i != self.real][:: max(1, (len(names) - 1) // 4)][:4]
+        self.tracking = self.held is not None and cfg.eval_every > 0  # the held-out curve
+        if self.tracking:  # the probe holds the average when scored (no RNG drawn)
+            self.probe = self.model if self.average is None else copy.deepcopy(self.model)
+            self.saved_mean = torch.from_numpy(self.meta.mean_images)
+            self.probe_states = torch.linspace(0, len(self.held.images) - 1,
+                                               min(cfg.eval_states, len(self.held.images))).round().long()
+
+    def _load_data(self, data_path: str) -> tuple[StepData, NerfCheckpoint]:
+        cfg = self.cfg
+        with MultiViewDataset(data_path) as data:
+            spec = task_spec(data.task)
+            cfg.model.workspace, cfg.model.room = spec.workspace, ROOM
+            if cfg.depth_weight and not data.depth_views:
+                raise UserError(f"{data_path}: depth_weight={cfg.depth_weight} needs depth images, and this dataset "
+                                "has none; collect one with viewimag collect --depth front, or set depth_weight=0")
+            steps = StepData(data, depth=bool(cfg.depth_weight))
+            first = data.episode(0)
+            meta = NerfCheckpoint(cfg.model, data.image_size[0], data.task, data.viewpoints, first.c2w,
+                                  first.intrinsics, (steps.mean + 0.5).byte().numpy(),
+                                  extra={"data": str(data_path), "iterations": cfg.iterations},
+                                  proprio_dim=steps.proprio.shape[1] if cfg.model.proprio else 0)
+        return steps, meta
+
+    def _restore(self) -> int:
         # to the CPU: the RNG states must stay there (set_rng_state refuses a CUDA tensor); the weights
         # and the optimizer's state move to the model's device as they load
-        blob = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-        diffs = config_changes(flat(blob["train_config"]), flat(cfg), flat(NerfTrainConfig()), ("device", "precision"))
-        if diffs:
-            raise UserError(f"{ckpt_path}: was trained with another config: {diffs}; resume with its settings")
-        model.load_state_dict(blob["model"])
-        opt.load_state_dict(blob["optimizer"])
-        gen.set_state(blob["generator"])
+        blob = torch.load(self.ckpt_path, map_location="cpu", weights_only=False)
+        check_unchanged(blob["train_config"], self.cfg, RESUMABLE_CHANGES, str(self.dir))
+        self.model.load_state_dict(blob["model"])
+        self.opt.load_state_dict(blob["optimizer"])
+        self.gen.set_state(blob["generator"])
         torch.set_rng_state(blob["torch_rng"])
-        if average is not None and blob.get("average") is not None:
-            torch._foreach_copy_(average, [blob["average"][n] for n in names])
-        elif average is not None:  # a checkpoint from before the average existed
-            log(f"train-nerf: {ckpt_path.name} has no moving average; it starts from the weights at resume")
-        start = blob["iteration"]
-        log(f"train-nerf: resuming at iteration {start}")
-    (out_dir / "config.json").write_text(json.dumps({"data": str(data_path), **dataclasses.asdict(cfg)}, indent=2))
+        if self.average is not None and blob.get("average") is not None:
+            torch._foreach_copy_(self.average, [blob["average"][n] for n in self.names])
+        elif self.average is not None:  # a checkpoint from before the average existed
+            self.log(f"train-nerf: {self.ckpt_path.name} has no moving average; it starts from the weights at resume")
+        self.log(f"train-nerf: resuming at iteration {blob['iteration']}")
+        return blob["iteration"]
 
-    from torch.utils.tensorboard import SummaryWriter
+    def averaged(self) -> dict | None:
+        """The weights' average, with the buffers (proprio standardisation) as they are."""
+        return None if self.average is None else {**self.model.state_dict(),
+                                                  **dict(zip(self.names, self.average, strict=True))}
 
-    # what was logged after the checkpoint goes: events at steps >= purge_step are hidden (all steps are >= 1)
-    writer = SummaryWriter(out_dir / "tb", purge_step=start + 1)
-    keep_metrics_upto(out_dir / "metrics.jsonl", "iteration", start)
-    metrics = (out_dir / "metrics.jsonl").open("a")
-    real = steps.names.index(cfg.real_view) if cfg.real_view in steps.names else 0
-    show = [i for i in range(len(steps.names)) if i != real][:: max(1, (len(steps.names) - 1) // 4)][:4]
-    t0, loss_sum, pre_sum, depth_sum, n = time.perf_counter(), 0.0, 0.0, 0.0, 0
-
-    def averaged() -> dict | None:  # the weights' average, with the buffers (proprio standardisation) as they are
-        return None if average is None else {**model.state_dict(), **dict(zip(names, average, strict=True))}
-
-    tracking = held is not None and cfg.eval_every > 0  # the held-out curve
-    if tracking:
-        probe = model if average is None else copy.deepcopy(model)  # holds the average when scored (no RNG drawn)
-        saved_mean = torch.from_numpy(meta.mean_images)
-        probe_states = torch.linspace(0, len(held.images) - 1, min(cfg.eval_states, len(held.images))).round().long()
-
-    def checkpoint(it: int) -> None:
-        _save(ckpt_path, {"model": model.state_dict(), "optimizer": opt.state_dict(), "generator": gen.get_state(),
-                          "torch_rng": torch.get_rng_state(), "iteration": it, "train_config": dataclasses.asdict(cfg),
-                          "meta": meta.to_dict(), "average": averaged()})
-
-    for it in range(start, cfg.iterations):
+    def train_step(self, it: int) -> tuple[float, float, float]:
+        """One iteration: the photometric (and depth) loss of a batch; (mse, pre-box opacity, depth L1)."""
+        cfg, model, device = self.cfg, self.model, self.device
         frac = it / max(1, cfg.iterations - 1)
         lr = cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1 + math.cos(math.pi * frac))
-        for group in opt.param_groups:
+        for group in self.opt.param_groups:
             group["lr"] = lr * group["scale"]
-        *batch, dist = _sample(steps, cfg, gen)
+        *batch, dist = _sample(self.steps, cfg, self.gen)
         imgs, c2w, K, mask, o, d, rgb, prop = (t.to(device) for t in batch)
         with autocast(device, cfg.precision):
             room = model.room_segments(o, d, jitter=True)
@@ -330,63 +337,81 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
         else:
             depth_l1 = torch.zeros((), device=device)
         mse = torch.nn.functional.mse_loss(pred.float(), rgb)
-        pre = model.pre_box_opacity(room)
+        pre = room.pre_box_opacity()
         loss = mse + cfg.depth_weight * depth_l1  # depth_weight is 0 without depth
-        opt.zero_grad(set_to_none=True)
+        self.opt.zero_grad(set_to_none=True)
         (loss + cfg.pre_box_opacity * pre if cfg.pre_box_opacity else loss).backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0, foreach=True)
-        opt.step()
-        if average is not None:
-            update_average(average, weights, min(cfg.ema, (1 + it) / (10 + it)))  # short runs: recent weights
-        mse_value, pre_value, depth_value = torch.stack([mse.detach(), pre.detach().float(),
-                                                         depth_l1.detach()]).tolist()  # one device sync
-        loss_sum, pre_sum, depth_sum, n = loss_sum + mse_value, pre_sum + pre_value, depth_sum + depth_value, n + 1
-        done = it + 1
+        self.opt.step()
+        if self.average is not None:
+            update_average(self.average, self.weights, min(cfg.ema, (1 + it) / (10 + it)))  # short runs: recent
+        mse_v, pre_v, depth_v = torch.stack([mse.detach(), pre.detach().float(), depth_l1.detach()]).tolist()
+        return mse_v, pre_v, depth_v  # one device sync
+
+    def log_training(self, done: int, mse: float, pre: float, depth: float, rate: float) -> None:
+        """The training losses averaged since the last row."""
+        cfg = self.cfg
+        row = {"loss": mse, "psnr": -10 * math.log10(max(mse, 1e-10)), "pre_box_opacity": pre,
+               "lr": self.opt.param_groups[0]["lr"], "it_per_s": rate}
+        if cfg.depth_weight:
+            row["depth_l1"] = depth  # metres, on the rays with a recorded depth
+        self.logger.scalars(done, row, group="train")
+        self.log(f"  iteration {done}/{cfg.iterations}: loss {mse:.5f} (PSNR {row['psnr']:.2f} dB), "
+                 f"pre-box opacity {pre:.3f}, " + (f"depth error {depth:.3f} m, " if cfg.depth_weight else "")
+                 + f"{rate:.2f} it/s, ETA {(cfg.iterations - done) / rate / 60:.1f} min")
+
+    def log_images(self, done: int) -> None:
+        source = self.held if self.held is not None else self.steps
+        self.logger.image(done, "views/true_vs_imagined",
+                          _image_grid(self.model, source, len(source.images) // 2, self.real, self.show))
+
+    def evaluate(self, done: int) -> None:
+        """The held-out scores of the averaged weights."""
+        if self.average is not None:
+            self.probe.load_state_dict(self.averaged())
+        with autocast(self.device, self.cfg.precision):
+            scores = heldout_scores(self.probe, self.held, self.saved_mean, self.real, self.probe_states)
+        self.logger.scalars(done, scores, group="heldout")
+        self.log(f"  held-out ({len(self.probe_states)} steps): moving-pixel gain over the mean image "
+                 f"{scores['heldout_gain_mean']:+.2f} dB (weakest viewpoint {scores['heldout_gain_min']:+.2f}), "
+                 f"PSNR {scores['heldout_psnr']:.2f} dB")
+
+    def checkpoint(self, it: int) -> None:
+        _save(self.ckpt_path, {"model": self.model.state_dict(), "optimizer": self.opt.state_dict(),
+                               "generator": self.gen.get_state(), "torch_rng": torch.get_rng_state(),
+                               "iteration": it, "train_config": dataclasses.asdict(self.cfg),
+                               "meta": self.meta.to_dict(), "average": self.averaged()})
+
+    def finish(self) -> Path:
+        """The final checkpoint, ``nerf.pt`` (the average) and ``nerf_last.pt`` (the last weights), the held-out
+        curve; the saved model is loaded back."""
+        self.checkpoint(self.cfg.iterations)
+        if self.average is not None:
+            _save(self.dir / "nerf_last.pt", {"model": self.model.state_dict(), "meta": self.meta.to_dict()})
+        _save(self.final_path, {"model": self.averaged() or self.model.state_dict(), "meta": self.meta.to_dict()})
+        self.logger.close()
+        if self.tracking:
+            curve = {self.dir.name: read_metrics(self.dir / "metrics.jsonl")}
+            self.log(f"train-nerf: wrote {heldout_curve(curve, self.dir / 'heldout.png')}")
+        load_model(self.final_path)
+        self.log(f"train-nerf: wrote {self.final_path}")
+        return self.final_path
+
+
+def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = False, eval_data: str | None = None,
+               log=print) -> Path:
+    """Train (or, with ``resume``, go on training) a NeRF on a dataset into the run directory ``out``."""
+    run = NerfRun(data_path, out, cfg, resume, eval_data, log)
+    t0, sums, n = time.perf_counter(), np.zeros(3), 0
+    for it in range(run.start, cfg.iterations):
+        sums, n, done = sums + run.train_step(it), n + 1, it + 1
         if done % cfg.log_every == 0 or done == cfg.iterations:
-            mean = loss_sum / n
-            rate = (done - start) / (time.perf_counter() - t0)
-            row = {"iteration": done, "loss": mean, "psnr": -10 * math.log10(max(mean, 1e-10)),
-                   "pre_box_opacity": pre_sum / n, "lr": opt.param_groups[0]["lr"], "it_per_s": rate}
-            if cfg.depth_weight:
-                row["depth_l1"] = depth_sum / n  # metres, on the rays with a recorded depth
-            for key in ("loss", "psnr", "pre_box_opacity", "lr", "depth_l1"):
-                if key in row:
-                    writer.add_scalar(f"train/{key}", row[key], done)
-            metrics.write(json.dumps(row) + "\n")
-            metrics.flush()
-            log(f"  iteration {done}/{cfg.iterations}: loss {mean:.5f} (PSNR {row['psnr']:.2f} dB), "
-                f"pre-box opacity {row['pre_box_opacity']:.3f}, "
-                + (f"depth error {row['depth_l1']:.3f} m, " if cfg.depth_weight else "") + f"{rate:.2f} it/s, "
-                f"ETA {(cfg.iterations - done) / rate / 60:.1f} min")
-            loss_sum, pre_sum, depth_sum, n = 0.0, 0.0, 0.0, 0
+            run.log_training(done, *(sums / n), rate=(done - run.start) / (time.perf_counter() - t0))
+            sums, n = np.zeros(3), 0
         if done % cfg.image_every == 0 or done == cfg.iterations:
-            source = held if held is not None else steps
-            grid = _image_grid(model, source, len(source.images) // 2, real, show)
-            writer.add_image("views/true_vs_imagined", grid, done, dataformats="HWC")
-        if tracking and (done % cfg.eval_every == 0 or done == cfg.iterations):
-            if average is not None:
-                probe.load_state_dict(averaged())
-            with autocast(device, cfg.precision):
-                scores = heldout_scores(probe, held, saved_mean, real, probe_states)
-            for key, value in scores.items():
-                writer.add_scalar(f"heldout/{key.removeprefix('heldout_')}", value, done)
-            metrics.write(json.dumps({"iteration": done, **scores}) + "\n")
-            metrics.flush()
-            log(f"  held-out ({len(probe_states)} steps): moving-pixel gain over the mean image "
-                f"{scores['heldout_gain_mean']:+.2f} dB (weakest viewpoint {scores['heldout_gain_min']:+.2f}), "
-                f"PSNR {scores['heldout_psnr']:.2f} dB")
+            run.log_images(done)
+        if run.tracking and (done % cfg.eval_every == 0 or done == cfg.iterations):
+            run.evaluate(done)
         if done % cfg.checkpoint_every == 0:
-            checkpoint(done)
-    checkpoint(cfg.iterations)
-    if average is not None:
-        _save(out_dir / "nerf_last.pt", {"model": model.state_dict(), "meta": meta.to_dict()})
-    final = averaged() or model.state_dict()
-    _save(final_path, {"model": final, "meta": meta.to_dict()})
-    writer.close()
-    metrics.close()
-    if tracking:
-        curve = {out_dir.name: read_metrics(out_dir / "metrics.jsonl")}
-        log(f"train-nerf: wrote {heldout_curve(curve, out_dir / 'heldout.png')}")
-    load_model(final_path)  # the saved model must load back
-    log(f"train-nerf: wrote {final_path}")
-    return final_path
+            run.checkpoint(done)
+    return run.finish()
