@@ -102,6 +102,19 @@ def test_encoder_knows_the_viewpoint_and_decoder_reconstructs_each_view():
     assert out.shape == (3, 2, 3, 64, 64) and not torch.allclose(out[:, 0], out[:, 1])
 
 
+def test_the_decoder_computes_its_transposed_convolutions_on_a_1x1_input_as_the_modules_do():
+    torch.manual_seed(0)
+    dec = ViewDecoder(feat_dim=10, depth=4)
+    feat, poses = torch.randn(3, 10, requires_grad=True), pose_features(torch.randn(3, 2, 4, 4))
+    out = dec(feat, poses)
+    x = dec.inp(torch.cat([feat[:, None].expand(3, 2, 10), poses], -1)).reshape(6, -1, 1, 1)
+    reference = dec.deconv(x).view(3, 2, 3, 64, 64)  # torch's ConvTranspose2d on the 1x1 feature map
+    torch.testing.assert_close(out, reference, rtol=1e-5, atol=1e-5)
+    grads = [torch.autograd.grad(y.square().sum(), [feat, dec.deconv[0].weight]) for y in (out, reference)]
+    for a, b in zip(*grads, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+
+
 def _moving_square_sequences(n=4, T=10):
     """A bright square that moves by the action each step; the reward is its x position."""
     g = np.random.default_rng(0)
@@ -308,6 +321,27 @@ def test_ema_target_follows_the_value_model_by_hand():
         expected = [0.75 * e + 0.25 * v for e, v in zip(expected, ac.value.parameters(), strict=True)]
     assert all(torch.allclose(t, e, atol=1e-6) for t, e in zip(ac.target.parameters(), expected, strict=True))
     assert not any(torch.equal(t, v) for t, v in zip(ac.target.parameters(), ac.value.parameters(), strict=True))
+
+
+def test_the_actor_update_leaves_the_model_it_imagines_through_without_gradients():
+    torch.manual_seed(0)
+    ac = ActorCritic(2, 1, BehaviorConfig(horizon=3, layers=1, units=8))
+
+    class Learned(torch.nn.Module):  # a dynamics and a reward head with weights of their own
+        def __init__(self):
+            super().__init__()
+            self.step, self.reward = torch.nn.Linear(3, 2), torch.nn.Linear(2, 1)
+
+        def img_step(self, state, action):
+            return self.step(torch.cat([state, action], -1))
+
+        def feature(self, state):
+            return state
+
+    world = Learned()
+    ac.update(torch.randn(16, 2), world, lambda f: world.reward(f)[..., 0])
+    assert all(p.grad is None for p in world.parameters())
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in ac.actor.parameters())
 
 
 def test_reinforce_term_is_the_likelihood_ratio_gradient():

@@ -118,19 +118,6 @@ class Actor(nn.Module):
         return TanhGaussian(mean, F.softplus(std + self._raw_init_std) + cfg.min_std)
 
 
-@contextlib.contextmanager
-def frozen(*modules: nn.Module):
-    """Gradients flow through these modules' activations but not into their parameters."""
-    params = [p for m in modules for p in m.parameters() if p.requires_grad]
-    for p in params:
-        p.requires_grad_(False)
-    try:
-        yield
-    finally:
-        for p in params:
-            p.requires_grad_(True)
-
-
 class ActorCritic(nn.Module):
     def __init__(self, feat_dim: int, action_dim: int, cfg: BehaviorConfig, adam_eps: float = 1e-7):
         super().__init__()
@@ -186,8 +173,7 @@ class ActorCritic(nn.Module):
             for t, p in zip(self.target.parameters(), self.value.parameters(), strict=True):
                 t.lerp_(p, self.cfg.target_ema)
 
-    def update(self, start, dynamics, reward_fn, frozen_modules: tuple[nn.Module, ...] = (),
-               autocast=contextlib.nullcontext) -> dict[str, torch.Tensor]:
+    def update(self, start, dynamics, reward_fn, autocast=contextlib.nullcontext) -> dict[str, torch.Tensor]:
         """One actor and one value step on trajectories imagined from the (detached) ``start`` states; the
         metrics stay tensors (``device.to_floats`` copies them to the host together)."""
         cfg = self.cfg
@@ -195,7 +181,7 @@ class ActorCritic(nn.Module):
             if self.updates % cfg.target_every == 0:
                 self.target.load_state_dict(self.value.state_dict())
             self.updates += 1
-        with frozen(*frozen_modules), autocast():
+        with autocast():
             traj = self.imagine(start, dynamics)
             reward = reward_fn(traj.feats)
             value = self.state_value(traj.feats, target=True)
@@ -213,7 +199,9 @@ class ActorCritic(nn.Module):
         if cfg.actor_entropy:
             actor_loss = actor_loss - cfg.actor_entropy * (discount * traj.entropy[:-1]).mean()
         self.actor_opt.zero_grad(set_to_none=True)
-        actor_loss.backward()
+        # Only the actor learns from its loss: the dynamics, reward and critic it flows through keep their weights'
+        # gradients uncomputed (and, requiring grad, their bf16 casts cached by autocast for the whole rollout).
+        actor_loss.backward(inputs=list(self.actor.parameters()))
         actor_norm = nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.grad_clip)
         self.actor_opt.step()
 

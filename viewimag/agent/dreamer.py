@@ -97,7 +97,7 @@ class Dreamer(nn.Module):
         post = post.map(lambda x: x.detach())
         if behavior:
             start = post.map(lambda x: x.reshape(-1, x.shape[-1]))
-            metrics |= self.ac.update(start, self.wm.rssm, self.wm.predict_reward, (self.wm,), self.autocast)
+            metrics |= self.ac.update(start, self.wm.rssm, self.wm.predict_reward, self.autocast)
         metrics = to_floats(metrics)  # the update's one host sync (a GPU runs ahead until here)
         t2 = time.perf_counter()
         metrics |= {"time/model_s": t1 - t0, "time/behavior_s": t2 - t1}

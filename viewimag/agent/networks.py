@@ -99,5 +99,9 @@ class ViewDecoder(nn.Module):
         feat = feat.unsqueeze(-2).expand(*feat.shape[:-1], V, feat.shape[-1])
         x = self.inp(torch.cat([feat, poses.to(feat.dtype)], -1))
         lead = x.shape[:-1]
-        x = self.deconv(x.reshape(-1, 32 * self.depth, 1, 1))
+        # The first transposed convolution sees a 1x1 input: each output pixel is x times a slice of the
+        # kernel, one matmul (the convolution kernels take many times longer, backward above all).
+        first = self.deconv[0]
+        x = (x.reshape(-1, x.shape[-1]) @ first.weight.flatten(1)).view(-1, *first.weight.shape[1:])
+        x = self.deconv[1:](x + first.bias[:, None, None])
         return x.reshape(*lead, *x.shape[1:])
