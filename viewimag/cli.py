@@ -137,7 +137,8 @@ def cmd_nerf_figure(args: argparse.Namespace) -> None:
             [i for i in range(len(names)) if i != real][:: max(1, (len(names) - 1) // 4)][:4]
         rows = imagined_rows(synth, data, real, picks)
     given = "view and the proprioception" if meta.proprio_dim else "view alone"
-    trained = f", a NeRF of {meta.extra['iterations']:,} iterations" if "iterations" in meta.extra else ""
+    iterations = meta.extra.get("iterations")
+    trained = f"\nby a NeRF of {iterations:,} iterations ({args.checkpoint})" if iterations else ""
     title = f"{meta.task}: true (top) and imagined from the {args.real_view} {given} (bottom){trained}"
     print(true_vs_imagined_figure(rows, [names[i] for i in picks], args.out, title))
 

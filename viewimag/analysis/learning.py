@@ -129,5 +129,6 @@ def figure(runs: list[dict], random: dict[str, float], out: Path) -> Path:
         bottom.axhline(0.2, color="grey", ls="--", lw=0.8)
         bottom.set_ylabel("saturated share of imagined actions")
         bottom.set_xlabel("env steps")
+        bottom.xaxis.set_major_formatter(lambda x, _: f"{x / 1000:g}k")
         bottom.set_ylim(0, 1)
     return save(fig, out)

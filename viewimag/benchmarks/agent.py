@@ -12,7 +12,7 @@ import torch
 
 from viewimag.agent.dreamer import Dreamer
 from viewimag.config import apply_overrides
-from viewimag.device import resolve_precision
+from viewimag.device import cpu_name, native_bf16, resolve_device, resolve_precision
 from viewimag.envs.tasks import ViewEnv
 from viewimag.run.grids import GRID_OVERRIDES, GRIDS
 from viewimag.run.train import preset
@@ -95,14 +95,19 @@ def cpu_run_projection(seconds_per_update: float, env_steps_per_s: float) -> dic
 
 
 def main(args: argparse.Namespace) -> None:
+    device = resolve_device("auto")
+    # bf16 only where the device computes it: emulated, it takes many times fp32's time and says nothing
+    precisions = ("fp32", "bf16") if native_bf16(device) else ("fp32",)
+    where = cpu_name() if device.type == "cpu" else torch.cuda.get_device_name(device)
+    print(f"agent benchmark on {where}; precisions {', '.join(precisions)}", flush=True)
     rows = []
     for name, updates in (("lift-single-front", args.paper_updates), ("lift-single-front-cpu", args.updates)):
-        for precision in ("fp32", "bf16"):
+        for precision in precisions:
             r = time_updates(name, precision, updates)
             rows.append((name, precision, r))
             print(f"  measured {name} {precision}: {r['total']:.3f} s/update", flush=True)
     print(f"\nDreamerV1 update, seconds (mean of {args.paper_updates} paper-size / {args.updates} CPU-size updates "
-          f"after a warm-up; device {torch.device('cuda' if torch.cuda.is_available() else 'cpu')})")
+          f"after a warm-up; {where})")
     print("| size | batch | precision | world model | behaviour | total | vs fp32 |\n|---|---|---|---|---|---|---|")
     for name, precision, r in rows:
         base = next(x for n, p, x in rows if n == name and p == "fp32")["total"]
@@ -112,7 +117,7 @@ def main(args: argparse.Namespace) -> None:
     agent_rate, random_rate = acting_rate(args.steps)
     print(f"\nActing (Lift, front 64x64, CPU-size actor, exploring): {agent_rate:.1f} env steps/s; random actions "
           f"{random_rate:.1f} env steps/s; the actor costs {random_rate / agent_rate - 1:+.0%} time")
-    used = resolve_precision("auto", torch.device("cpu"))  # what the -cpu presets' precision=auto picks here
+    used = resolve_precision("auto", device)  # what the -cpu presets' precision=auto picks here
     cpu_update = next(r["total"] for n, p, r in rows if n == "lift-single-front-cpu" and p == used)
     p = cpu_run_projection(cpu_update, agent_rate)
     print(f"\nA {p['steps']:,}-step run of grid learn-cpu on this machine ({used}): {p['updates']:,} updates x "

@@ -125,6 +125,7 @@ CPU_CHANGES = {
     "agent.behavior.critic": "twohot", "agent.model.reward_head": "twohot",
     "agent.behavior.target_ema": 0.02, "agent.behavior.value_reg": 1.0,
     "agent.behavior.norm": True, "agent.behavior.act": "silu",
+    "agent.behavior.value_lr": 3e-4,  # the two-hot critic trails its λ-returns at DreamerV1's 8e-5 (docs/agent.md)
 }
 # Lift's CPU presets also control the hand's position only (4 actions, no rotation; the Lift expert
 # works so) in episodes of 200 control steps. Door keeps OSC_POSE: turning the lever needs rotation.
