@@ -1,11 +1,8 @@
 """How long runs start: NeRF training, benchmarks and evaluation with jemalloc preloaded (decay
-off) when the system has it; the agent's training loop under the default allocator.
-
-Measured on 2 cores: NeRF training runs 2.85 it/s under jemalloc with decay off, 2.40 under glibc
-and 1.6 with any decay (page faults: 15 s of system time in 30 s). In the agent's training loop,
-though, jemalloc with decay off grew memory by ~17 MB per update (24 GB and the OOM killer after
-35 minutes), and with decay on it was no faster than glibc at the CPU presets' size; so ``train``
-keeps glibc. Set VIEWIMAG_JEMALLOC=0 to run everything under the default allocator.
+off) when the system has it, where it was measured faster than glibc; the agent's training loop under the
+default allocator, because under jemalloc with decay off its memory grew with every update (the
+measurements: docs/benchmarks.md, "Allocators"). Set VIEWIMAG_JEMALLOC=0 to run everything under the
+default allocator.
 """
 
 from __future__ import annotations

@@ -110,7 +110,7 @@ CPU_CHANGES = {
     "batch_size": 16, "batch_length": 32,  # 50 x 50 -> 16 x 32 sequences per update
     "agent.model.cnn_depth": 16,  # encoder/decoder channels 32 -> 16
     "agent.behavior.units": 200, "agent.model.reward_units": 200,  # MLP widths 400 -> 200
-    "agent.precision": "auto",  # bf16 on CPUs with bf16 units (1.5x with AMX), else fp32
+    "agent.precision": "auto",  # bf16 on CPUs with bf16 units (docs/benchmarks.md), else fp32
     "steps": 200_000,
     "test_every": 5000,  # a denser curve
     "env.hand_box": True,  # the hand stays around the table, where the data is
