@@ -335,7 +335,7 @@ def export_policy(run: str | Path, out: str | Path) -> Path:
     """A run's acting weights (its checkpoint without ``TRAINING_ONLY``, optimizers, RNGs and replay) with its
     config, as a run directory that ``eval``, ``viewpoints`` and ``saliency`` take."""
     run, out = Path(run), Path(out)
-    cfg, state = load_run(run)
+    _, state = load_run(run)
     if state["kind"] != "viewimag-dreamer":
         raise UserError(f"{run}: already an exported policy")
     out.mkdir(parents=True, exist_ok=True)
