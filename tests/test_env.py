@@ -1,9 +1,11 @@
 """The Gymnasium-style environment: seeding, action repeat, truncation, input checks."""
 
+import mujoco
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
-from viewimag.envs.tasks import TASKS, EnvConfig, ViewEnv
+from viewimag.envs.tasks import TASKS, EnvConfig, ViewEnv, nearest_yawed, task_spec
 from viewimag.errors import UserError
 
 
@@ -106,22 +108,46 @@ def test_hand_box_penalty_charges_the_shortened_part_of_the_step():
         charged.close()
 
 
-def test_position_yaw_actions_are_osc_pose_with_rx_ry_held_at_zero():
-    full = ViewEnv(EnvConfig(task="Door", views="", horizon=20))
-    reduced = ViewEnv(EnvConfig(task="Door", views="", horizon=20, actions="position_yaw"))
+def _hand(env) -> np.ndarray:
+    """The hand body's orientation (3×3) from robosuite's robot0_eef_quat (xyzw)."""
+    mat = np.zeros(9)
+    mujoco.mju_quat2Mat(mat, env.task_obs()["robot0_eef_quat"][[3, 0, 1, 2]])
+    return mat.reshape(3, 3)
+
+
+def _angle(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.arccos(np.clip((np.trace(a.T @ b) - 1) / 2, -1, 1)))
+
+
+def test_nearest_yawed_is_the_closest_turn_about_z_by_search():
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        reference, current = (Rotation.random(random_state=rng).as_matrix() for _ in range(2))
+        thetas = np.linspace(-np.pi, np.pi, 20001)
+        turned = [Rotation.from_euler("z", t).as_matrix() @ reference for t in thetas]
+        best = min(_angle(m, current) for m in turned)
+        assert _angle(nearest_yawed(reference, current), current) == pytest.approx(best, abs=1e-3)
+
+
+def test_position_yaw_holds_the_task_hand_orientation_and_turns_about_z():
+    env = ViewEnv(EnvConfig(task="Door", views="", horizon=200, actions="position_yaw"))
+    reference = np.array(task_spec("Door").hand_orientation)
     try:
-        assert (full.action_dim, reduced.action_dim) == (7, 5) and reduced.pose_entries == (0, 1, 2, 5, 6)
-        rng = np.random.default_rng(0)
-        full.reset(seed=3)
-        reduced.reset(seed=3)
-        for _ in range(4):
-            a = rng.uniform(-1, 1, 5)
-            full.step(np.array([a[0], a[1], a[2], 0.0, 0.0, a[3], a[4]]))
-            reduced.step(a)
-        np.testing.assert_array_equal(full.state(), reduced.state())
+        assert env.action_dim == 5 and env.pose_entries == (0, 1, 2, 5, 6)
+        env.reset(seed=3)
+        assert _angle(nearest_yawed(reference, _hand(env)), _hand(env)) > 1.0  # starts pointing down
+        for _ in range(40):  # no yaw: the environment turns the hand to point at the door
+            env.step(np.array([0.0, 0.0, 0.0, 0.0, -1.0]))
+        start = _hand(env)
+        assert _angle(nearest_yawed(reference, start), start) < 0.05
+        for _ in range(5):  # the agent's yaw turns the hand about the vertical, the tilt still held
+            env.step(np.array([0.0, 0.0, 0.0, 0.5, -1.0]))
+        turned = _hand(env)
+        assert _angle(nearest_yawed(reference, turned), turned) < 0.05
+        yaw = Rotation.from_matrix(turned @ start.T).as_rotvec()
+        assert yaw[2] > 0.1 and np.hypot(yaw[0], yaw[1]) < np.tan(np.radians(10)) * yaw[2]  # axis within 10° of z
     finally:
-        full.close()
-        reduced.close()
+        env.close()
 
 
 def test_camera_matrices_for_the_observation_views(lift_env):

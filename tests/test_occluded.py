@@ -41,11 +41,11 @@ def occluded_env():
     env.close()
 
 
-@pytest.mark.parametrize("task, controller, horizon, seed, experts",
-                         [("Lift", "OSC_POSE", 120, 0, 4), ("Lift", "OSC_POSITION", 120, 1, 2),
-                          ("Door", "OSC_POSE", 240, 2, 3)])
-def test_expert_solves_the_task_where_random_actions_do_not(task, controller, horizon, seed, experts):
-    env = ViewEnv(EnvConfig(task=task, views="", horizon=horizon, controller=controller))
+@pytest.mark.parametrize("task, controller, actions, horizon, seed, experts",
+                         [("Lift", "OSC_POSE", "all", 120, 0, 4), ("Lift", "OSC_POSITION", "all", 120, 1, 2),
+                          ("Door", "OSC_POSE", "all", 240, 2, 3), ("Door", "OSC_POSE", "position_yaw", 240, 3, 3)])
+def test_expert_solves_the_task_where_random_actions_do_not(task, controller, actions, horizon, seed, experts):
+    env = ViewEnv(EnvConfig(task=task, views="", horizon=horizon, controller=controller, actions=actions))
     try:
         expert = [_rollout(env, "expert", episode_seed(seed, k)) for k in range(experts)]
         random = [_rollout(env, "random", episode_seed(seed, k)) for k in range(2)]

@@ -240,3 +240,28 @@ def test_a_phase_draws_its_batches_in_order_and_none_past_its_end(device):
     reference = np.random.default_rng(5)
     assert got == [reference.integers(1 << 30) for _ in range(6)]
     assert run.batch_rng.bit_generator.state == reference.bit_generator.state  # nothing drawn ahead
+
+
+@pytest.mark.parametrize("preset, extra", [
+    ("lift-single-front-cpu", []),
+    ("lift-vi-learn-3-cpu", ["synthesis.name=oracle", "agent.viewpoint.pool_stride=3",
+                             "agent.viewpoint.value_states=8", "agent.viewpoint.units=16"]),
+])
+def test_memory_stays_flat_over_many_updates(tmp_path, preset, extra):
+    """RSS after 330 updates within 5% of RSS after 30 (training phases on the prefill of a tiny run): a
+    tensor kept alive per update (a batch, a graph) would grow it by more."""
+    from viewimag.config import apply_overrides
+    from viewimag.run.process import rss_mb
+    from viewimag.run.train import Run
+    from viewimag.run.train import preset as named
+
+    cfg = apply_overrides(named(preset), ["steps=80", *TINY, *extra])
+    run = Run(tmp_path / "run", cfg, log=lambda *_: None)
+    try:
+        run.train()  # the prefill, warm-up and first updates
+        run.train_phase(30)
+        early = rss_mb()
+        run.train_phase(300)
+        assert rss_mb() <= 1.05 * early, (early, rss_mb())
+    finally:
+        run.close()

@@ -513,6 +513,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--noise", type=lambda s: [float(x) for x in s.split(",")], default=[0.0, 0.1, 0.3],
                    help="comma-separated noise levels (default: 0,0.1,0.3)")
     b.add_argument("--out", help="also write the rows to this JSON file")
+    b.add_argument("overrides", nargs="*", help="environment key=value (e.g. actions=position_yaw hand_box=true)")
     p.set_defaults(func=cmd_bench)
     return parser
 

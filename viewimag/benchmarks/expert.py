@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from viewimag.config import apply_overrides
 from viewimag.envs.policies import make_policy
 from viewimag.envs.tasks import EnvConfig, ViewEnv
 from viewimag.run.collect import episode_seed
@@ -39,7 +40,8 @@ def rollouts(env: ViewEnv, policy: str, noise: float, episodes: int, seed: int =
 
 
 def main(args: argparse.Namespace) -> None:
-    env = ViewEnv(EnvConfig(task=args.task, views=""))
+    config = apply_overrides(EnvConfig(task=args.task, views=""), args.overrides)
+    env = ViewEnv(config)
     try:
         rows = [rollouts(env, "random", 0.0, args.episodes)]
         for noise in args.noise:
@@ -47,7 +49,8 @@ def main(args: argparse.Namespace) -> None:
             print(f"  measured expert noise {noise}: success {rows[-1]['success']:.0%}", flush=True)
     finally:
         env.close()
-    print(f"\n{args.task}, {args.episodes} episodes each (horizon {env.config.horizon} control steps)")
+    print(f"\n{args.task} {' '.join(args.overrides)}, {args.episodes} episodes each "
+          f"(horizon {env.config.horizon} control steps)")
     print("| policy | noise | success | return | first success (agent step) | return vs random |")
     print("|---|---|---|---|---|---|")
     for r in rows:

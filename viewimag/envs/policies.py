@@ -17,7 +17,7 @@ from collections.abc import Callable
 import mujoco
 import numpy as np
 
-from viewimag.envs.tasks import ViewEnv
+from viewimag.envs.tasks import TASKS, ViewEnv, rotation_error
 from viewimag.errors import UserError
 
 POSITION_GAIN = 15.0  # action per metre of position error (an action of 1 moves ~2.4 cm per agent step)
@@ -124,31 +124,20 @@ class LiftExpert(Expert):
         return _move(np.array([0.0, 0.0, self.rest + self.LIFT - eef[2]]), CLOSE)
 
 
-def _rotation_error(target: np.ndarray, quat_xyzw: np.ndarray) -> np.ndarray:
-    """Axis-angle (world frame) that turns the frame with orientation ``quat_xyzw`` into ``target`` (3×3)."""
-    current, wanted, diff, err = np.zeros(4), np.zeros(4), np.zeros(4), np.zeros(3)
-    mujoco.mju_mat2Quat(wanted, target.flatten())
-    current[:] = quat_xyzw[[3, 0, 1, 2]]  # robosuite's xyzw -> MuJoCo's wxyz
-    inverse = np.zeros(4)
-    mujoco.mju_negQuat(inverse, current)
-    mujoco.mju_mulQuat(diff, wanted, inverse)
-    mujoco.mju_quat2Vel(err, diff, 1.0)
-    return err
-
-
 class DoorExpert(Expert):
     """Turn the hand to point at the door with the fingers above and below the lever; close on it;
     turn the lever down (the latch opens); pull the handle toward the robot, the door swinging on its
-    hinge. Lets go and starts over if the handle slips out."""
+    hinge. Lets go and starts over if the handle slips out. Where the hand cannot roll with the lever
+    (env.actions=position_yaw) it keeps pressing the lever down while it pulls, so the lever stays in its grip."""
 
     task = "Door"
     # gripper axes (columns): x along world x, finger axis along world z, approach along world -y
-    GRASP_ROTATION = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])
+    GRASP_ROTATION = np.array(TASKS["Door"].hand_orientation)
     STANDOFF, GRASP_STEPS, TURN, PULL, OPENED = 0.10, 6, 0.03, 0.015, 0.35  # success: > 0.3 rad
 
     def act(self, s: dict) -> np.ndarray:
         eef, handle = s["robot0_eef_pos"], s["handle_pos"]
-        rot = _rotation_error(self.GRASP_ROTATION, s["robot0_eef_quat"])
+        rot = rotation_error(self.GRASP_ROTATION, s["robot0_eef_quat"])
         self.timer += 1
         if self.phase == 0:  # in front of the lever, turned, open
             error = handle + [0, self.STANDOFF, 0] - eef
@@ -171,17 +160,24 @@ class DoorExpert(Expert):
             return _pose(np.zeros(3), np.zeros(3), CLOSE)
         # the hand turns with the lever (until the latch is open) and the door, keeping its hold
         lever = self._turned("Door_latch_joint") if self.phase == 3 else self.lever
-        rot = _rotation_error(self._turned("Door_hinge") @ lever @ self.GRASP_ROTATION, s["robot0_eef_quat"])
+        rot = rotation_error(self._turned("Door_hinge") @ lever @ self.GRASP_ROTATION, s["robot0_eef_quat"])
         if self.phase == 3:  # turn the lever down, along its circle about the latch axis
             if abs(float(s["handle_qpos"])) > 1.0 or self.timer > 40:
                 self.go(4)
                 self.lever = lever
-            r = (eef - self._joint("Door_latch_joint")[0])[[0, 2]]
-            tangent = np.array([-r[1], 0.0, r[0]]) / np.linalg.norm(r)
-            return _pose(self.TURN * (tangent if tangent[2] < 0 else -tangent), rot, CLOSE)
+            return _pose(self.TURN * self._lever_down(eef), rot, CLOSE)
         # pull along the handle's circle about the door's hinge (opening turns it about +z)
         r = (eef - self._joint("Door_hinge")[0])[:2]
-        return _pose(self.PULL * np.array([-r[1], r[0], 0.0]) / np.linalg.norm(r), rot, CLOSE)
+        step = self.PULL * np.array([-r[1], r[0], 0.0]) / np.linalg.norm(r)
+        if self.env.config.actions == "position_yaw":
+            step = step + self.TURN / 2 * self._lever_down(eef)
+        return _pose(step, rot, CLOSE)
+
+    def _lever_down(self, eef: np.ndarray) -> np.ndarray:
+        """The unit direction that turns the lever down along its circle about the latch axis, at the hand."""
+        r = (eef - self._joint("Door_latch_joint")[0])[[0, 2]]
+        tangent = np.array([-r[1], 0.0, r[0]]) / np.linalg.norm(r)
+        return tangent if tangent[2] < 0 else -tangent
 
     def _joint(self, name: str) -> tuple[np.ndarray, np.ndarray, float]:
         """A hinge joint's anchor and axis in the world, and its angle, in the current state."""

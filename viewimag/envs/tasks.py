@@ -30,13 +30,18 @@ class TaskSpec:
     target_body: str  # the object whose visibility matters (cube, door handle)
     workspace: tuple[tuple[float, float, float], tuple[float, float, float]]  # box where things move
     hand_box: tuple[tuple[float, float, float], tuple[float, float, float]]  # where env.hand_box keeps the hand
+    # The hand's orientation (columns: its body's axes in the world) that env.actions=position_yaw holds, up
+    # to the turn about the vertical that the agent drives.
+    hand_orientation: tuple[tuple[float, float, float], ...]
     target_geoms: tuple[str, ...] = ()  # only these geoms of target_body count as the target (all if empty)
 
 
 LIFT = TaskSpec("Lift", (0.0, 0.0, 0.85), 1.0, "cube_main", ((-0.6, -0.5, 0.78), (0.5, 0.5, 1.6)),
-                ((-0.3, -0.3, 0.81), (0.3, 0.3, 1.15)))
+                ((-0.3, -0.3, 0.81), (0.3, 0.3, 1.15)),
+                ((1.0, 0.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, -1.0)))  # pointing down
 DOOR = TaskSpec("Door", (-0.15, -0.2, 1.0), 1.5, "Door_latch", ((-0.7, -0.8, 0.75), (0.4, 0.45, 1.7)),
-                ((-0.4, -0.45, 0.85), (0.15, 0.2, 1.3)))
+                ((-0.4, -0.45, 0.85), (0.15, 0.2, 1.3)),
+                ((1.0, 0.0, 0.0), (0.0, 0.0, -1.0), (0.0, 1.0, 0.0)))  # at the door (−y), fingers above and below
 TASKS = {
     "Lift": LIFT,
     "LiftOccluded": dataclasses.replace(LIFT, robosuite_name="LiftOccluded"),  # envs/occluded.py
@@ -56,10 +61,32 @@ PROPRIO_POSE = (*range(0, 21), *range(35, 48))
 
 # The entries of OSC_POSE's (dx, dy, dz, rx, ry, rz, gripper) that each env.actions choice drives.
 ACTION_SPACES = {"all": None, "position_yaw": (0, 1, 2, 5, 6)}
+HOLD_GAIN = 2.0  # rotation action per radian of error with which the environment holds the undriven rotations
 CONTROLLERS = ("OSC_POSE", "OSC_POSITION", "JOINT_VELOCITY", "JOINT_POSITION", "IK_POSE")
 NAMED_SETS = (3, 22)
 MODEL_SEED = 0  # robosuite's generator while it builds the model
 MIN_PIXELS = 4  # a viewpoint sees the target object when this many pixels of it are drawn
+
+
+def rotation_error(target: np.ndarray, quat_xyzw: np.ndarray) -> np.ndarray:
+    """Axis-angle (world frame) that turns the frame with orientation ``quat_xyzw`` into ``target`` (3×3)."""
+    current, wanted, diff, err = np.zeros(4), np.zeros(4), np.zeros(4), np.zeros(3)
+    mujoco.mju_mat2Quat(wanted, target.flatten())
+    current[:] = quat_xyzw[[3, 0, 1, 2]]  # robosuite's xyzw -> MuJoCo's wxyz
+    inverse = np.zeros(4)
+    mujoco.mju_negQuat(inverse, current)
+    mujoco.mju_mulQuat(diff, wanted, inverse)
+    mujoco.mju_quat2Vel(err, diff, 1.0)
+    return err
+
+
+def nearest_yawed(reference: np.ndarray, current: np.ndarray) -> np.ndarray:
+    """The turn of ``reference`` (3×3) about the world's z axis closest to ``current``: Rz(θ)·reference with θ
+    maximising trace(Rz(θ)ᵀ·current·referenceᵀ)."""
+    m = current @ reference.T
+    theta = np.arctan2(m[1, 0] - m[0, 1], m[0, 0] + m[1, 1])
+    c, s = np.cos(theta), np.sin(theta)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ reference
 
 
 @dataclass
@@ -80,7 +107,8 @@ class EnvConfig:
     # so that pushing into a face, which does nothing, is not free either. info["task_reward"] keeps the task's.
     hand_box_penalty: float = 0.0
     # The agent's actions: "all" the controller's, or "position_yaw" (OSC_POSE only): hand position, turn about
-    # the vertical and gripper (5 actions); the other two rotation deltas are held at 0.
+    # the vertical and gripper (5 actions); the environment drives the other two rotations to hold the task's
+    # hand_orientation (turned by the hand's current yaw).
     actions: str = "all"
     reward_shaping: bool = True
     hard_reset: bool = False  # False keeps resets at ~0.05 s; the door is still randomized
@@ -230,6 +258,8 @@ class ViewEnv:
         arm = controllers["body_parts"]["right"]
         self._position_scale = np.asarray(arm["output_max"], np.float64)[:3] / arm["input_max"]  # metres per unit
         self._hand_box = np.asarray(self.spec.hand_box, np.float64)  # (2, 3): lower and upper corner
+        # the body whose orientation robosuite reports as robot0_eef_quat
+        self._hand_body = self._env.sim.model.body_name2id(self._env.robots[0].robot_model.eef_name["right"])
         if config.occluded:
             self._check_occluders()
 
@@ -363,6 +393,8 @@ class ViewEnv:
             action = full
         reward, penalty, success, blocked = 0.0, 0.0, False, False
         for _ in range(self.config.action_repeat):
+            if self._driven is not None:
+                action = self._hold_orientation(action)
             executed = self._in_hand_box(action) if self.config.hand_box else action
             if executed is not action:
                 blocked = True
@@ -378,6 +410,18 @@ class ViewEnv:
         # blocked: the hand box shortened the hand's step (at one of its faces the action has no effect)
         info = {"success": success, "blocked": blocked, "task_reward": reward}
         return self._observe(obs, render), reward - penalty, False, truncated, info
+
+    def _hold_orientation(self, action: np.ndarray) -> np.ndarray:
+        """The OSC_POSE action with the rotations the agent does not drive set to turn the hand toward the
+        task's hand_orientation, yawed to the hand's current yaw."""
+        body = self._hand_body
+        quat = self.data.xquat[body][[1, 2, 3, 0]]  # MuJoCo's wxyz -> xyzw
+        reference = np.asarray(self.spec.hand_orientation, np.float64)
+        error = rotation_error(nearest_yawed(reference, self.data.xmat[body].reshape(3, 3)), quat)
+        held = [i for i in (3, 4, 5) if i not in self._driven]
+        action = action.copy()
+        action[held] = np.clip(HOLD_GAIN * error[[i - 3 for i in held]], -1.0, 1.0)
+        return action
 
     def _in_hand_box(self, action: np.ndarray) -> np.ndarray:
         """The action with its position step shortened so that the goal stays in the hand box (the

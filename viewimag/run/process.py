@@ -44,3 +44,15 @@ def apply_thread_limit() -> None:
         import torch
 
         torch.set_num_threads(int(threads))
+
+
+def rss_mb() -> float:
+    """This process's resident memory in MiB now (Linux's /proc), else its peak (getrusage)."""
+    try:
+        resident_pages = int(Path("/proc/self/statm").read_text().split()[1])
+        return resident_pages * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except (OSError, ValueError, IndexError):
+        import resource
+
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux, bytes on macOS
+        return peak / (2**20 if sys.platform == "darwin" else 2**10)

@@ -37,6 +37,7 @@ from viewimag.run.collect import episode_seed
 from viewimag.run.grids import CPU_GRID_BUDGET
 from viewimag.run.imagine import Imaginer
 from viewimag.run.logger import RunLogger, record_start
+from viewimag.run.process import rss_mb
 from viewimag.run.replay import EpisodeReplay
 from viewimag.synthesis.base import SynthesisConfig
 
@@ -487,7 +488,8 @@ class Run:
                 counts[k] += 1
         self.counters.updates += updates
         means = {k: v / counts[k] for k, v in sums.items()}
-        self.logger.scalars(self.counters.env_steps, means | {"train/updates": self.counters.updates})
+        self.logger.scalars(self.counters.env_steps, means | {"train/updates": self.counters.updates,
+                                                              "system/rss_mb": rss_mb()})
         if means.get("behavior/value_max", 0.0) > means.get("behavior/value_bound", math.inf):
             self.log(f"[train] warning: the critic's largest value {means['behavior/value_max']:.1f} exceeds "
                      f"{means['behavior/value_bound']:.1f}, the most the imagined rewards allow (max r / (1 - γ)): "

@@ -1,0 +1,6 @@
+# Ablation row: the learn-cpu Lift run (critic lr 3e-4) with DreamerV1's actor and critic MLPs (ELU, no
+# LayerNorm) instead of LayerNorm + SiLU; one seed.
+name: ablate-lift-no-norm
+presets: [lift-single-front-cpu]
+overrides: [steps=30000, test_episodes=8, agent.behavior.value_lr=0.0003, agent.behavior.norm=false,
+            agent.behavior.act=elu]
