@@ -179,3 +179,19 @@ def test_bench_vi_moves_its_batch_to_the_agents_device(monkeypatch):
     monkeypatch.setattr(Dreamer, "to_device", lambda self, b: moved.append(sorted(b)) or to_device(self, b))
     vi.update_times("Lift", 3, 1)
     assert ["action", "c2w", "images", "reward"] in moved
+
+
+def test_bench_vi_splits_an_episode_into_parts_that_add_up_to_at_most_its_time():
+    """The imagined view's seconds leave out the pool's own imagine call: counted twice, the parts of an
+    episode whose pool dominates would add up to more than the episode took."""
+    import time
+
+    from viewimag.benchmarks import vi
+    from viewimag.synthesis.base import SynthesisConfig
+
+    t0 = time.perf_counter()
+    costs = vi.episode_costs("lift-vi-learn-22-cpu", SynthesisConfig("oracle"))
+    wall = time.perf_counter() - t0
+    assert set(costs) == {"env", "acting", "imagined view", "pool"} and min(costs.values()) > 0
+    env_steps = 200  # Lift -cpu: a 200-control-step episode
+    assert sum(costs.values()) * env_steps <= wall

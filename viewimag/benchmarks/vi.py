@@ -1,29 +1,23 @@
-"""View-imagination benchmark: seconds per environment step with synthesis (oracle, and the NeRF
-when a checkpoint is given) beside the step alone, and seconds per CPU-preset update with and
-without value learning, for N = 3 and N = 22 candidates, all in one process."""
+"""View-imagination benchmark, all in one process: seconds per environment step of a vi-learn-22 run
+(oracle, and the NeRF when a checkpoint is given) split into environment, acting, the imagined view,
+the value-learning pool and the updates, beside a single-front run's; and seconds per CPU-preset update
+with and without value learning, for N = 3 and N = 22 candidates."""
 
 from __future__ import annotations
 
 import argparse
 import time
+from collections import defaultdict
 
 import numpy as np
 import torch
 
-from viewimag.benchmarks.agent import random_batch
+from viewimag.benchmarks.agent import random_batch, time_updates
+from viewimag.device import cpu_name, resolve_device, resolve_precision
 from viewimag.envs.tasks import EnvConfig, ViewEnv
 from viewimag.errors import UserError
-from viewimag.run.train import build_agent, preset
+from viewimag.run.train import build_agent, preset, run_episode
 from viewimag.synthesis.base import SynthesisConfig
-
-
-def _median_time(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
 
 
 def update_times(task: str, n: int, updates: int) -> tuple[float, float, float]:
@@ -56,32 +50,76 @@ def update_times(task: str, n: int, updates: int) -> tuple[float, float, float]:
     return model / updates, value / updates, lookup / updates
 
 
-def step_times(task: str, checkpoint: str | None, repeats: int) -> dict[str, float]:
-    """Seconds for one environment step, and for imagining one view / all N of a step."""
-    env = ViewEnv(EnvConfig(task=task, views="front"))
-    out = {}
-    try:
-        obs, _ = env.reset(seed=0)
-        rng = np.random.default_rng(0)
-        out["env step (1 real view)"] = _median_time(lambda: env.step(rng.uniform(-1, 1, env.action_dim)), repeats)
-        cfg = preset(f"{task.lower()}-vi-learn-22-cpu")
-        synths = [("oracle", SynthesisConfig("oracle"))]
-        if checkpoint:
-            synths.append(("nerf", SynthesisConfig("nerf", checkpoint)))
-        for name, synthesis in synths:
-            cfg.synthesis = synthesis
-            _, imaginer = build_agent(cfg, env)
-            real, (c2w, K) = env.render(), env.cameras()
-            state, xml = env.state()[None], env.episode_xml()
-            for targets, label in (([0], "1 view"), (list(range(imaginer.n)), f"all {imaginer.n} views")):
-                def imagine(im=imaginer, args=(real, c2w, K, state, xml, targets, obs["proprio"][None])):
-                    return im.imagine(*args)
+class _Timed:
+    """Seconds spent in chosen methods of given objects, by label (the methods wrapped in place)."""
 
-                imagine()  # warm-up: caches, model load
-                out[f"{name}: {label}"] = _median_time(imagine, repeats)
+    def __init__(self):
+        self.seconds: dict[str, float] = defaultdict(float)
+
+    def wrap(self, obj, method: str, label: str) -> None:
+        inner = getattr(obj, method)
+
+        def timed(*args, **kwargs):
+            t0 = time.perf_counter()
+            try:
+                return inner(*args, **kwargs)
+            finally:
+                self.seconds[label] += time.perf_counter() - t0
+
+        setattr(obj, method, timed)
+
+
+def episode_costs(preset_name: str, synthesis: SynthesisConfig | None) -> dict[str, float]:
+    """Seconds per environment step of one exploring episode of a CPU preset (the pool included for
+    view-imagination): environment, acting (actor, and the viewpoint policy), the imagined view, the pool."""
+    cfg = preset(preset_name)
+    if synthesis is not None:
+        cfg.synthesis = synthesis
+    env = ViewEnv(cfg.env)
+    try:
+        agent, imaginer = build_agent(cfg, env)
+        timed = _Timed()
+        timed.wrap(env, "step", "env")
+        for method in ("act", "prior"):
+            timed.wrap(agent, method, "acting")
+        if imaginer is not None:
+            timed.wrap(imaginer, "choose", "acting")
+            timed.wrap(imaginer, "imagine", "imagined view")  # the pool's imagine calls too: taken out below
+            timed.wrap(imaginer, "pool", "pool")
+        episode = run_episode(env, agent, 0, "explore", np.random.default_rng(0), imaginer, pool=imaginer is not None)
     finally:
         env.close()
-    return out
+    seconds = dict(timed.seconds)
+    if imaginer is not None:
+        seconds["imagined view"] -= seconds["pool"]
+    env_steps = (len(episode["reward"]) - 1) * cfg.env.action_repeat
+    return {k: v / env_steps for k, v in seconds.items()}
+
+
+def per_step_table(task: str, checkpoint: str | None, updates: int) -> str:
+    """Seconds per environment step of single-front and of vi-learn-22 (oracle, and the NeRF with a
+    checkpoint) at the CPU presets, updates included (train_steps per train_every), and their ratio."""
+    single = preset(f"{task.lower()}-single-front-cpu")
+    per_step = single.train_steps / single.train_every
+    precision = resolve_precision("auto", resolve_device("auto"))
+    columns = {"single-front": episode_costs(f"{task.lower()}-single-front-cpu", None)}
+    columns["single-front"]["updates"] = per_step * time_updates(f"{task.lower()}-single-front-cpu", precision,
+                                                                  updates)["total"]
+    model, value, lookup = update_times(task, 22, updates)
+    synths = [("oracle", SynthesisConfig("oracle"))] + ([("nerf", SynthesisConfig("nerf", checkpoint))]
+                                                       if checkpoint else [])
+    for name, synthesis in synths:
+        costs = episode_costs(f"{task.lower()}-vi-learn-22-cpu", synthesis)
+        costs["updates"] = per_step * (model + value + lookup)
+        columns[f"vi-learn-22, {name}"] = costs
+    parts = ("env", "acting", "imagined view", "pool", "updates")
+    lines = ["| seconds per env step | " + " | ".join(columns) + " |", "|---|" + "---|" * len(columns)]
+    for part in parts:
+        lines.append(f"| {part} | " + " | ".join(f"{c.get(part, 0.0):.4f}" for c in columns.values()) + " |")
+    totals = [sum(c.get(p, 0.0) for p in parts) for c in columns.values()]
+    lines.append("| total | " + " | ".join(f"{t:.4f}" for t in totals) + " |")
+    lines.append("| vs single-front | " + " | ".join(f"{t / totals[0]:.2f}x" for t in totals) + " |")
+    return "\n".join(lines)
 
 
 def main(args: argparse.Namespace) -> None:
@@ -92,17 +130,14 @@ def main(args: argparse.Namespace) -> None:
         task = load_model(args.checkpoint)[1].task
     if args.updates <= 0:
         raise UserError("--updates must be positive")
-    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    print(f"View-imagination on {task}, CPU presets, device {device}")
-    steps = step_times(task, args.checkpoint, repeats=5)
-    print("\n| per environment step | seconds | vs env step |\n|---|---|---|")
-    base = steps["env step (1 real view)"]
-    for name, sec in steps.items():
-        print(f"| {name} | {sec:.4f} | {sec / base:.2f}x |")
+    device = resolve_device("auto")
+    where = cpu_name() if device.type == "cpu" else torch.cuda.get_device_name(device)
+    print(f"View-imagination on {task}, CPU presets, on {where}")
+    print(f"\nOne exploring episode of each, seconds per environment step (updates: {args.updates} timed, "
+          "times train_steps / train_every; the pool: all N candidates at every pool_stride-th step)")
+    print(per_step_table(task, args.checkpoint, args.updates), flush=True)
     print("\n| N | update without value learning (s) | value learning (s) | pool lookup (s) | added |")
     print("|---|---|---|---|---|")
     for n in (3, 22):
         model, value, lookup = update_times(task, n, args.updates)
         print(f"| {n} | {model:.3f} | {value:.3f} | {lookup:.4f} | {(value + lookup) / model:+.0%} |", flush=True)
-    print("\nThe pool (all N candidates at every pool_stride-th step) is imagined once per collected episode; "
-          "its cost per environment step is the 'all N views' row divided by pool_stride.")
