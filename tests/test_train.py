@@ -30,8 +30,9 @@ def _train_args(run, *extra):
 
 
 def _metrics(run):
+    """A run's metrics without what differs between processes: wall times and memory."""
     lines = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
-    return [{k: v for k, v in m.items() if not k.startswith("time/")} for m in lines]
+    return [{k: v for k, v in m.items() if not k.startswith(("time/", "system/"))} for m in lines]
 
 
 @pytest.fixture(scope="module")

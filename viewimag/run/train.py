@@ -481,8 +481,10 @@ class Run:
         sums: dict[str, float] = defaultdict(float)
         counts: dict[str, int] = defaultdict(int)  # value learning reports only on updates with pool states
         for i, drawn in enumerate(self.batches(updates)):
-            if not behavior and i % 100 == 0:
+            if not behavior and i % 100 == 0:  # progress, and memory every 100 updates of the long warm-up
                 self.log(f"[train] world-model warm-up: update {i:,}/{updates:,}")
+                self.logger.scalars(self.counters.env_steps, {"train/updates": self.counters.updates + i,
+                                                              "system/rss_mb": rss_mb()})
             for k, v in self.update(drawn, behavior).items():
                 sums[k] += v
                 counts[k] += 1
