@@ -82,3 +82,5 @@ def test_each_benchmark_takes_its_own_options():
     assert r.returncode == 2 and "unrecognized arguments: --noise" in r.stderr
     r = viewimag("bench", "nerf")
     assert r.returncode == 2 and "--checkpoint" in r.stderr
+    r = viewimag("bench", "expert", "--task", "Door", "actions=yaw")  # environment overrides are checked
+    assert r.returncode == 2 and "env.actions=yaw: valid: all, position_yaw" in r.stderr, r.stderr
