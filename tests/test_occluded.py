@@ -229,3 +229,18 @@ def test_expert_prefill_is_recorded_and_fills_the_replay(tmp_path):
     episodes = [m for m in metrics if "train/return" in m]
     assert episodes[0]["train/prefill"] == 1.0 and episodes[0]["train/success"] == 1.0
     assert episodes[-1]["train/prefill"] == 0.0
+
+
+def test_zero_policy_holds_the_hand_still():
+    env = ViewEnv(EnvConfig(task="Lift", views="", horizon=40, controller="OSC_POSITION"))
+    try:
+        act = make_policy("zero", env, np.random.default_rng(0))
+        obs, _ = env.reset(seed=0)
+        start = env.task_obs()["robot0_eef_pos"].copy()
+        for _ in range(20):
+            action = act(obs)
+            assert action.shape == (env.action_dim,) and not action.any()
+            obs, *_ = env.step(action, render=False)
+        assert np.linalg.norm(env.task_obs()["robot0_eef_pos"] - start) < 0.01  # metres
+    finally:
+        env.close()

@@ -412,7 +412,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run", required=True, help="run directory of viewimag train")
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--policy", default="agent", help="agent (the checkpoint's deterministic actor), or a baseline "
-                   "on the same environment and episodes: random, expert, mixed")
+                   "on the same environment and episodes: random, zero (all-zero actions), expert, mixed")
     p.add_argument("--out", help="results .json (default: <run>/eval.json, <run>/eval-<policy>.json)")
     p.add_argument("--video", help="a .gif of the episodes (and beside it a .png of eight frames of each)")
     p.set_defaults(func=cmd_eval)

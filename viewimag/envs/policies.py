@@ -1,6 +1,6 @@
-"""Policies that collect data without learning: uniform random actions, scripted experts that read
-the simulator's state (Lift: reach, grasp, lift; Door: grasp the lever, turn it, pull), and a
-mix of the two whose episodes cover the whole task as well as the states around it.
+"""Policies that collect data without learning: uniform random actions, zero actions (a baseline),
+scripted experts that read the simulator's state (Lift: reach, grasp, lift; Door: grasp the lever,
+turn it, pull), and a mix of the two whose episodes cover the whole task as well as the states around it.
 
 Every policy is built per episode as ``make_policy(name, env, rng, noise)`` and called on the
 environment's observation; experts read the task state from ``env.task_obs()``. Actions are
@@ -57,6 +57,17 @@ class RandomPolicy:
 
     def __call__(self, obs: dict) -> np.ndarray:
         return self.rng.uniform(-1.0, 1.0, self.action_dim)
+
+
+class ZeroPolicy:
+    """All-zero actions: the hand holds still (with env.actions=position_yaw it still turns to the held
+    orientation), the "do nothing" baseline."""
+
+    def __init__(self, env: ViewEnv, rng: np.random.Generator, noise: float = 0.0):
+        self.action_dim = env.action_dim
+
+    def __call__(self, obs: dict) -> np.ndarray:
+        return np.zeros(self.action_dim)
 
 
 class Expert:
@@ -225,7 +236,8 @@ class MixedPolicy:
         return self.random(obs) if self.rng.random() < self.epsilon else action
 
 
-POLICIES: dict[str, Callable] = {"random": RandomPolicy, "expert": expert_policy, "mixed": MixedPolicy}
+POLICIES: dict[str, Callable] = {"random": RandomPolicy, "zero": ZeroPolicy, "expert": expert_policy,
+                                 "mixed": MixedPolicy}
 
 
 def make_policy(name: str, env: ViewEnv, rng: np.random.Generator, noise: float = 0.0) -> Callable:
