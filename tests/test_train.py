@@ -116,7 +116,7 @@ def test_eval_reports_return_and_success(straight_run, tmp_path):
     assert first["policy"] == "random" and first["returns"] == again["returns"]  # the same seeded episodes
     assert first["returns"] != result["returns"]
     r = viewimag("eval", "--run", str(straight_run), "--policy", "greedy", "--out", str(tmp_path / "x.json"))
-    assert r.returncode == 2 and "unknown policy 'greedy'; valid: agent, random, expert, mixed" in r.stderr
+    assert r.returncode == 2 and "unknown policy 'greedy'; valid: agent, random, zero, expert, mixed" in r.stderr
 
 
 def test_an_exported_policy_acts_as_its_run_in_a_few_files_and_cannot_be_trained_on(straight_run, tmp_path):
