@@ -6,7 +6,7 @@ Every policy is built per episode as ``make_policy(name, env, rng, noise)`` and 
 environment's observation; experts read the task state from ``env.task_obs()``. Actions are
 OSC_POSE deltas in [-1, 1]: (dx, dy, dz, rx, ry, rz, gripper), gripper +1 closes; the entries the
 environment does not take are dropped (OSC_POSITION: the rotations, and the hand keeps its initial
-orientation; env.actions=position_yaw: rx and ry).
+orientation; env.actions=position_yaw: rx and ry, which the environment drives itself).
 """
 
 from __future__ import annotations
