@@ -258,8 +258,10 @@ class ViewEnv:
         arm = controllers["body_parts"]["right"]
         self._position_scale = np.asarray(arm["output_max"], np.float64)[:3] / arm["input_max"]  # metres per unit
         self._hand_box = np.asarray(self.spec.hand_box, np.float64)  # (2, 3): lower and upper corner
-        # the body whose orientation robosuite reports as robot0_eef_quat
+        # the body whose orientation robosuite reports as robot0_eef_quat, and the rotations the env holds
         self._hand_body = self._env.sim.model.body_name2id(self._env.robots[0].robot_model.eef_name["right"])
+        self._hand_reference = np.asarray(self.spec.hand_orientation, np.float64)
+        self._held = [] if self._driven is None else [i for i in (3, 4, 5) if i not in self._driven]
         if config.occluded:
             self._check_occluders()
 
@@ -414,11 +416,9 @@ class ViewEnv:
     def _hold_orientation(self, action: np.ndarray) -> np.ndarray:
         """The OSC_POSE action with the rotations the agent does not drive set to turn the hand toward the
         task's hand_orientation, yawed to the hand's current yaw."""
-        body = self._hand_body
+        body, held = self._hand_body, self._held
         quat = self.data.xquat[body][[1, 2, 3, 0]]  # MuJoCo's wxyz -> xyzw
-        reference = np.asarray(self.spec.hand_orientation, np.float64)
-        error = rotation_error(nearest_yawed(reference, self.data.xmat[body].reshape(3, 3)), quat)
-        held = [i for i in (3, 4, 5) if i not in self._driven]
+        error = rotation_error(nearest_yawed(self._hand_reference, self.data.xmat[body].reshape(3, 3)), quat)
         action = action.copy()
         action[held] = np.clip(HOLD_GAIN * error[[i - 3 for i in held]], -1.0, 1.0)
         return action
