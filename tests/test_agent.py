@@ -271,6 +271,55 @@ def test_model_warmup_updates_train_the_world_model_only():
     assert not torch.equal(agent.ac.actor.net[0].weight, before["ac.actor.net.0.weight"])
 
 
+def _tiny_agent(**kw):
+    from viewimag.agent.dreamer import AgentConfig, Dreamer
+
+    torch.manual_seed(0)
+    cfg = AgentConfig(model=WorldModelConfig(cnn_depth=4, deter=16, stoch=4, hidden=16, reward_units=16),
+                      behavior=BehaviorConfig(layers=1, units=8, horizon=3), device="cpu", **kw)
+    return Dreamer(1, 2, cfg)
+
+
+def test_compiled_world_model_loss_matches_eager(monkeypatch):
+    import torch._inductor.config
+
+    monkeypatch.setattr(torch._inductor.config, "fallback_random", True)  # the eager RNG inside the kernels
+    eager, fast = _tiny_agent(), _tiny_agent(compile=True)
+    batch = _moving_square_sequences(n=2, T=6)
+    grads = []
+    for agent in (eager, fast):
+        torch.manual_seed(1)  # the posterior's samples
+        loss, _, metrics = agent.model_loss(batch)
+        loss.backward()
+        grads.append([p.grad for p in agent.wm.parameters()])
+    assert metrics["model/image_loss"] > 0 and fast.model_loss is not fast.wm.loss
+    torch.manual_seed(1)
+    assert loss.item() == pytest.approx(eager.wm.loss(batch)[0].item(), rel=1e-5)
+    for g_eager, g_fast in zip(*grads, strict=True):
+        assert torch.allclose(g_fast, g_eager, rtol=1e-4, atol=1e-6)
+
+
+def test_compile_failure_falls_back_to_eager_once(monkeypatch):
+    import torch._dynamo.exc
+
+    calls = []
+
+    def broken(fn):
+        def call(*args, **kwargs):
+            calls.append(1)
+            raise torch._dynamo.exc.TorchDynamoException("no C++ compiler")
+        return call
+
+    monkeypatch.setattr(torch, "compile", broken)
+    agent, batch = _tiny_agent(compile=True), _moving_square_sequences(n=2, T=4)
+    with pytest.warns(UserWarning, match="no C\\+\\+ compiler.*eagerly"):
+        agent.update(batch, behavior=False)
+    agent.update(batch, behavior=False)
+    assert len(calls) == 1  # the compiled function is not tried again
+    with pytest.raises(KeyError):  # the input's own errors still reach the caller
+        agent.model_loss({k: v for k, v in batch.items() if k != "reward"})
+
+
 def test_symlog_inverts_and_twohot_round_trips_with_the_expectation_by_hand():
     x = torch.tensor([-1e4, -3.3, -1e-3, 0.0, 0.7, 55.0, 1e5], dtype=torch.float64)
     assert torch.allclose(symexp(symlog(x)), x, rtol=1e-12)

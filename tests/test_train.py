@@ -21,7 +21,7 @@ TINY = ["env.horizon=40", "prefill=80", "train_every=40", "train_steps=2", "batc
         "test_every=80", "test_episodes=1", "agent.precision=fp32", "agent.device=cpu",
         "agent.model.cnn_depth=4", "agent.model.deter=16", "agent.model.stoch=4", "agent.model.hidden=16",
         "agent.model.reward_units=16", "agent.behavior.units=16", "agent.behavior.layers=2",
-        "agent.behavior.horizon=5", "model_warmup=2"]
+        "agent.behavior.horizon=5", "model_warmup=2", "agent.compile=false"]
 STEPS = 280  # 7 episodes of 20 agent steps (40 control steps)
 
 

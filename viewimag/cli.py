@@ -504,6 +504,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--steps", type=int, default=100, help="environment steps per acting measurement")
     b.add_argument("--updates", type=int, default=5, help="CPU-size updates timed per precision")
     b.add_argument("--paper-updates", type=int, default=2, help="paper-size updates timed per precision")
+    b.add_argument("--no-compile", action="store_true", help="skip the compiled updates (each compiles for minutes)")
     b = benches.add_parser("vi", help="view-imagination's costs per environment step and per update")
     b.add_argument("--updates", type=int, default=5, help="CPU-size updates timed per candidate set")
     b.add_argument("--checkpoint", help="nerf.pt of a train-nerf run (else the oracle alone)")

@@ -110,3 +110,27 @@ def to_floats(metrics: dict[str, torch.Tensor | float]) -> dict[str, float]:
         return {k: float(v) for k, v in metrics.items()}
     values = torch.stack([metrics[k].detach().float().reshape(()) for k in keys]).tolist()
     return {k: float(v) for k, v in metrics.items() if k not in keys} | dict(zip(keys, values, strict=True))
+
+
+def compiled(fn, what: str):
+    """``fn`` under ``torch.compile``: the same maths, with fused kernels (on the CPU, C++ built by the
+    system's compiler at the first call, for minutes; later processes reuse inductor's cache). Where
+    compiling fails (no compiler, an operation dynamo cannot trace), it warns once and ``fn`` runs
+    eagerly from then on."""
+    import torch._dynamo  # heavy to import, and only needed here
+
+    fast, failed = torch.compile(fn), False
+
+    @functools.wraps(fn)
+    def call(*args, **kwargs):
+        nonlocal failed
+        if not failed:
+            try:
+                return fast(*args, **kwargs)
+            except torch._dynamo.exc.TorchDynamoException as e:  # the compiler's failure, not the input's
+                failed = True
+                warnings.warn(f"torch.compile of {what} failed ({type(e).__name__}: {str(e).splitlines()[0][:200]});"
+                              " running it eagerly", stacklevel=2)
+        return fn(*args, **kwargs)
+
+    return call

@@ -15,7 +15,7 @@ from viewimag.agent.actor_critic import ActorCritic, BehaviorConfig
 from viewimag.agent.rssm import State
 from viewimag.agent.viewpoint import ViewpointConfig, ViewpointPolicy
 from viewimag.agent.world_model import WorldModel, WorldModelConfig
-from viewimag.device import autocast, check_precision, resolve_device, resolve_precision, to_floats
+from viewimag.device import autocast, check_precision, compiled, resolve_device, resolve_precision, to_floats
 
 
 @dataclass
@@ -30,6 +30,9 @@ class AgentConfig:
     # The robot's proprioception (robosuite's robot0_proprio-state) as an input beside the views, predicted
     # by the world model. Off in the presets that compare views: the paper's agents see pixels only.
     proprio: bool = False
+    # torch.compile the world model's loss (encoder, RSSM filtering, decoder, heads): the same maths in fused
+    # kernels; the first update compiles (minutes on a CPU), and where compiling fails it runs eagerly.
+    compile: bool = False
 
     def validate(self) -> None:
         check_precision(self.precision, "agent.precision")
@@ -60,6 +63,7 @@ class Dreamer(nn.Module):
         self.wm = WorldModel(views, action_dim, cfg.model, proprio_dim if cfg.proprio else 0)
         self.ac = ActorCritic(self.wm.rssm.feat_dim, action_dim, cfg.behavior, cfg.adam_eps)
         self.model_opt = torch.optim.Adam(self.wm.parameters(), cfg.model.lr, eps=cfg.adam_eps)
+        self.model_loss = compiled(self.wm.loss, "the world model's loss") if cfg.compile else self.wm.loss
         self.viewpoint = None
         if cfg.viewpoint.mode == "learn":
             state_dim = self.wm.rssm.feat_dim + self.wm.encoder.view_dim
@@ -86,7 +90,7 @@ class Dreamer(nn.Module):
         sequences; the metrics and the (detached) posterior states of the batch."""
         t0 = time.perf_counter()
         with self.autocast():
-            loss, post, metrics = self.wm.loss(batch)
+            loss, post, metrics = self.model_loss(batch)
         self.model_opt.zero_grad(set_to_none=True)
         loss.backward()
         metrics["model/grad_norm"] = nn.utils.clip_grad_norm_(self.wm.parameters(), self.cfg.model.grad_clip)

@@ -26,19 +26,22 @@ def random_batch(batch: int, length: int, views: int, action_dim: int, size: int
             "reward": torch.rand(batch, length, generator=g)}
 
 
-def time_updates(preset_name: str, precision: str, updates: int, device: str = "auto") -> dict[str, float]:
+def time_updates(preset_name: str, precision: str, updates: int, device: str = "auto",
+                 compile: bool = False) -> dict[str, float]:
     cfg = preset(preset_name)
-    cfg.agent.precision, cfg.agent.device = precision, device
+    cfg.agent.precision, cfg.agent.device, cfg.agent.compile = precision, device, compile
     torch.manual_seed(0)
     agent = Dreamer(1, 7, cfg.agent)
     batch = agent.to_device(random_batch(cfg.batch_size, cfg.batch_length, 1, 7))
-    agent.update(batch)  # warm-up: allocator, kernels
+    t0 = time.perf_counter()
+    agent.update(batch)  # warm-up: allocator, kernels, and with ``compile`` the compiler
+    first = time.perf_counter() - t0
     model = behavior = 0.0
     for _ in range(updates):
         m, _ = agent.update(batch)
         model, behavior = model + m["time/model_s"], behavior + m["time/behavior_s"]
     return {"model": model / updates, "behavior": behavior / updates, "total": (model + behavior) / updates,
-            "batch": f"{cfg.batch_size}x{cfg.batch_length}"}
+            "first": first, "batch": f"{cfg.batch_size}x{cfg.batch_length}"}
 
 
 def acting_rate(steps: int) -> tuple[float, float]:
@@ -100,30 +103,41 @@ def main(args: argparse.Namespace) -> None:
     precisions = ("fp32", "bf16") if native_bf16(device) else ("fp32",)
     where = cpu_name() if device.type == "cpu" else torch.cuda.get_device_name(device)
     print(f"agent benchmark on {where}; precisions {', '.join(precisions)}", flush=True)
+    used = resolve_precision("auto", device)  # what the -cpu presets' precision=auto picks here
     rows = []
     for name, updates in (("lift-single-front", args.paper_updates), ("lift-single-front-cpu", args.updates)):
-        for precision in precisions:
-            r = time_updates(name, precision, updates)
-            rows.append((name, precision, r))
-            print(f"  measured {name} {precision}: {r['total']:.3f} s/update", flush=True)
+        # eager at every precision, then compiled at the presets' precision: the old path beside the new one
+        for precision, compile in [(p, False) for p in precisions] + ([] if args.no_compile else [(used, True)]):
+            r = time_updates(name, precision, updates, compile=compile)
+            rows.append((name, precision, compile, r))
+            print(f"  measured {name} {precision}{' compiled' if compile else ''}: {r['total']:.3f} s/update "
+                  f"(first update {r['first']:.0f} s)", flush=True)
     print(f"\nDreamerV1 update, seconds (mean of {args.paper_updates} paper-size / {args.updates} CPU-size updates "
           f"after a warm-up; {where})")
-    print("| size | batch | precision | world model | behaviour | total | vs fp32 |\n|---|---|---|---|---|---|---|")
-    for name, precision, r in rows:
-        base = next(x for n, p, x in rows if n == name and p == "fp32")["total"]
+    print("| size | batch | precision | world model | behaviour | total | vs fp32 eager | first update |\n"
+          "|---|---|---|---|---|---|---|---|")
+    for name, precision, compile, r in rows:
+        base = next(x for n, p, c, x in rows if n == name and p == "fp32" and not c)["total"]
         size = "paper" if not name.endswith("-cpu") else "cpu"
-        print(f"| {size} | {r['batch']} | {precision} | {r['model']:.3f} | {r['behavior']:.3f} | {r['total']:.3f} "
-              f"| {base / r['total']:.2f}x |")
+        label = f"{precision}, world model compiled" if compile else precision
+        print(f"| {size} | {r['batch']} | {label} | {r['model']:.3f} | {r['behavior']:.3f} | {r['total']:.3f} "
+              f"| {base / r['total']:.2f}x | {r['first']:.1f} s |")
+    for name, r in ((n, r) for n, p, c, r in rows if c):
+        eager = next(x for n, p, c, x in rows if n == name and p == used and not c)
+        print(f"{name}: compiled {eager['total'] / r['total']:.2f}x the eager {used} update "
+              f"(world model {eager['model'] / r['model']:.2f}x)")
     agent_rate, random_rate = acting_rate(args.steps)
     print(f"\nActing (Lift, front 64x64, CPU-size actor, exploring): {agent_rate:.1f} env steps/s; random actions "
           f"{random_rate:.1f} env steps/s; the actor costs {random_rate / agent_rate - 1:+.0%} time")
-    used = resolve_precision("auto", device)  # what the -cpu presets' precision=auto picks here
-    cpu_update = next(r["total"] for n, p, r in rows if n == "lift-single-front-cpu" and p == used)
+    preset_compiles = preset("lift-single-front-cpu").agent.compile and not args.no_compile
+    cpu_update = next(r["total"] for n, p, c, r in rows
+                      if n == "lift-single-front-cpu" and p == used and c == preset_compiles)
     p = cpu_run_projection(cpu_update, agent_rate)
-    print(f"\nA {p['steps']:,}-step run of grid learn-cpu on this machine ({used}): {p['updates']:,} updates x "
+    how = used + (", world model compiled" if preset_compiles else "")
+    print(f"\nA {p['steps']:,}-step run of grid learn-cpu on this machine ({how}): {p['updates']:,} updates x "
           f"{cpu_update:.3f} s = {p['update_min']:.0f} min and {p['acting_min']:.0f} min of acting, "
           f"{p['update_min'] + p['acting_min']:.0f} min")
-    fastest = min(r["total"] for n, _, r in rows if n == "lift-single-front")
+    fastest = min(r["total"] for n, _, _, r in rows if n == "lift-single-front")
     b = paper_grid_budget(fastest, agent_rate)
     print(f"\nPaper-size budget on this device: {b['updates']:,} updates x {fastest:.3f} s = {b['update_h']:.1f} h and "
           f"{b['acting_h']:.1f} h of acting per run; Figure 1 middle + right ({b['runs']} runs) "

@@ -42,7 +42,7 @@ from viewimag.run.replay import EpisodeReplay
 from viewimag.synthesis.base import SynthesisConfig
 
 DONE = "done.json"  # written when a run reaches its ``steps``
-RESUMABLE_CHANGES = ("steps", "test_episodes", "agent.device")  # may differ when a run resumes
+RESUMABLE_CHANGES = ("steps", "test_episodes", "agent.device", "agent.compile")  # may differ when a run resumes
 
 
 @dataclass
@@ -112,6 +112,7 @@ CPU_CHANGES = {
     "agent.model.cnn_depth": 16,  # encoder/decoder channels 32 -> 16
     "agent.behavior.units": 200, "agent.model.reward_units": 200,  # MLP widths 400 -> 200
     "agent.precision": "auto",  # bf16 on CPUs with bf16 units (docs/benchmarks.md), else fp32
+    "agent.compile": True,  # the world model's loss under torch.compile: the same maths, faster (docs/benchmarks.md)
     "steps": 200_000,
     "test_every": 5000,  # a denser curve
     "env.hand_box": True,  # the hand stays around the table, where the data is
@@ -419,7 +420,8 @@ class Run:
         self.logger = RunLogger(self.dir, self.counters.env_steps if state else None)
         self.wall_s = state.get("wall_s", 0.0) if state else 0.0  # seconds in the training loop, resumes included
         gl = self.env.renderer.gl_renderer()
-        log(f"[train] agent on {self.agent.device} in {self.agent.precision}; rendering with {gl}")
+        compiled = "; the world model's loss compiles at the first update (minutes)" if self.cfg.agent.compile else ""
+        log(f"[train] agent on {self.agent.device} in {self.agent.precision}{compiled}; rendering with {gl}")
         record_start(self.dir, env_steps=self.counters.env_steps, device=str(self.agent.device),
                      precision=self.agent.precision, gl=gl)
 
