@@ -174,9 +174,11 @@ def test_local_runs_are_spread_over_the_gpus_and_a_run_given_none_sees_none(tmp_
 def test_bench_vi_moves_its_batch_to_the_agents_device(monkeypatch):
     from viewimag.agent.dreamer import Dreamer
     from viewimag.benchmarks import vi
+    from viewimag.config import apply_overrides
 
-    moved, to_device = [], Dreamer.to_device
+    moved, to_device, preset = [], Dreamer.to_device, vi.preset
     monkeypatch.setattr(Dreamer, "to_device", lambda self, b: moved.append(sorted(b)) or to_device(self, b))
+    monkeypatch.setattr(vi, "preset", lambda name: apply_overrides(preset(name), ["agent.compile=false"]))
     vi.update_times("Lift", 3, 1)
     assert ["action", "c2w", "images", "reward"] in moved
 

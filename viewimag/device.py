@@ -129,8 +129,9 @@ def compiled(fn, what: str):
                 return fast(*args, **kwargs)
             except torch._dynamo.exc.TorchDynamoException as e:  # the compiler's failure, not the input's
                 failed = True
-                warnings.warn(f"torch.compile of {what} failed ({type(e).__name__}: {str(e).splitlines()[0][:200]});"
-                              " running it eagerly", stacklevel=2)
+                cause = getattr(e, "inner_exception", None) or e  # the backend's own error, not dynamo's wrapper
+                warnings.warn(f"torch.compile of {what} failed ({type(cause).__name__}: {str(cause).strip()[:300]}); "
+                              "running it eagerly", stacklevel=2)
         return fn(*args, **kwargs)
 
     return call
