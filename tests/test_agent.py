@@ -254,13 +254,17 @@ def test_slow_target_is_the_value_model_copied_every_k_updates():
     assert "target.0.weight" in ac.state_dict() and ac.updates.item() == 5
 
 
-def test_model_warmup_updates_train_the_world_model_only():
+def _tiny_agent(**kw):
     from viewimag.agent.dreamer import AgentConfig, Dreamer
 
     torch.manual_seed(0)
     cfg = AgentConfig(model=WorldModelConfig(cnn_depth=4, deter=16, stoch=4, hidden=16, reward_units=16),
-                      behavior=BehaviorConfig(layers=1, units=8, horizon=3), device="cpu")
-    agent = Dreamer(1, 2, cfg)
+                      behavior=BehaviorConfig(layers=1, units=8, horizon=3), device="cpu", **kw)
+    return Dreamer(1, 2, cfg)
+
+
+def test_model_warmup_updates_train_the_world_model_only():
+    agent = _tiny_agent()
     batch = _moving_square_sequences()
     before = {k: v.clone() for k, v in agent.state_dict().items()}
     metrics, _ = agent.update(batch, behavior=False)
@@ -269,15 +273,6 @@ def test_model_warmup_updates_train_the_world_model_only():
     assert changed == {"wm"} and "behavior/actor_loss" not in metrics
     agent.update(batch)
     assert not torch.equal(agent.ac.actor.net[0].weight, before["ac.actor.net.0.weight"])
-
-
-def _tiny_agent(**kw):
-    from viewimag.agent.dreamer import AgentConfig, Dreamer
-
-    torch.manual_seed(0)
-    cfg = AgentConfig(model=WorldModelConfig(cnn_depth=4, deter=16, stoch=4, hidden=16, reward_units=16),
-                      behavior=BehaviorConfig(layers=1, units=8, horizon=3), device="cpu", **kw)
-    return Dreamer(1, 2, cfg)
 
 
 def test_compiled_world_model_loss_matches_eager(monkeypatch):
@@ -292,7 +287,7 @@ def test_compiled_world_model_loss_matches_eager(monkeypatch):
         loss, _, metrics = agent.model_loss(batch)
         loss.backward()
         grads.append([p.grad for p in agent.wm.parameters()])
-    assert metrics["model/image_loss"] > 0 and fast.model_loss is not fast.wm.loss
+    assert metrics["model/image_loss"] > 0 and eager.model_loss == eager.wm.loss != fast.model_loss
     torch.manual_seed(1)
     assert loss.item() == pytest.approx(eager.wm.loss(batch)[0].item(), rel=1e-5)
     for g_eager, g_fast in zip(*grads, strict=True):

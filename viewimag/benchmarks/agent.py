@@ -122,7 +122,9 @@ def main(args: argparse.Namespace) -> None:
         label = f"{precision}, world model compiled" if compile else precision
         print(f"| {size} | {r['batch']} | {label} | {r['model']:.3f} | {r['behavior']:.3f} | {r['total']:.3f} "
               f"| {base / r['total']:.2f}x | {r['first']:.1f} s |")
-    for name, r in ((n, r) for n, p, c, r in rows if c):
+    for name, _, compile, r in rows:
+        if not compile:
+            continue
         eager = next(x for n, p, c, x in rows if n == name and p == used and not c)
         print(f"{name}: compiled {eager['total'] / r['total']:.2f}x the eager {used} update "
               f"(world model {eager['model'] / r['model']:.2f}x)")
