@@ -1,12 +1,15 @@
 """Figure 1 and the results table from sweep directories, on planted metrics with known answers."""
 
+import itertools
 import json
 
 import numpy as np
 import pytest
+import yaml
 from scipy import stats
 
 from tests.test_cli import viewimag
+from viewimag.analysis.claims import bootstrap_ratio, claims, verdict, write_claims
 from viewimag.analysis.results import draw, load_sweep, mean_band, table, write_table
 from viewimag.analysis.results import panels as panels_of
 
@@ -33,32 +36,58 @@ def test_band_is_the_t_interval_over_seeds(tmp_path):
     assert half[2] == pytest.approx(stats.t.ppf(0.975, 2) * np.std([3, 7, 5], ddof=1) / np.sqrt(3))
 
 
-def test_table_reports_final_best_success_and_the_papers_ratios(tmp_path):
-    _plant(tmp_path / "m", "fig1-middle-cpu", {
-        "door-single-front-cpu": [[10, 20], [10, 20]],
-        "door-multi-front-side-cpu": [[20, 40], [20, 40]],
-        "door-vi-learn-22-cpu": [[30, 60], [40, 60]],
-    })
-    _plant(tmp_path / "r", "fig1-right-cpu", {"door-vi-random-22-cpu": [[10, 30], [10, 30]]})
-    results = table([load_sweep(tmp_path / "m"), load_sweep(tmp_path / "r")])
-    learn = results["runs"]["door-vi-learn-22-cpu"]
-    assert learn["final_return"] == 60 and learn["best_return"] == 60 and learn["success_rate"] == 1.0
-    ratios = results["ratios"]
-    assert ratios["vi-learn-22 / single-front (paper 2.2x)"] == pytest.approx(3.0)
-    assert ratios["vi-learn-22 / multi-front-side (paper 1.4x)"] == pytest.approx(1.5)
-    assert ratios["vi-random-22 between single (0) and multi (1) (paper: between)"] == pytest.approx(0.5)
+def _synthesis(out, preset, name):
+    """The run's config.yaml of each seed: imagining with synthesizer ``name``."""
+    for run in (out / preset).glob("seed*"):
+        (run / "config.yaml").write_text(yaml.safe_dump({"agent": {"viewpoint": {"mode": "learn"}},
+                                                         "synthesis": {"name": name}}))
 
 
-def test_a_preset_in_two_sweeps_is_two_rows_each_with_its_ratios(tmp_path):
-    _plant(tmp_path / "o", "cpu-occluded", {"liftoccluded-single-front-cpu": [[5, 10]],
-                                            "liftoccluded-multi-front-best-cpu": [[5, 20]],
-                                            "liftoccluded-vi-learn-22-cpu": [[5, 40]]})
-    _plant(tmp_path / "n", "cpu-occluded-nerf", {"liftoccluded-vi-learn-22-cpu": [[5, 30]]})
-    results = table([load_sweep(tmp_path / "o"), load_sweep(tmp_path / "n")])
-    oracle, nerf = "liftoccluded-vi-learn-22-cpu [cpu-occluded]", "liftoccluded-vi-learn-22-cpu [cpu-occluded-nerf]"
-    assert results["runs"][oracle]["final_return"] == 40 and results["runs"][nerf]["final_return"] == 30
-    assert results["ratios"][f"{oracle} / single-front (paper 2.2x)"] == pytest.approx(4.0)
-    assert results["ratios"][f"{nerf} / multi-front-best (paper 1.4x)"] == pytest.approx(1.5)
+def test_table_reports_final_with_its_t_interval_best_and_success(tmp_path):
+    _plant(tmp_path / "m", "fig1-middle-cpu", {"door-single-front-cpu": [[10, 20], [10, 20]],
+                                                "door-vi-learn-22-cpu": [[30, 60], [40, 64], [20, 50]]})
+    learn = table([load_sweep(tmp_path / "m")])["runs"]["door-vi-learn-22-cpu"]
+    assert learn["final_return"] == pytest.approx(58) and learn["best_return"] == pytest.approx(58)
+    assert learn["final_return_ci95"] == pytest.approx(stats.t.ppf(0.975, 2) * np.std([60, 64, 50], ddof=1) / 3 ** .5)
+    assert learn["success_rate"] == pytest.approx(2 / 3) and learn["env_steps"] == 2000  # success: return > 50
+
+
+def test_bootstrap_interval_matches_the_exact_resampling_distribution():
+    better, worse = np.array([30.0, 60.0, 45.0]), np.array([10.0, 25.0, 15.0])
+    ratio, lo, hi = bootstrap_ratio(better, worse, np.random.default_rng(0))
+    # every one of the 27 x 27 equally likely resamples, enumerated
+    exact = np.array([np.mean(b) / np.mean(w) for b in itertools.product(better, repeat=3)
+                      for w in itertools.product(worse, repeat=3)])
+    assert ratio == pytest.approx(45 / (50 / 3))
+    assert (lo, hi) == pytest.approx(tuple(np.percentile(exact, [2.5, 97.5])), rel=0.03)
+    assert verdict(lo, hi) == "holds" and verdict(0.2, 0.9) == "does not hold"
+    assert verdict(0.8, 1.3).startswith("not resolved")
+
+
+def test_claims_score_every_claim_whose_arms_ran_and_keep_the_oracle_apart(tmp_path):
+    _plant(tmp_path / "r", "fig1-lift-cpu", {"lift-single-front-cpu": [[0, 10], [0, 20], [0, 30]],
+                                             "lift-multi-front-side-cpu": [[0, 40], [0, 20], [0, 30]]})
+    _plant(tmp_path / "n", "fig1-lift-nerf-cpu", {"lift-vi-learn-22-cpu": [[20, 60], [20, 60], [20, 60]],
+                                                  "lift-vi-random-22-cpu": [[0, 1], [0, 2], [0, 3]]})
+    _plant(tmp_path / "o", "fig1-lift-oracle-cpu", {"lift-vi-learn-22-cpu": [[0, 80], [0, 80]]})
+    _synthesis(tmp_path / "n", "lift-vi-learn-22-cpu", "nerf")
+    _synthesis(tmp_path / "n", "lift-vi-random-22-cpu", "nerf")
+    _synthesis(tmp_path / "o", "lift-vi-learn-22-cpu", "oracle")
+    rows = {r["claim"]: r for r in claims([load_sweep(tmp_path / d) for d in "rno"])}
+    assert "22 candidates beat 3" not in rows  # no vi-learn-3 arm
+    single = rows["vi-learn-22 beats single-view"]
+    assert single["better"] == "lift-vi-learn-22-cpu [fig1-lift-nerf-cpu]" and single["paper"] == "2.2x"
+    assert single["final"]["ratio"] == pytest.approx(3.0) and single["final"]["verdict"] == "holds"
+    # AUC: the mean over the curve (trapezoid over two points): 40 against 10
+    assert single["auc"]["ratio"] == pytest.approx(40 / 10)
+    assert rows["vi-learn-22 beats fixed multi-view"]["final"]["ratio"] == pytest.approx(2.0)
+    assert rows["vi-random-22 beats single-view"]["final"]["verdict"] == "does not hold"
+    assert rows["vi-random-22 falls short of fixed multi-view"]["final"]["verdict"] == "holds"
+    oracle = rows["vi-learn-22 beats single-view, imagining with the oracle (upper bound)"]
+    assert oracle["oracle"] and oracle["final"]["ratio"] == pytest.approx(4.0) and oracle["seeds"] == [2, 3]
+    md, _ = write_claims(list(rows.values()), tmp_path / "claims")
+    assert ("| lift | vi-learn-22 beats single-view (lift-vi-learn-22-cpu [fig1-lift-nerf-cpu] / "
+            "lift-single-front-cpu) | 2.2x | 3 / 3 | 3.00 [") in md.read_text()
 
 
 def test_viewpoint_choices_pool_the_steps_of_all_seeds(tmp_path):
@@ -83,7 +112,7 @@ def test_plot_command_writes_png_pdf_and_tables(tmp_path):
     assert r.returncode == 0, r.stderr
     for name in ("figure1.png", "figure1.pdf", "results.md", "results.json"):
         assert (tmp_path / "m" / name).stat().st_size > 0
-    assert "| door-vi-learn-3-cpu | 2 | 2,000 | 4.5 ± 0.5 | 4.5 | 0% |" in r.stdout
+    assert "| door-vi-learn-3-cpu | 2 | 2,000 | 4.5 ± 6.4 | 4.5 | 0% |" in r.stdout
     r = viewimag("plot", "--runs", str(tmp_path / "nothing"))
     assert r.returncode == 2 and "not a sweep directory" in r.stderr
 

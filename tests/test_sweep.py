@@ -16,6 +16,7 @@ import yaml
 
 from tests.test_cli import viewimag
 from tests.test_train import TINY
+from viewimag.errors import UserError
 
 SWEEP_TINY = [*TINY, "steps=80", "test_every=80"]  # 2 random episodes, pretraining, one test
 
@@ -133,6 +134,18 @@ def test_a_sweep_directory_of_another_grid_is_refused(tmp_path):
     (out / "sweep.json").write_text(json.dumps({"grid": "fig1-left-cpu", "presets": []}))
     r = viewimag("sweep", "--grid", "fig1-middle-cpu", "--out", str(out), "synthesis.name=oracle")
     assert r.returncode == 2 and "holds the sweep of grid 'fig1-left-cpu', not 'fig1-middle-cpu'" in r.stderr
+
+
+def test_seed_zero_of_every_preset_comes_first_and_a_grid_may_grow_at_its_end(tmp_path):
+    from viewimag.run.sweep import Grid, check_out_dir, trials
+
+    grid = Grid("g", ["a", "b"])
+    assert [(t.preset, t.seed) for t in trials(grid, 2, tmp_path)] == [("a", 0), ("b", 0), ("a", 1), ("b", 1)]
+    check_out_dir(tmp_path / "s", grid, 2)
+    check_out_dir(tmp_path / "s", Grid("g", ["a", "b", "c"]), 2)  # an arm added at the end
+    assert json.loads((tmp_path / "s" / "sweep.json").read_text())["presets"] == ["a", "b", "c"]
+    with pytest.raises(UserError, match="may add presets at its end"):
+        check_out_dir(tmp_path / "s", Grid("g", ["b", "a", "c"]), 2)
 
 
 def test_paper_grid_budget_from_an_update_rate():

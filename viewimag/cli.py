@@ -257,6 +257,7 @@ def cmd_plot(args: argparse.Namespace) -> None:
     from pathlib import Path
 
     from viewimag.analysis import results as res
+    from viewimag.analysis.claims import claims, write_claims
 
     if all((Path(d) / "metrics.jsonl").exists() and not (Path(d) / "sweep.json").exists() for d in args.runs):
         return _plot_nerf_runs(args)
@@ -269,6 +270,9 @@ def cmd_plot(args: argparse.Namespace) -> None:
     for path in res.write_table(res.table(sweeps), out.parent / "results"):
         print(path)
     print((out.parent / "results.md").read_text())
+    if rows := claims(sweeps):
+        md, _ = write_claims(rows, out.parent / "claims")
+        print(md.read_text())
 
 
 def _plot_nerf_runs(args: argparse.Namespace) -> None:

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from viewimag.analysis import results as res
+from viewimag.analysis.claims import claims, write_claims
 from viewimag.analysis.views import pyplot
 from viewimag.run.logger import read_metrics
 
@@ -79,11 +80,11 @@ def build(sweep_dirs: list[str | Path], out: str | Path) -> Path:
     md, _ = res.write_table(results, out.parent / "results")
     caption = "test return: mean, 95% interval over seeds (clipped to the seeds' range), each seed thin"
     parts = ["<h2>Figure 1: test return</h2>", _img(_data_uri(png.read_bytes(), "image/png"), caption)]
-    parts.append("<h2>Results</h2><table><tr><th>run</th><th>seeds</th><th>env steps</th><th>final test return</th>"
-                 "<th>best</th><th>success</th></tr>")
+    parts.append("<h2>Results</h2><table><tr><th>run</th><th>seeds</th><th>env steps</th>"
+                 "<th>final test return ± 95%</th><th>best</th><th>success</th></tr>")
     for name, r in results["runs"].items():
         parts.append(f"<tr><td>{html.escape(name)}</td><td>{r['seeds']}</td><td>{r['env_steps']:,}</td>"
-                     f"<td>{r['final_return']:.1f} ± {r['final_return_std']:.1f}</td><td>{r['best_return']:.1f}</td>"
+                     f"<td>{r['final_return']:.1f} ± {r['final_return_ci95']:.1f}</td><td>{r['best_return']:.1f}</td>"
                      f"<td>{r['success_rate']:.0%}</td></tr>")
     parts.append("</table>")
     chose = {name: r["viewpoint"] for name, r in results["runs"].items() if "viewpoint" in r}
@@ -93,9 +94,15 @@ def build(sweep_dirs: list[str | Path], out: str | Path) -> Path:
         parts += [f"<tr><td>{html.escape(name)}</td>" + "".join(f"<td>{v[k]:.0%}</td>" for k in res.CHOICE_COLUMNS)
                   + "</tr>" for name, v in chose.items()]
         parts.append("</table>")
-    if results["ratios"]:
-        parts.append("<ul>" + "".join(f"<li>{html.escape(k)}: {v:.2f}</li>" for k, v in results["ratios"].items())
-                     + "</ul>")
+    if rows := claims(sweeps):
+        write_claims(rows, out.parent / "claims")
+        parts.append("<h2>The paper's claims</h2><p>Ratio of test return (better / worse arm) with a 95% bootstrap "
+                     "interval over seeds.</p><table><tr><th>task</th><th>claim</th><th>paper</th><th>final</th>"
+                     "<th>verdict</th><th>AUC</th><th>verdict</th></tr>")
+        cell = "<td>{ratio:.2f} [{lo:.2f}, {hi:.2f}]</td><td>{verdict}</td>"
+        parts += [f"<tr><td>{r['task']}</td><td>{html.escape(r['claim'])}</td><td>{r['paper']}</td>"
+                  + "".join(cell.format(**r[k]) for k in ("final", "auc")) + "</tr>" for r in rows]
+        parts.append("</table>")
     videos, saliency, stats = [], [], []
     for sweep in sweeps:
         for name in sweep["presets"]:

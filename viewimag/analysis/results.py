@@ -7,6 +7,7 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 from viewimag.analysis.views import pyplot, save
 from viewimag.errors import UserError
@@ -19,7 +20,8 @@ CHOICE_COLUMNS = {"chosen_sees": "chosen viewpoint", "oracle_sees": "some candid
 
 def load_sweep(directory: str | Path) -> dict:
     """{"grid", "presets", "curves": {preset: [(steps, returns, successes) per seed]},
-    "choices": {preset: [choice_visibility.json of each seed that has one (viewimag visibility --run)]}}."""
+    "choices": {preset: [choice_visibility.json of each seed that has one (viewimag visibility --run)]},
+    "synthesis": {preset: the synthesizer its runs imagine with (None: no imagined view)}}."""
     directory = Path(directory)
     manifest = directory / "sweep.json"
     if not manifest.exists():
@@ -27,10 +29,15 @@ def load_sweep(directory: str | Path) -> dict:
     info = json.loads(manifest.read_text())
     curves: dict[str, list] = {}
     choices: dict[str, list] = {}
+    synthesis: dict[str, str | None] = {}
     for name in info["presets"]:
         for run in sorted((directory / name).glob("seed*")):
             if not (run / "metrics.jsonl").exists():
                 continue
+            if name not in synthesis and (run / "config.yaml").exists():
+                cfg = yaml.safe_load((run / "config.yaml").read_text())
+                imagines = cfg["agent"]["viewpoint"]["mode"] != "none"
+                synthesis[name] = cfg["synthesis"]["name"] if imagines else None
             tests = [m for m in read_metrics(run / "metrics.jsonl") if "test/return" in m]
             if tests:
                 curves.setdefault(name, []).append((np.array([m["step"] for m in tests]),
@@ -39,7 +46,7 @@ def load_sweep(directory: str | Path) -> dict:
             if (run / "choice_visibility.json").exists():
                 choices.setdefault(name, []).append(json.loads((run / "choice_visibility.json").read_text()))
     return {"grid": info["grid"], "presets": info["presets"], "curves": curves, "choices": choices,
-            "dir": str(directory)}
+            "synthesis": synthesis, "dir": str(directory)}
 
 
 def panels(sweep: dict) -> list[dict]:
@@ -108,63 +115,43 @@ def figure(sweeps: list[dict], out: str | Path) -> list[Path]:
     return [save(fig, out.with_suffix(".png")), pdf]  # save() closes the figure
 
 
-def _variant(name: str) -> str:
-    """'door-vi-learn-22-cpu' -> 'vi-learn-22'; 'door-single-front' -> 'single-front'."""
-    parts = name.removesuffix("-cpu").split("-")
-    return "-".join(parts[1:])
+def arms(sweeps: list[dict]) -> dict[str, tuple[dict, str]]:
+    """{label: (sweep, preset)}: one arm per preset and sweep; a preset in several sweeps (e.g. with
+    another synthesizer) is labelled with its grid."""
+    counts = Counter(name for sweep in sweeps for name in sweep["curves"])
+    return {name if counts[name] == 1 else f"{name} [{sweep['grid']}]": (sweep, name)
+            for sweep in sweeps for name in sweep["curves"]}
 
 
 def table(sweeps: list[dict]) -> dict:
-    """Final and best test return and success per run (a preset in several sweeps, e.g. with another
-    synthesizer, is one row per sweep, labelled with its grid) and the paper's ratios."""
-    counts = Counter(name for sweep in sweeps for name in sweep["curves"])
-    rows, variants = {}, {}
-    for sweep in sweeps:
-        for name, runs in sweep["curves"].items():
-            key = name if counts[name] == 1 else f"{name} [{sweep['grid']}]"
-            finals = np.array([r[1][-1] for r in runs])
-            steps, mean, _ = mean_band(runs)
-            rows[key] = {"seeds": len(runs), "final_return": float(finals.mean()),
-                         "final_return_std": float(finals.std()), "best_return": float(mean.max()),
-                         "success_rate": float(np.mean([r[2][-1] for r in runs])), "env_steps": int(steps[-1])}
-            if seen := sweep["choices"].get(name):  # steps of all seeds' test episodes pooled
-                n = sum(c["steps"] for c in seen)
-                rows[key]["viewpoint"] = {k: sum(c[k] * c["steps"] for c in seen) / n for k in CHOICE_COLUMNS}
-            variants[key] = _variant(name)
-    single = next((k for k, v in variants.items() if v == "single-front"), None)
-    multi = next((k for k, v in variants.items() if v.startswith("multi-")), None)
-    learned = [k for k, v in variants.items() if v == "vi-learn-22"]
-    rand = next((k for k, v in variants.items() if v == "vi-random-22"), None)
-    final = {k: r["final_return"] for k, r in rows.items()}
-    ratios = {}
-    for key in learned:
-        label = "vi-learn-22" if len(learned) == 1 else key
-        if single and final[single]:
-            ratios[f"{label} / single-front (paper 2.2x)"] = final[key] / final[single]
-        if multi and final[multi]:
-            ratios[f"{label} / {variants[multi]} (paper 1.4x)"] = final[key] / final[multi]
-    if rand and single and multi and final[multi] != final[single]:
-        ratios["vi-random-22 between single (0) and multi (1) (paper: between)"] = \
-            (final[rand] - final[single]) / (final[multi] - final[single])
-    return {"runs": rows, "ratios": ratios}
+    """Per arm: the final test return (mean and 95% t-interval over seeds, at the last test step all
+    seeds reached), the best of the mean curve, and the success rate; the paper's ratios are claims.py's."""
+    rows = {}
+    for key, (sweep, name) in arms(sweeps).items():
+        runs = sweep["curves"][name]
+        steps, mean, half = mean_band(runs)
+        rows[key] = {"seeds": len(runs), "final_return": float(mean[-1]), "final_return_ci95": float(half[-1]),
+                     "best_return": float(mean.max()), "env_steps": int(steps[-1]),
+                     "success_rate": float(np.mean([r[2][len(steps) - 1] for r in runs]))}
+        if seen := sweep["choices"].get(name):  # steps of all seeds' test episodes pooled
+            n = sum(c["steps"] for c in seen)
+            rows[key]["viewpoint"] = {k: sum(c[k] * c["steps"] for c in seen) / n for k in CHOICE_COLUMNS}
+    return {"runs": rows}
 
 
 def write_table(results: dict, out: str | Path) -> tuple[Path, Path]:
     out = Path(out)
-    lines = ["| run | seeds | env steps | final test return | best (mean curve) | success |",
+    lines = ["| run | seeds | env steps | final test return ± 95% t-interval | best (mean curve) | success |",
              "|---|---|---|---|---|---|"]
     for name, r in results["runs"].items():
         lines.append(f"| {name} | {r['seeds']} | {r['env_steps']:,} | {r['final_return']:.1f} ± "
-                     f"{r['final_return_std']:.1f} | {r['best_return']:.1f} | {r['success_rate']:.0%} |")
+                     f"{r['final_return_ci95']:.1f} | {r['best_return']:.1f} | {r['success_rate']:.0%} |")
     chose = {name: r["viewpoint"] for name, r in results["runs"].items() if "viewpoint" in r}
     if chose:
         lines += ["", "Fraction of greedy test steps in which the target is visible (viewimag visibility --run):", "",
                   "| run | " + " | ".join(CHOICE_COLUMNS.values()) + " |", "|---" * (len(CHOICE_COLUMNS) + 1) + "|"]
         lines += [f"| {name} | " + " | ".join(f"{v[k]:.0%}" for k in CHOICE_COLUMNS) + " |"
                   for name, v in chose.items()]
-    if results["ratios"]:
-        lines += ["", "| ratio | value |", "|---|---|"]
-        lines += [f"| {k} | {v:.2f} |" for k, v in results["ratios"].items()]
     md, js = out.with_suffix(".md"), out.with_suffix(".json")
     md.write_text("\n".join(lines) + "\n")
     js.write_text(json.dumps(results, indent=2))

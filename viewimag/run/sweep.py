@@ -70,17 +70,23 @@ class Trial:
 
 
 def trials(grid: Grid, seeds: int, out: Path) -> list[Trial]:
-    return [Trial(p, s, out / p / f"seed{s}") for p in grid.presets for s in range(seeds)]
+    """Seed-major: seed 0 of every preset first, so that a sweep cut short still compares every arm."""
+    return [Trial(p, s, out / p / f"seed{s}") for s in range(seeds) for p in grid.presets]
 
 
 def check_out_dir(out: Path, grid: Grid, seeds: int) -> None:
-    """``out`` holds this grid's sweep or nothing: never mix runs of two grids."""
+    """``out`` holds this grid's sweep or nothing: never mix runs of two grids. A grid may grow presets at
+    its end (arms added once the first ones ran)."""
     manifest = out / "sweep.json"
     if manifest.exists():
         saved = json.loads(manifest.read_text())
-        if saved.get("grid") != grid.name or saved.get("presets") != grid.presets:
+        presets = saved.get("presets") or []
+        if saved.get("grid") != grid.name:
             raise UserError(f"{out} holds the sweep of grid '{saved.get('grid')}', not '{grid.name}'; "
                             "choose another --out")
+        if grid.presets[:len(presets)] != presets:
+            raise UserError(f"{out} holds grid '{grid.name}' with presets {', '.join(presets)}; the grid may add "
+                            "presets at its end, not change or reorder these; choose another --out")
     elif out.exists() and any(out.iterdir()):
         raise UserError(f"{out} is not empty and holds no sweep; choose another --out")
     out.mkdir(parents=True, exist_ok=True)
