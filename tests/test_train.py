@@ -147,6 +147,7 @@ def test_an_exported_policy_acts_as_its_run_in_a_few_files_and_cannot_be_trained
     (["agent.precision=fp8"], "agent.precision=fp8: expected auto, fp32, bf16"),
     (["batch_length=100"], "batch_length=100 is longer than an episode (21 steps)"),
     (["model_warmup=-1"], "model_warmup=-1: must be >= 0"),
+    (["agent.viewpoint.explore=1.5"], "agent.viewpoint.explore=1.5: a probability, in [0, 1]"),
 ])
 def test_bad_train_input(tmp_path, extra, says):
     r = viewimag(*_train_args(tmp_path / "run", *extra))

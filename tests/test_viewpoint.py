@@ -14,6 +14,7 @@ from viewimag.agent.viewpoint import (
     candidate_values,
     policy_input,
     value_learning_step,
+    value_target,
 )
 from viewimag.agent.world_model import WorldModelConfig
 from viewimag.envs.tasks import resolve_views
@@ -70,6 +71,35 @@ def test_policy_learns_the_viewpoint_a_planted_critic_prefers():
     accuracy = (policy(held_out).argmax(-1) == planted(held_out).argmax(-1)).float().mean().item()
     assert accuracy > 0.95, accuracy
     assert np.mean(losses[-50:]) < 0.2 * np.mean(losses[:10])
+
+
+def test_soft_target_is_the_softmax_of_standardised_values_and_pi_learns_it():
+    values = torch.tensor([[1.0, 3.0, 2.0, 6.0]])
+    z = (values - 3.0) / torch.tensor([1.0, 3.0, 2.0, 6.0]).std()  # mean 3, sample std over the candidates
+    assert torch.allclose(value_target(values, 0.5), (z / 0.5).softmax(-1))
+    assert torch.allclose(value_target(10 * values + 7, 0.5), value_target(values, 0.5))  # scale-free
+    assert torch.equal(value_target(values), torch.tensor([[0.0, 0.0, 0.0, 1.0]]))  # the paper's one-hot argmax
+    torch.manual_seed(0)
+    policy = ViewpointPolicy(3, 4, ViewpointConfig(units=32, lr=3e-3))
+    s = torch.ones(16, 3)
+    for _ in range(400):  # cross-entropy toward a soft target is least at the target itself
+        value_learning_step(policy, s, values.expand(16, 4), temperature=0.5)
+    assert torch.allclose(policy(s[:1]).softmax(-1), value_target(values, 0.5), atol=0.02)
+
+
+def test_explore_mixes_a_uniform_choice_into_pi_while_collecting(lift_env):
+    agent, imaginer = _imaginer(lift_env, "learn", "3")
+    last = agent.viewpoint.net[-1]
+    with torch.no_grad():  # π puts all its mass on candidate 2
+        last.weight.zero_()
+        last.bias.copy_(torch.tensor([-30.0, -30.0, 30.0]))
+    real, c2w, rng = np.zeros((64, 64, 3), np.uint8), np.eye(4, dtype=np.float32), np.random.default_rng(0)
+    prior = agent.prior(agent.initial())
+    imaginer.cfg.explore = 0.3
+    draws = np.array([imaginer.choose(prior, real, c2w, True, rng)[0] for _ in range(3000)])
+    # P(v) = 0.7 * pi(v) + 0.3 / 3: 0.8 for candidate 2, 0.1 for each other
+    assert np.bincount(draws, minlength=3) / 3000 == pytest.approx([0.1, 0.1, 0.8], abs=0.025)
+    assert imaginer.choose(prior, real, c2w, False, rng)[0] == 2  # a greedy (test) choice is π's own
 
 
 def test_policy_input_is_the_state_before_the_imagined_view():

@@ -38,6 +38,13 @@ class ViewpointConfig:
     pool_episodes: int = 200  # value learning draws from the pools of this many latest episodes (memory)
     sample_train: bool = True  # sample v ~ π while collecting (else its most likely viewpoint)
     sample_test: bool = False  # at test: the most likely viewpoint unless set
+    # Options beyond the paper (0: off, as the paper states value learning).
+    explore: float = 0.0  # while collecting, v ~ (1 - explore)·π + explore·uniform: every view keeps being seen
+    # 0: π's target is the one-hot argmax of the candidates' values; > 0: the soft target
+    # softmax(z / target_temperature), z the values relative to the candidates' mean in units of their
+    # spread ((V - mean) / std over the N candidates), so that the temperature does not depend on the
+    # return's scale and near-ties share the target
+    target_temperature: float = 0.0
 
     def validate(self) -> None:
         if self.mode not in MODES:
@@ -45,6 +52,11 @@ class ViewpointConfig:
         for key in ("value_steps", "value_states", "pool_stride", "pool_episodes", "layers", "units"):
             if getattr(self, key) <= 0:
                 raise UserError(f"agent.viewpoint.{key}={getattr(self, key)}: must be positive")
+        if not 0 <= self.explore <= 1:
+            raise UserError(f"agent.viewpoint.explore={self.explore}: a probability, in [0, 1]")
+        if self.target_temperature < 0:
+            raise UserError(f"agent.viewpoint.target_temperature={self.target_temperature}: must be >= 0 "
+                            "(0: the paper's one-hot argmax)")
 
 
 class ViewpointPolicy(nn.Module):
@@ -72,9 +84,19 @@ def candidate_values(agent, prior: State, real_embed: torch.Tensor, cand_embed: 
         return agent.ac.state_value(torch.cat([post.mean, post.deter], -1))
 
 
-def value_learning_step(policy: ViewpointPolicy, s: torch.Tensor, values: torch.Tensor) -> dict[str, float]:
-    """One cross-entropy step of π toward the one-hot argmax of the candidates' values (S, N)."""
-    target = values.argmax(-1)
+def value_target(values: torch.Tensor, temperature: float = 0.0) -> torch.Tensor:
+    """π's target (S, N) from the candidates' values (S, N): the one-hot argmax (temperature 0, the paper),
+    or softmax of the standardised values over temperature."""
+    if temperature == 0:
+        return F.one_hot(values.argmax(-1), values.shape[-1]).float()
+    z = (values - values.mean(-1, keepdim=True)) / values.std(-1, keepdim=True).clamp_min(1e-6)
+    return (z / temperature).softmax(-1)
+
+
+def value_learning_step(policy: ViewpointPolicy, s: torch.Tensor, values: torch.Tensor,
+                        temperature: float = 0.0) -> dict[str, float]:
+    """One cross-entropy step of π toward the target of the candidates' values (S, N)."""
+    target = value_target(values.float(), temperature)
     logits = policy(s)
     loss = F.cross_entropy(logits, target)
     policy.opt.zero_grad(set_to_none=True)
@@ -83,4 +105,4 @@ def value_learning_step(policy: ViewpointPolicy, s: torch.Tensor, values: torch.
     probs = logits.detach().softmax(-1)
     entropy = -(probs * probs.clamp_min(1e-12).log()).sum(-1).mean()
     return {"viewpoint/value_loss": loss.detach(), "viewpoint/policy_entropy": entropy.detach(),
-            "viewpoint/agreement": (logits.argmax(-1) == target).float().mean()}
+            "viewpoint/agreement": (logits.argmax(-1) == values.argmax(-1)).float().mean()}

@@ -43,7 +43,8 @@ class Imaginer:
     def choose(self, prior: State | None, real: np.ndarray, real_c2w: np.ndarray, sample: bool,
                rng: np.random.Generator) -> tuple[int, np.ndarray]:
         """A viewpoint index for this step and the policy's probabilities: uniform for vi-random and
-        for the random-policy episodes of the prefill (``prior`` None)."""
+        for the random-policy episodes of the prefill (``prior`` None). A sampled choice draws from π mixed
+        with ``explore`` of the uniform distribution."""
         if self.cfg.mode == "random" or self.agent.viewpoint is None or prior is None:
             return int(rng.integers(self.n)), np.full(self.n, 1 / self.n)
         agent = self.agent
@@ -52,8 +53,9 @@ class Imaginer:
                                                   pose_features(torch.from_numpy(real_c2w[None]).to(agent.device)))
             probs = agent.viewpoint(policy_input(prior, e_real)).softmax(-1)[0].cpu().numpy().astype(np.float64)
         probs /= probs.sum()
-        v = int(rng.choice(self.n, p=probs)) if sample else int(probs.argmax())
-        return v, probs
+        if not sample:
+            return int(probs.argmax()), probs
+        return int(rng.choice(self.n, p=(1 - self.cfg.explore) * probs + self.cfg.explore / self.n)), probs
 
     def imagine(self, real: np.ndarray, real_c2w: np.ndarray, real_K: np.ndarray, states: np.ndarray, xml: str,
                 targets: list[int], proprio: np.ndarray | None = None) -> np.ndarray:
@@ -98,7 +100,7 @@ class Imaginer:
                 poses = pose_features(self.c2w.to(agent.device))[None].expand(S, self.n, -1)
                 e_cand = agent.wm.encoder.embed_views(cand, poses)
                 values = candidate_values(agent, prior, e_real, e_cand).float()
-            metrics = value_learning_step(agent.viewpoint, policy_input(prior, e_real), values)
+            metrics = value_learning_step(agent.viewpoint, policy_input(prior, e_real), values, cfg.target_temperature)
             for k, v in metrics.items():
                 sums[k] = sums.get(k, 0.0) + v / cfg.value_steps
             values_sum += values.mean(0).cpu() / cfg.value_steps
