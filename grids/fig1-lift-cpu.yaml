@@ -1,6 +1,8 @@
-# Figure 1 on Lift at the learn-cpu budget, the arms with real views only (issue 42): single-front and the
-# fixed multi-view front + side. The imagined-view arms are grids/fig1-lift-nerf-cpu.yaml (the NeRF) and
-# grids/fig1-lift-oracle-cpu.yaml (the simulator's render, an upper bound); make fig1-lift-cpu runs all three.
+# Figure 1 on Lift at the learn-cpu budget, pixels only (issue 42; make fig1-lift-cpu): single-front, the fixed
+# multi-view front + side, vi-learn-22 imagining with the oracle (the simulator's render: an upper bound), and
+# vi-random-22 and vi-learn-22 imagining with the paper's-encoder NeRF of models/nerf-lift (the oracle arm
+# ignores the checkpoint). Arms are added at the end only: a sweep directory keeps its order.
 name: fig1-lift-cpu
-presets: [lift-single-front-cpu, lift-multi-front-side-cpu]
-overrides: [steps=30000, test_episodes=8]
+presets: [lift-single-front-cpu, lift-multi-front-side-cpu, lift-vi-learn-22-oracle-cpu, lift-vi-random-22-cpu,
+          lift-vi-learn-22-cpu]
+overrides: [steps=30000, test_episodes=8, synthesis.checkpoint=models/nerf-lift/nerf.pt]

@@ -71,6 +71,11 @@ def test_presets_lists_every_preset_with_a_line_each():
     assert set(lines) == set(train.PRESETS) | set(train_nerf.PRESETS)
     assert "Lift, the front view + one imagined view, learned viewpoint of 22" in lines["lift-vi-learn-22-cpu"]
     assert "DreamerV1 as published" in lines["door-multi-front-side"]
+    assert "rendered by the simulator (oracle" in lines["lift-vi-learn-22-oracle-cpu"]
+    oracle, nerf = train.preset("lift-vi-learn-22-oracle-cpu"), train.preset("lift-vi-learn-22-cpu")
+    assert oracle.synthesis.name == "oracle" and nerf.synthesis.name == "nerf"
+    nerf.synthesis.name = "oracle"
+    assert oracle == nerf  # the synthesizer is all that differs
 
 
 def test_each_benchmark_takes_its_own_options():

@@ -69,11 +69,12 @@ def test_claims_score_every_claim_whose_arms_ran_and_keep_the_oracle_apart(tmp_p
                                              "lift-multi-front-side-cpu": [[0, 40], [0, 20], [0, 30]]})
     _plant(tmp_path / "n", "fig1-lift-nerf-cpu", {"lift-vi-learn-22-cpu": [[20, 60], [20, 60], [20, 60]],
                                                   "lift-vi-random-22-cpu": [[0, 1], [0, 2], [0, 3]]})
-    _plant(tmp_path / "o", "fig1-lift-oracle-cpu", {"lift-vi-learn-22-cpu": [[0, 80], [0, 80]]})
+    _plant(tmp_path / "o", "fig1-lift-oracle-cpu", {"lift-vi-learn-22-oracle-cpu": [[0, 80], [0, 80]]})
     _synthesis(tmp_path / "n", "lift-vi-learn-22-cpu", "nerf")
     _synthesis(tmp_path / "n", "lift-vi-random-22-cpu", "nerf")
-    _synthesis(tmp_path / "o", "lift-vi-learn-22-cpu", "oracle")
-    rows = {r["claim"]: r for r in claims([load_sweep(tmp_path / d) for d in "rno"])}
+    _synthesis(tmp_path / "o", "lift-vi-learn-22-oracle-cpu", "oracle")
+    _plant(tmp_path / "x", "fig1-lift-x", {"lift-vi-learn-22-cpu": [[0, 5]]})  # the same preset in a 2nd sweep
+    rows = {r["claim"]: r for r in claims([load_sweep(tmp_path / d) for d in "rnox"])}
     assert "22 candidates beat 3" not in rows  # no vi-learn-3 arm
     single = rows["vi-learn-22 beats single-view"]
     assert single["better"] == "lift-vi-learn-22-cpu [fig1-lift-nerf-cpu]" and single["paper"] == "2.2x"

@@ -3,7 +3,8 @@
 
 An arm is a preset's runs in one sweep. The claims take the arms that imagine with a learned
 synthesizer; an arm imagining with the oracle (the simulator's own render: a real second camera) is
-an upper bound, scored beside them and never as the paper's ratio.
+an upper bound, scored beside them and never as the paper's ratio. Where sweeps hold two arms of one
+variant, a claim takes the first sweep's.
 """
 
 from __future__ import annotations
@@ -38,8 +39,9 @@ CLAIMS = [
 
 
 def variant(preset: str) -> str:
-    """'door-vi-learn-22-cpu' -> 'vi-learn-22'; 'lift-single-front' -> 'single-front'."""
-    return "-".join(preset.removesuffix("-cpu").split("-")[1:])
+    """'door-vi-learn-22-cpu' -> 'vi-learn-22'; 'lift-single-front' -> 'single-front'; the oracle arm
+    'lift-vi-learn-22-oracle-cpu' -> 'vi-learn-22' (its synthesizer tells it apart)."""
+    return "-".join(preset.removesuffix("-cpu").removesuffix("-oracle").split("-")[1:])
 
 
 def final_and_auc(runs: list[tuple]) -> tuple[np.ndarray, np.ndarray]:

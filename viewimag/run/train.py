@@ -136,6 +136,9 @@ LIFT_CPU_CHANGES = {"env.controller": "OSC_POSITION", "env.horizon": 200}
 
 # View-imagination: the real front view plus one imagined view; what the name says of the viewpoint.
 VI_VARIANTS = {f"vi-{mode}-{n}": (mode, str(n)) for mode in ("learn", "random") for n in (22, 3)}
+# vi-learn-22 imagining with the oracle (the simulator renders the chosen viewpoint: a real second camera),
+# the upper bound beside the NeRF arm.
+ORACLE_VARIANTS = {"vi-learn-22-oracle": "vi-learn-22"}
 CPU_VI_CHANGES = {"agent.viewpoint.value_states": 16}  # states per value-learning step 32 -> 16
 
 
@@ -148,6 +151,10 @@ OCCLUDED_VI = ("vi-random-22", "vi-learn-22")
 
 
 def _preset(task: str, name: str, cpu: bool) -> TrainConfig:
+    if name in ORACLE_VARIANTS:
+        cfg = _preset(task, ORACLE_VARIANTS[name], cpu)
+        cfg.synthesis.name = "oracle"
+        return cfg
     if name in VI_VARIANTS:
         cfg = TrainConfig(env=EnvConfig(task=task, views="front"))
         cfg.agent.viewpoint.mode, cfg.agent.viewpoint.candidates = VI_VARIANTS[name]
@@ -162,16 +169,18 @@ def _preset(task: str, name: str, cpu: bool) -> TrainConfig:
 
 
 PRESETS = {f"{task.lower()}-{name}{'-cpu' if cpu else ''}": (task, name, cpu)
-           for task in ("Lift", "Door") for name in (*BASELINE_VIEWS, *VI_VARIANTS) for cpu in (False, True)}
+           for task in ("Lift", "Door") for name in (*BASELINE_VIEWS, *VI_VARIANTS, *ORACLE_VARIANTS)
+           for cpu in (False, True)}
 PRESETS |= {f"liftoccluded-{name}-cpu": ("LiftOccluded", name, True) for name in (*OCCLUDED_VIEWS, *OCCLUDED_VI)}
 
 
 def describe(name: str) -> str:
     """One line on what a preset runs."""
     task, variant, cpu = PRESETS[name]
-    if variant in VI_VARIANTS:
-        mode, n = VI_VARIANTS[variant]
+    if variant in VI_VARIANTS | ORACLE_VARIANTS:
+        mode, n = VI_VARIANTS[ORACLE_VARIANTS.get(variant, variant)]
         seen = f"the front view + one imagined view, {'learned' if mode == 'learn' else 'uniform'} viewpoint of {n}"
+        seen += ", rendered by the simulator (oracle: an upper bound)" if variant in ORACLE_VARIANTS else ""
     else:
         seen = f"real views {(BASELINE_VIEWS | OCCLUDED_VIEWS)[variant]}"
     size = "CPU size, DreamerV3 behaviour learning (README: what -cpu changes)" if cpu else "DreamerV1 as published"
