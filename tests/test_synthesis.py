@@ -32,6 +32,7 @@ from viewimag.synthesis.nerf import (
     ray_box,
     stratified,
 )
+from viewimag.synthesis.nerf.checkpoint import export_half
 
 FREE = [Viewpoint("a", None, (-0.15, -0.2, 1.0), 1.5, 120.0, -30.0),
         Viewpoint("b", None, (-0.1, -0.2, 1.0), 1.4, 230.0, -50.0)]
@@ -587,6 +588,14 @@ def test_nerf_learns_and_checkpoints(small_data, tmp_path):
             warnings.simplefilter("ignore")  # bf16 emulated on CPUs without bf16 units
             in_bf16 = bf16.synthesize(scene, data.viewpoints)
         assert (fp32.synthesize(scene, data.viewpoints).float() - in_bf16.float()).abs().mean() < 2.0
+        # The fp16 export is half the size and renders the same image up to the weights' rounding.
+        half = export_half(out / "nerf.pt", tmp_path / "half.pt")
+        assert half.stat().st_size < 0.55 * (out / "nerf.pt").stat().st_size
+        from_half = make_synthesizer(SynthesisConfig("nerf", str(half), {"precision": "fp32"}))
+        assert next(from_half.model.parameters()).dtype == torch.float32
+        a, b = from_half.synthesize(scene, data.viewpoints).float(), fp32.synthesize(scene, data.viewpoints).float()
+        assert (a - b).abs().mean() < 0.1  # a few pixels move, where rounding flips an occupancy-grid cell
+        assert abs(psnr(a / 255, true) - psnr(b / 255, true)) < 0.05
         # Rays and room segments are computed once per viewpoint, whatever set it is asked for in.
         fresh, calls = make_synthesizer(SynthesisConfig("nerf", str(out / "nerf.pt"), {"precision": "fp32"})), []
         segments = fresh.model.room_segments

@@ -203,6 +203,14 @@ def cmd_eval(args: argparse.Namespace) -> None:
 
 
 def cmd_export(args: argparse.Namespace) -> None:
+    if (args.run is None) == (args.nerf is None):
+        raise UserError("export takes one of --run (a training run) and --nerf (a NeRF checkpoint)")
+    if args.nerf:
+        from viewimag.synthesis.nerf.checkpoint import export_half
+
+        path = export_half(args.nerf, args.out)
+        print(f"{path} ({path.stat().st_size / 1e6:.1f} MB, fp16 weights): train takes synthesis.checkpoint={path}")
+        return
     from viewimag.run.train import export_policy
 
     path = export_policy(args.run, args.out)
@@ -421,9 +429,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--video", help="a .gif of the episodes (and beside it a .png of eight frames of each)")
     p.set_defaults(func=cmd_eval)
 
-    p = sub.add_parser("export", help="a training run's acting weights and config, a few MB, as a run directory")
-    p.add_argument("--run", required=True, help="run directory of viewimag train")
-    p.add_argument("--out", required=True, help="directory for config.yaml and checkpoint.pt")
+    p = sub.add_parser("export", help="a training run's acting weights and config, a few MB, as a run directory; "
+                                      "or a NeRF checkpoint with fp16 weights")
+    p.add_argument("--run", help="run directory of viewimag train")
+    p.add_argument("--nerf", help="a NeRF checkpoint (nerf.pt of train-nerf)")
+    p.add_argument("--out", required=True, help="directory for config.yaml and checkpoint.pt; with --nerf, a .pt file")
     p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("viewpoints", help="critic value of every candidate viewpoint for states of an episode")

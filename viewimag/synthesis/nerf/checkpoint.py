@@ -62,3 +62,15 @@ def load_model(path: str | Path, device: torch.device | str = "cpu") -> tuple[Vi
     model.eval()
     return model, meta
 
+
+
+def export_half(path: str | Path, out: str | Path) -> Path:
+    """A trained NeRF with its floating-point weights stored as fp16 (half the size, for shipping):
+    ``load_model`` casts them back to fp32, so it renders as the original does up to fp16 rounding."""
+    load_model(path)  # a clear error for anything that is not a loadable NeRF
+    blob = torch.load(path, map_location="cpu", weights_only=False)
+    blob["model"] = {k: v.half() if v.is_floating_point() else v for k, v in blob["model"].items()}
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(blob, out)
+    return out
