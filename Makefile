@@ -3,7 +3,8 @@
 VENV := .venv/bin
 DEMO := demo
 
-.PHONY: setup demo test test-all bench cuda-smoke learn-cpu lint clean cpu-occluded fig1-door-cpu nerf-door-cpu
+.PHONY: setup demo test test-all bench cuda-smoke learn-cpu lint clean cpu-occluded fig1-door-cpu nerf-door-cpu \
+	nerf-lift fig1-lift-cpu
 
 setup: .venv/.setup-done
 
@@ -66,6 +67,53 @@ fig1-door-cpu: setup
 	cp $(FIG1)/door-vi-learn-22-cpu/seed0/saliency.png results/fig1-door-cpu/saliency_vi-learn-22_vs_single-front_seed0.png
 	$(VENV)/viewimag report --runs $(FIG1)
 	scripts/keep-results.sh results/fig1-door-cpu $(FIG1)
+
+# Figure 1 on Lift at the learn-cpu budget, pixels only (docs/experiments.md): five arms of grids/fig1-lift-cpu.yaml,
+# three seeds each, seed 0 of every arm first (30,000 steps a run; 75-100 min a single-view run on one core, more
+# with an imagined view; two at a time), every run resuming or skipped when done; then the random policy's return,
+# Figure 1, the results and claims tables, the saliency of vi-learn-22 beside single-front and the HTML report, and
+# every run's small files under results/fig1-lift-cpu/. Imagines with the NeRF of models/nerf-lift (make nerf-lift).
+FIG1_LIFT := runs/fig1-lift-cpu
+FIG1_LIFT_OUT := results/fig1-lift-cpu
+fig1-lift-cpu: setup models/nerf-lift/nerf.pt
+	$(VENV)/viewimag sweep --grid grids/fig1-lift-cpu.yaml --seeds 3 --workers 2 --threads 1 --out $(FIG1_LIFT)
+	test -e $(FIG1_LIFT)/lift-single-front-cpu/seed0/eval-random.json || \
+	  $(VENV)/viewimag eval --run $(FIG1_LIFT)/lift-single-front-cpu/seed0 --policy random --episodes 20
+	$(VENV)/viewimag plot --runs $(FIG1_LIFT) --out $(FIG1_LIFT_OUT)/figure1
+	$(VENV)/viewimag saliency --run $(FIG1_LIFT)/lift-vi-learn-22-cpu/seed0 --baseline $(FIG1_LIFT)/lift-single-front-cpu/seed0
+	cp $(FIG1_LIFT)/lift-vi-learn-22-cpu/seed0/saliency.png $(FIG1_LIFT_OUT)/saliency_vi-learn-22_vs_single-front_seed0.png
+	$(VENV)/viewimag report --runs $(FIG1_LIFT) --out $(FIG1_LIFT_OUT)/report.html
+	scripts/keep-results.sh $(FIG1_LIFT_OUT) $(FIG1_LIFT)
+
+# The paper's-encoder NeRF for Lift (model.proprio=false: the agents see pixels only): 120 mixed expert/random episodes
+# recorded every 5th step from the front view, the 22 candidates and the side (about 25 min on one core), the cpu
+# training preset (1.5-3 h on two cores), its held-out evaluation and Figure 2 (left) under results/nerf-lift/, and
+# the checkpoint with fp16 weights as models/nerf-lift/nerf.pt, which comes with the project: with it there, this
+# target and fig1-lift-cpu train nothing.
+LIFT_ENV := --task Lift --controller OSC_POSITION --hand-box true --horizon 200 --views front,22,side --policy mixed
+nerf-lift: setup models/nerf-lift/nerf.pt results/nerf-lift/eval.json results/nerf-lift/fig2_left.png
+
+models/nerf-lift/nerf.pt:
+	$(MAKE) runs/nerf-lift/nerf.pt
+	$(VENV)/viewimag export --nerf runs/nerf-lift/nerf.pt --out $@
+
+data/lift_train120e5.h5: | setup
+	$(VENV)/viewimag collect $(LIFT_ENV) --episodes 120 --every 5 --out $@ --resume
+
+data/lift_eval.h5: | setup
+	$(VENV)/viewimag collect $(LIFT_ENV) --episodes 4 --seed 1000 --out $@ --resume
+
+runs/nerf-lift/nerf.pt: data/lift_train120e5.h5 data/lift_eval.h5
+	$(VENV)/viewimag train-nerf --data $< --eval-data data/lift_eval.h5 --out runs/nerf-lift --preset cpu --resume \
+		model.proprio=false eval_every=1000 eval_states=24
+
+results/nerf-lift/eval.json: models/nerf-lift/nerf.pt data/lift_eval.h5
+	mkdir -p $(@D)
+	$(VENV)/viewimag eval-nerf --checkpoint $< --data data/lift_eval.h5 --out $@ --stride 10 > results/nerf-lift/eval.txt
+	cat results/nerf-lift/eval.txt
+
+results/nerf-lift/fig2_left.png: models/nerf-lift/nerf.pt data/lift_eval.h5
+	$(VENV)/viewimag nerf-figure --checkpoint $< --data data/lift_eval.h5 --out $@
 
 # The view-synthesis protocol on Door (about 35 min of collection and 1-2 h of training on two cores; every step
 # resumes or is skipped when done): 80 random-policy episodes recorded every 5th step, the cpu-preset NeRF,
