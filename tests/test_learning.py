@@ -10,13 +10,14 @@ from viewimag.analysis.learning import report
 from viewimag.errors import UserError
 
 
-def _run(path, tests, phases, random=None, done=None):
+def _run(path, tests, phases, random=None, done=None, env=None):
     path.mkdir(parents=True)
     lines = [{"step": s, "behavior/action_saturation": sat, "behavior/value_max": vmax, "behavior/value_bound": 78.0}
              for s, sat, vmax in phases]
     lines += [{"step": s, "test/return": r, "test/success": ok} for s, r, ok in tests]
     (path / "metrics.jsonl").write_text("\n".join(json.dumps(m) for m in lines) + "\n")
-    (path / "config.yaml").write_text("# ran on cpu in fp32\n" + yaml.safe_dump({"test_episodes": 8}))
+    env = env or {"task": "Lift", "views": "front", "horizon": 200}
+    (path / "config.yaml").write_text("# ran on cpu in fp32\n" + yaml.safe_dump({"test_episodes": 8, "env": env}))
     if random is not None:
         (path / "eval-random.json").write_text(json.dumps({"return_mean": random}))
     if done is not None:
@@ -42,3 +43,19 @@ def test_learning_report_per_seed(tmp_path):
     _run(tmp_path / "lone", [(10000, 1.0, 0.0)], [(10000, 0.1, 1.0)])
     with pytest.raises(UserError, match="no random-policy baseline for lone"):
         report([tmp_path / "lone"], tmp_path / "out2")
+
+
+def test_a_preset_without_a_baseline_takes_that_of_the_same_environment_through_other_views(tmp_path):
+    sweep = tmp_path / "sweep"
+    _run(sweep / "lift-single-front-cpu" / "seed0", [(30000, 40.0, 0.5)], [], random=4.0)
+    _run(sweep / "lift-multi-front-side-cpu" / "seed0", [(30000, 20.0, 0.0)], [],
+         env={"task": "Lift", "views": "front,side", "horizon": 200})
+    _run(sweep / "lift-long-cpu" / "seed0", [(30000, 20.0, 0.0)], [],
+         env={"task": "Lift", "views": "front", "horizon": 500})  # another environment: no baseline
+    with pytest.raises(UserError, match="no random-policy baseline for lift-long-cpu"):
+        report([sweep], tmp_path / "out")
+    (sweep / "lift-long-cpu" / "seed0" / "eval-random.json").write_text(json.dumps({"return_mean": 10.0}))
+    md, js, _ = report([sweep], tmp_path / "out")
+    rows = {r["preset"]: r for r in json.loads(js.read_text())}
+    assert rows["lift-multi-front-side-cpu"]["final_vs_random"] == 5.0 and rows["lift-long-cpu"]["random_return"] == 10
+    assert "lift-multi-front-side-cpu: that of lift-single-front-cpu (the same environment" in md.read_text()

@@ -3,7 +3,8 @@
 
 ``viewimag learning --runs DIR ...`` takes training runs or sweep directories (every ``<preset>/seed<k>``
 run in them); each run's random baseline is its ``eval-random.json`` (``viewimag eval --policy random``)
-or, for a run without one, the first one found among the runs of the same preset.
+or, for a run without one, the first one found among the runs of the same preset, else among runs of
+the same environment seen through other views (a random policy does not look at what it sees).
 """
 
 from __future__ import annotations
@@ -40,10 +41,12 @@ def load(run: Path) -> dict:
     done = json.loads((run / "done.json").read_text()) if (run / "done.json").exists() else {}
     random = json.loads((run / "eval-random.json").read_text()) if (run / "eval-random.json").exists() else None
     name = run.parent.name if run.name.startswith("seed") else run.name
+    cfg = yaml.safe_load((run / "config.yaml").read_text())
+    env = json.dumps({k: v for k, v in cfg["env"].items() if k != "views"}, sort_keys=True)
     return {"run": str(run), "preset": name, "seed": run.name, "done": bool(done), "wall_min": done.get("wall_min"),
             "steps": np.array([m["step"] for m in tests]), "returns": np.array([m["test/return"] for m in tests]),
-            "success": np.array([m["test/success"] for m in tests]),
-            "test_episodes": yaml.safe_load((run / "config.yaml").read_text())["test_episodes"],
+            "success": np.array([m["test/success"] for m in tests]), "env": env,
+            "test_episodes": cfg["test_episodes"],
             "phase_steps": np.array([m["step"] for m in phases]),
             "saturation": np.array([m["behavior/action_saturation"] for m in phases]),
             "value_max": np.array([m.get("behavior/value_max", np.nan) for m in phases]),
@@ -70,19 +73,26 @@ def summarise(run: dict, random_return: float) -> dict:
             "phases": len(run["phase_steps"]), "wall_min": run["wall_min"]}
 
 
-def baselines(runs: list[dict]) -> dict[str, float]:
-    """The random policy's mean test return per preset (the first run of the preset that has one)."""
+def baselines(runs: list[dict]) -> tuple[dict[str, float], dict[str, str]]:
+    """The random policy's mean test return per preset (the first run of the preset that has one, else
+    of a preset with the same environment but other views), and {preset: the preset it was taken from}."""
     out: dict[str, float] = {}
+    by_env: dict[str, tuple[str, float]] = {}
     for run in runs:
         if run["random"] is not None:
             out.setdefault(run["preset"], run["random"]["return_mean"])
-    return out
+            by_env.setdefault(run["env"], (run["preset"], run["random"]["return_mean"]))
+    borrowed = {}
+    for run in runs:
+        if run["preset"] not in out and run["env"] in by_env:
+            borrowed[run["preset"]], out[run["preset"]] = by_env[run["env"]]
+    return out, borrowed
 
 
 def report(paths: list[str | Path], out: str | Path) -> tuple[Path, Path, Path]:
     """The per-seed table (markdown and json) and the figure of a set of runs, written to ``out``/."""
     runs = [load(p) for p in find_runs(paths)]
-    random = baselines(runs)
+    random, borrowed = baselines(runs)
     missing = sorted({r["preset"] for r in runs} - set(random))
     if missing:
         raise UserError(f"no random-policy baseline for {', '.join(missing)}: run viewimag eval --run RUN "
@@ -102,7 +112,8 @@ def report(paths: list[str | Path], out: str | Path) -> tuple[Path, Path, Path]:
                      f"| {'-' if r['wall_min'] is None else r['wall_min']} |")
     episodes = sorted({r["test_episodes"] for r in rows})
     lines += ["", f"Test episodes per point: {', '.join(map(str, episodes))}. Random policy (mean test return, "
-              "`eval-random.json`): " + ", ".join(f"{k} {v:.2f}" for k, v in random.items())]
+              "`eval-random.json`): " + ", ".join(f"{k} {v:.2f}" for k, v in random.items())
+              + "".join(f"; {k}: that of {v} (the same environment through other views)" for k, v in borrowed.items())]
     md, js = out / "learning.md", out / "learning.json"
     md.write_text("\n".join(lines) + "\n")
     js.write_text(json.dumps(rows, indent=2))
