@@ -267,3 +267,15 @@ def test_memory_stays_flat_over_many_updates(tmp_path, preset, extra):
         assert rss_mb() <= 1.05 * early, (early, rss_mb())
     finally:
         run.close()
+
+
+def test_a_run_directory_takes_one_trainer_at_a_time(tmp_path):
+    import os
+
+    from viewimag.run.train import lock_run
+
+    held = lock_run(tmp_path)
+    with pytest.raises(UserError, match=f"another viewimag train is running in this directory \\(pid {os.getpid()}\\)"):
+        lock_run(tmp_path)
+    held.close()  # the process ends: its lock goes with it
+    lock_run(tmp_path).close()

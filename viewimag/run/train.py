@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import time
 from collections import defaultdict
 from concurrent.futures import ThreadPoolExecutor
@@ -390,6 +391,24 @@ def restore_agent(agent: Dreamer, state: dict, path: Path) -> None:
         raise UserError(f"{path}: does not fit this agent's architecture ({str(e).splitlines()[0]})") from None
 
 
+def lock_run(directory: Path):
+    """An exclusive lock on a run directory for this process's life (released when it exits, however):
+    a second ``train`` on the same directory (two sweeps of one grid, say) is refused, not interleaved."""
+    import fcntl
+
+    f = open(directory / "train.lock", "a+")  # noqa: SIM115  (held open: the lock lives with the file)
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.seek(0)
+        raise UserError(f"{directory}: another viewimag train is running in this directory "
+                        f"(pid {f.read().strip() or '?'}); wait for it or choose another --run") from None
+    f.truncate(0)
+    f.write(str(os.getpid()))
+    f.flush()
+    return f
+
+
 class Run:
     """Everything a run holds on disk and restores on resume."""
 
@@ -398,6 +417,7 @@ class Run:
         self.dir, self.cfg, self.log = Path(directory), cfg, log
         check_resumable(self.dir, cfg)
         self.dir.mkdir(parents=True, exist_ok=True)
+        self.lock = lock_run(self.dir)
         self.ckpt = self.dir / "checkpoint.pt"
         state = load_checkpoint(self.ckpt, ("viewimag-dreamer",)) if self.ckpt.exists() else None
 
