@@ -12,6 +12,7 @@ from tests.test_cli import viewimag
 from viewimag.analysis.claims import bootstrap_ratio, claims, verdict, write_claims
 from viewimag.analysis.results import draw, load_sweep, mean_band, table, write_table
 from viewimag.analysis.results import panels as panels_of
+from viewimag.errors import UserError
 
 
 def _plant(out, grid, curves):
@@ -88,7 +89,16 @@ def test_claims_score_every_claim_whose_arms_ran_and_keep_the_oracle_apart(tmp_p
     assert oracle["oracle"] and oracle["final"]["ratio"] == pytest.approx(4.0) and oracle["seeds"] == [2, 3]
     md, _ = write_claims(list(rows.values()), tmp_path / "claims")
     assert ("| lift | vi-learn-22 beats single-view (lift-vi-learn-22-cpu [fig1-lift-nerf-cpu] / "
-            "lift-single-front-cpu) | 2.2x | 3 / 3 | 3.00 [") in md.read_text()
+            "lift-single-front-cpu) | 2.2x | 3 / 3 | 2,000 | 3.00 [") in md.read_text()
+    # an arm still running is compared at the steps both reached, not at its own last one
+    _plant(tmp_path / "h", "fig1-lift-h", {"lift-single-front-cpu": [[0, 10, 90]],
+                                           "lift-vi-learn-22-cpu": [[0, 40]]})
+    row = next(r for r in claims([load_sweep(tmp_path / "h")]) if r["worse"] == "lift-single-front-cpu")
+    assert row["env_steps"] == 2000 and row["final"]["ratio"] == pytest.approx(40 / 10)
+    metrics = tmp_path / "h" / "lift-vi-learn-22-cpu" / "seed0" / "metrics.jsonl"
+    metrics.write_text(metrics.read_text().replace('"step": 2000', '"step": 2500'))
+    with pytest.raises(UserError, match="tested at different steps"):
+        claims([load_sweep(tmp_path / "h")])
 
 
 def test_viewpoint_choices_pool_the_steps_of_all_seeds(tmp_path):

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from viewimag.analysis.results import arms
+from viewimag.errors import UserError
 
 RESAMPLES = 10_000
 
@@ -44,10 +45,9 @@ def variant(preset: str) -> str:
     return "-".join(preset.removesuffix("-cpu").removesuffix("-oracle").split("-")[1:])
 
 
-def final_and_auc(runs: list[tuple]) -> tuple[np.ndarray, np.ndarray]:
-    """Per seed, at the test steps every seed reached: the last test return, and the area under the
+def final_and_auc(runs: list[tuple], length: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per seed, over its first ``length`` test points: the last test return, and the area under the
     test-return curve divided by its span (the mean return over training, trapezoid rule)."""
-    length = min(len(r[0]) for r in runs)
     finals = np.array([r[1][length - 1] for r in runs], dtype=float)
     steps = runs[0][0][:length].astype(float)
     if length < 2:
@@ -98,9 +98,14 @@ def claims(sweeps: list[dict], seed: int = 0) -> list[dict]:
         for claim, better, worse, oracle in cases:
             if better is None or worse is None:
                 continue
+            both = found[better]["runs"] + found[worse]["runs"]
+            length = min(len(r[0]) for r in both)  # compared at the test steps every seed of both arms reached
+            if any(not np.array_equal(r[0][:length], both[0][0][:length]) for r in both):
+                raise UserError(f"{better} and {worse} were tested at different steps: their returns do not compare")
             row = {"task": task, "claim": claim.text, "better": better, "worse": worse, "paper": claim.paper,
-                   "oracle": oracle, "seeds": [len(found[better]["runs"]), len(found[worse]["runs"])]}
-            (fb, ab), (fw, aw) = final_and_auc(found[better]["runs"]), final_and_auc(found[worse]["runs"])
+                   "oracle": oracle, "seeds": [len(found[better]["runs"]), len(found[worse]["runs"])],
+                   "env_steps": int(both[0][0][length - 1])}
+            (fb, ab), (fw, aw) = (final_and_auc(found[k]["runs"], length) for k in (better, worse))
             for key, b, w in (("final", fb, fw), ("auc", ab, aw)):
                 ratio, lo, hi = bootstrap_ratio(b, w, rng)
                 row[key] = {"ratio": ratio, "lo": lo, "hi": hi, "verdict": verdict(lo, hi)}
@@ -114,13 +119,14 @@ def write_claims(rows: list[dict], out: str | Path) -> tuple[Path, Path]:
     lines = [f"Ratios of test return (better arm / worse arm), 95% bootstrap intervals over seeds "
              f"({RESAMPLES:,} resamples, each arm's seeds on their own); final: the last test point, AUC: the "
              "mean over the curve. A claim holds where the interval lies above 1.", "",
-             "| task | claim | paper | seeds | final ratio [95%] | verdict (final) | AUC ratio [95%] | verdict (AUC) |",
-             "|---|---|---|---|---|---|---|---|"]
+             "| task | claim | paper | seeds | env steps | final ratio [95%] | verdict (final) | AUC ratio [95%] "
+             "| verdict (AUC) |", "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         f, a = r["final"], r["auc"]
         lines.append(f"| {r['task']} | {r['claim']} ({r['better']} / {r['worse']}) | {r['paper']} | "
-                     f"{r['seeds'][0]} / {r['seeds'][1]} | {f['ratio']:.2f} [{f['lo']:.2f}, {f['hi']:.2f}] | "
-                     f"{f['verdict']} | {a['ratio']:.2f} [{a['lo']:.2f}, {a['hi']:.2f}] | {a['verdict']} |")
+                     f"{r['seeds'][0]} / {r['seeds'][1]} | {r['env_steps']:,} | "
+                     f"{f['ratio']:.2f} [{f['lo']:.2f}, {f['hi']:.2f}] | {f['verdict']} | "
+                     f"{a['ratio']:.2f} [{a['lo']:.2f}, {a['hi']:.2f}] | {a['verdict']} |")
     md, js = out.with_suffix(".md"), out.with_suffix(".json")
     md.write_text("\n".join(lines) + "\n")
     js.write_text(json.dumps(rows, indent=2))
