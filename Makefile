@@ -79,6 +79,9 @@ fig1-lift-cpu: setup models/nerf-lift/nerf.pt
 	$(VENV)/viewimag sweep --grid grids/fig1-lift-cpu.yaml --seeds 3 --workers 2 --threads 1 --out $(FIG1_LIFT)
 	test -e $(FIG1_LIFT)/lift-single-front-cpu/seed0/eval-random.json || \
 	  $(VENV)/viewimag eval --run $(FIG1_LIFT)/lift-single-front-cpu/seed0 --policy random --episodes 20
+	for run in $(FIG1_LIFT)/*-vi-*/seed?; do \
+	  test -e $$run/choice_visibility.json || $(VENV)/viewimag visibility --run $$run --episodes 4 || exit 1; done
+	$(VENV)/viewimag learning --runs $(FIG1_LIFT) --out $(FIG1_LIFT_OUT)
 	$(VENV)/viewimag plot --runs $(FIG1_LIFT) --out $(FIG1_LIFT_OUT)/figure1
 	$(VENV)/viewimag saliency --run $(FIG1_LIFT)/lift-vi-learn-22-cpu/seed0 --baseline $(FIG1_LIFT)/lift-single-front-cpu/seed0
 	cp $(FIG1_LIFT)/lift-vi-learn-22-cpu/seed0/saliency.png $(FIG1_LIFT_OUT)/saliency_vi-learn-22_vs_single-front_seed0.png
