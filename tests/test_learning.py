@@ -55,7 +55,9 @@ def test_a_preset_without_a_baseline_takes_that_of_the_same_environment_through_
     with pytest.raises(UserError, match="no random-policy baseline for lift-long-cpu"):
         report([sweep], tmp_path / "out")
     (sweep / "lift-long-cpu" / "seed0" / "eval-random.json").write_text(json.dumps({"return_mean": 10.0}))
+    _run(sweep / "lift-single-front-cpu" / "seed1", [], [])  # started, no test point yet
     md, js, _ = report([sweep], tmp_path / "out")
+    assert "Started, not yet tested: lift-single-front-cpu/seed1." in md.read_text()
     rows = {r["preset"]: r for r in json.loads(js.read_text())}
     assert rows["lift-multi-front-side-cpu"]["final_vs_random"] == 5.0 and rows["lift-long-cpu"]["random_return"] == 10
     assert "lift-multi-front-side-cpu: that of lift-single-front-cpu (the same environment" in md.read_text()

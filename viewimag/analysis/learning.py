@@ -97,6 +97,10 @@ def report(paths: list[str | Path], out: str | Path) -> tuple[Path, Path, Path]:
     if missing:
         raise UserError(f"no random-policy baseline for {', '.join(missing)}: run viewimag eval --run RUN "
                         "--policy random --episodes 20 on one of its runs")
+    waiting = [f"{r['preset']}/{r['seed']}" for r in runs if not len(r["returns"])]
+    runs = [r for r in runs if len(r["returns"])]
+    if not runs:
+        raise UserError(f"no test returns yet in {', '.join(map(str, paths))}")
     rows = [summarise(r, random[r["preset"]]) for r in runs]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -114,6 +118,8 @@ def report(paths: list[str | Path], out: str | Path) -> tuple[Path, Path, Path]:
     lines += ["", f"Test episodes per point: {', '.join(map(str, episodes))}. Random policy (mean test return, "
               "`eval-random.json`): " + ", ".join(f"{k} {v:.2f}" for k, v in random.items())
               + "".join(f"; {k}: that of {v} (the same environment through other views)" for k, v in borrowed.items())]
+    if waiting:
+        lines += ["", f"Started, not yet tested: {', '.join(waiting)}."]
     md, js = out / "learning.md", out / "learning.json"
     md.write_text("\n".join(lines) + "\n")
     js.write_text(json.dumps(rows, indent=2))
