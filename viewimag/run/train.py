@@ -21,6 +21,7 @@ from collections import defaultdict
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import IO
 
 import numpy as np
 import torch
@@ -391,7 +392,7 @@ def restore_agent(agent: Dreamer, state: dict, path: Path) -> None:
         raise UserError(f"{path}: does not fit this agent's architecture ({str(e).splitlines()[0]})") from None
 
 
-def lock_run(directory: Path):
+def lock_run(directory: Path) -> IO[str]:
     """An exclusive lock on a run directory for this process's life (released when it exits, however):
     a second ``train`` on the same directory (two sweeps of one grid, say) is refused, not interleaved."""
     import fcntl
