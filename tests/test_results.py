@@ -87,6 +87,7 @@ def test_claims_score_every_claim_whose_arms_ran_and_keep_the_oracle_apart(tmp_p
     assert rows["vi-random-22 falls short of fixed multi-view"]["final"]["verdict"] == "holds"
     oracle = rows["vi-learn-22 beats single-view, imagining with the oracle (upper bound)"]
     assert oracle["oracle"] and oracle["final"]["ratio"] == pytest.approx(4.0) and oracle["seeds"] == [2, 3]
+    assert rows["vi-learn-22 beats single-view, imagining with the oracle (upper bound)"]["final"]["verdict"] == "holds"
     md, _ = write_claims(list(rows.values()), tmp_path / "claims")
     assert ("| lift | vi-learn-22 beats single-view (lift-vi-learn-22-cpu [fig1-lift-nerf-cpu] / "
             "lift-single-front-cpu) | 2.2x | 3 / 3 | 2,000 | 3.00 [") in md.read_text()
@@ -95,6 +96,7 @@ def test_claims_score_every_claim_whose_arms_ran_and_keep_the_oracle_apart(tmp_p
                                            "lift-vi-learn-22-cpu": [[0, 40]]})
     row = next(r for r in claims([load_sweep(tmp_path / "h")]) if r["worse"] == "lift-single-front-cpu")
     assert row["env_steps"] == 2000 and row["final"]["ratio"] == pytest.approx(40 / 10)
+    assert row["final"]["verdict"] == "not resolved (one seed)"  # one seed each: no interval over seeds
     metrics = tmp_path / "h" / "lift-vi-learn-22-cpu" / "seed0" / "metrics.jsonl"
     metrics.write_text(metrics.read_text().replace('"step": 2000', '"step": 2500'))
     with pytest.raises(UserError, match="tested at different steps"):

@@ -108,7 +108,9 @@ def claims(sweeps: list[dict], seed: int = 0) -> list[dict]:
             (fb, ab), (fw, aw) = (final_and_auc(found[k]["runs"], length) for k in (better, worse))
             for key, b, w in (("final", fb, fw), ("auc", ab, aw)):
                 ratio, lo, hi = bootstrap_ratio(b, w, rng)
-                row[key] = {"ratio": ratio, "lo": lo, "hi": hi, "verdict": verdict(lo, hi)}
+                # one seed gives no interval over seeds: its resamples are all the same run
+                ruling = verdict(lo, hi) if min(len(b), len(w)) > 1 else "not resolved (one seed)"
+                row[key] = {"ratio": ratio, "lo": lo, "hi": hi, "verdict": ruling}
             rows.append(row)
     return rows
 
