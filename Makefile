@@ -90,10 +90,11 @@ fig1-lift-cpu: setup models/nerf-lift/nerf.pt
 	scripts/keep-results.sh $(FIG1_LIFT_OUT) $(FIG1_LIFT)
 
 # The paper's-encoder NeRF for Lift (model.proprio=false: the agents see pixels only): 120 mixed expert/random episodes
-# recorded every 5th step from the front view, the 22 candidates and the side (about 25 min on one core), the cpu
-# training preset (1.5-3 h on two cores), its held-out evaluation and Figure 2 (left) under results/nerf-lift/, and
-# the checkpoint with fp16 weights as models/nerf-lift/nerf.pt, which comes with the project: with it there, this
-# target and fig1-lift-cpu train nothing.
+# recorded every 5th step from the front view, the 22 candidates and the side, the cpu training preset, its held-out
+# evaluation and Figure 2 (left) under results/nerf-lift/, and the checkpoint with fp16 weights as
+# models/nerf-lift/nerf.pt (times: docs/view-synthesis.md). The checkpoint and the results come with the project:
+# with them there, this target does nothing and fig1-lift-cpu trains no NeRF (delete results/nerf-lift/ to
+# evaluate again, models/nerf-lift/ to train again).
 LIFT_ENV := --task Lift --controller OSC_POSITION --hand-box true --horizon 200 --views front,22,side --policy mixed
 nerf-lift: setup models/nerf-lift/nerf.pt results/nerf-lift/eval.json results/nerf-lift/fig2_left.png
 
@@ -111,13 +112,14 @@ runs/nerf-lift/nerf.pt: data/lift_train120e5.h5 data/lift_eval.h5
 	$(VENV)/viewimag train-nerf --data $< --eval-data data/lift_eval.h5 --out runs/nerf-lift --preset cpu --resume \
 		model.proprio=false eval_every=1000 eval_states=24
 
-results/nerf-lift/eval.json: models/nerf-lift/nerf.pt data/lift_eval.h5
+results/nerf-lift/eval.json: | models/nerf-lift/nerf.pt data/lift_eval.h5
 	mkdir -p $(@D)
-	$(VENV)/viewimag eval-nerf --checkpoint $< --data data/lift_eval.h5 --out $@ --stride 10 > results/nerf-lift/eval.txt
+	$(VENV)/viewimag eval-nerf --checkpoint models/nerf-lift/nerf.pt --data data/lift_eval.h5 --out $@ --stride 10 \
+		> results/nerf-lift/eval.txt
 	cat results/nerf-lift/eval.txt
 
-results/nerf-lift/fig2_left.png: models/nerf-lift/nerf.pt data/lift_eval.h5
-	$(VENV)/viewimag nerf-figure --checkpoint $< --data data/lift_eval.h5 --out $@
+results/nerf-lift/fig2_left.png: | models/nerf-lift/nerf.pt data/lift_eval.h5
+	$(VENV)/viewimag nerf-figure --checkpoint models/nerf-lift/nerf.pt --data data/lift_eval.h5 --out $@
 
 # The view-synthesis protocol on Door (about 35 min of collection and 1-2 h of training on two cores; every step
 # resumes or is skipped when done): 80 random-policy episodes recorded every 5th step, the cpu-preset NeRF,

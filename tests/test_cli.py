@@ -46,6 +46,16 @@ def test_existing_output_is_never_overwritten(tmp_path):
     assert out.read_bytes() == b"precious"
 
 
+def test_export_of_a_nerf_refuses_a_directory_or_its_own_checkpoint_as_output(tmp_path):
+    ckpt = tmp_path / "nerf.pt"
+    ckpt.write_bytes(b"fp32 weights")
+    r = viewimag("export", "--nerf", str(ckpt), "--out", str(tmp_path))
+    assert r.returncode == 2 and f"--out {tmp_path}: a directory; name the file to write" in r.stderr, r.stderr
+    r = viewimag("export", "--nerf", str(ckpt), "--out", str(tmp_path / "." / "nerf.pt"))
+    assert r.returncode == 2 and "is the checkpoint itself: the fp32 weights would be lost" in r.stderr, r.stderr
+    assert ckpt.read_bytes() == b"fp32 weights"
+
+
 def test_views_picture(tmp_path):
     import imageio.v2 as imageio
 

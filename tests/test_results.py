@@ -9,10 +9,9 @@ import yaml
 from scipy import stats
 
 from tests.test_cli import viewimag
-from viewimag.analysis.claims import bootstrap_ratio, claims, verdict, write_claims
+from viewimag.analysis.claims import bootstrap_ratio, claims, fieller_ratio, verdict, write_claims
 from viewimag.analysis.results import draw, load_sweep, mean_band, table, write_table
 from viewimag.analysis.results import panels as panels_of
-from viewimag.errors import UserError
 
 
 def _plant(out, grid, curves):
@@ -61,16 +60,41 @@ def test_bootstrap_interval_matches_the_exact_resampling_distribution():
                       for w in itertools.product(worse, repeat=3)])
     assert ratio == pytest.approx(45 / (50 / 3))
     assert (lo, hi) == pytest.approx(tuple(np.percentile(exact, [2.5, 97.5])), rel=0.03)
-    assert verdict(lo, hi) == "holds" and verdict(0.2, 0.9) == "does not hold"
-    assert verdict(0.8, 1.3).startswith("not resolved")
+    assert bootstrap_ratio(better, np.array([0.0, 0.0, 3.0]), np.random.default_rng(0))[1:] == (-np.inf, np.inf)
+
+
+def test_fieller_interval_is_the_set_of_ratios_a_t_test_accepts():
+    better, worse = np.array([30.0, 60.0, 45.0]), np.array([10.0, 25.0, 15.0, 18.0])
+    ratio, lo, hi = fieller_ratio(better, worse)
+    # the reference: invert the t-test of mean(better) - θ mean(worse) = 0 on a fine grid of θ
+    theta = np.linspace(0, 20, 400_001)
+    se = np.sqrt(better.var(ddof=1) / 3 + theta ** 2 * worse.var(ddof=1) / 4)
+    accepted = theta[np.abs(better.mean() - theta * worse.mean()) / se <= stats.t.ppf(0.975, 2)]
+    assert ratio == pytest.approx(45 / 17) and (lo, hi) == pytest.approx((accepted[0], accepted[-1]), abs=1e-4)
+    # a worse arm whose mean its own interval does not tell from 0: every ratio is accepted
+    assert fieller_ratio(better, np.array([1.0, 10.0, -5.0]))[1:] == (-np.inf, np.inf)
+    assert verdict(lo, hi).startswith("not resolved at this budget")  # 0.43 to 13.9: 3 and 4 seeds of wide spread
+    assert verdict(1.2, 2.0) == "holds" and verdict(0.2, 0.9) == "does not hold"
+    assert verdict(-np.inf, np.inf).startswith("not resolved (unbounded")
+
+
+def test_verdicts_at_three_seeds_keep_their_error_rate_where_the_bootstrap_does_not():
+    """Both arms from one distribution (no true difference), 3 seeds each: Fieller's interval excludes 1
+    in about 5% of trials or fewer; the percentile bootstrap's, far more often."""
+    rng = np.random.default_rng(0)
+    trials = [(rng.normal(60, 15, 3), rng.normal(60, 15, 3)) for _ in range(2000)]
+    fieller = np.mean([verdict(*fieller_ratio(b, w)[1:]) in ("holds", "does not hold") for b, w in trials])
+    boot = np.mean([verdict(*bootstrap_ratio(b, w, rng, 2000)[1:]) in ("holds", "does not hold")
+                    for b, w in trials[:500]])
+    assert fieller <= 0.06 and boot >= 0.12, (fieller, boot)
 
 
 def test_claims_score_every_claim_whose_arms_ran_and_keep_the_oracle_apart(tmp_path):
-    _plant(tmp_path / "r", "fig1-lift-cpu", {"lift-single-front-cpu": [[0, 10], [0, 20], [0, 30]],
-                                             "lift-multi-front-side-cpu": [[0, 40], [0, 20], [0, 30]]})
+    _plant(tmp_path / "r", "fig1-lift-cpu", {"lift-single-front-cpu": [[0, 10], [0, 12], [0, 14]],
+                                             "lift-multi-front-side-cpu": [[0, 22], [0, 26], [0, 24]]})
     _plant(tmp_path / "n", "fig1-lift-nerf-cpu", {"lift-vi-learn-22-cpu": [[20, 60], [20, 60], [20, 60]],
                                                   "lift-vi-random-22-cpu": [[0, 1], [0, 2], [0, 3]]})
-    _plant(tmp_path / "o", "fig1-lift-oracle-cpu", {"lift-vi-learn-22-oracle-cpu": [[0, 80], [0, 80]]})
+    _plant(tmp_path / "o", "fig1-lift-oracle-cpu", {"lift-vi-learn-22-oracle-cpu": [[0, 80]] * 3})
     _synthesis(tmp_path / "n", "lift-vi-learn-22-cpu", "nerf")
     _synthesis(tmp_path / "n", "lift-vi-random-22-cpu", "nerf")
     _synthesis(tmp_path / "o", "lift-vi-learn-22-oracle-cpu", "oracle")
@@ -79,28 +103,59 @@ def test_claims_score_every_claim_whose_arms_ran_and_keep_the_oracle_apart(tmp_p
     assert "22 candidates beat 3" not in rows  # no vi-learn-3 arm
     single = rows["vi-learn-22 beats single-view"]
     assert single["better"] == "lift-vi-learn-22-cpu [fig1-lift-nerf-cpu]" and single["paper"] == "2.2x"
-    assert single["final"]["ratio"] == pytest.approx(3.0) and single["final"]["verdict"] == "holds"
-    # AUC: the mean over the curve (trapezoid over two points): 40 against 10
-    assert single["auc"]["ratio"] == pytest.approx(40 / 10)
-    assert rows["vi-learn-22 beats fixed multi-view"]["final"]["ratio"] == pytest.approx(2.0)
+    assert single["final"]["ratio"] == pytest.approx(5.0) and single["final"]["verdict"] == "holds"
+    assert (single["final"]["lo"], single["final"]["hi"]) == pytest.approx(
+        fieller_ratio(np.array([60.0] * 3), np.array([10.0, 12, 14]))[1:])
+    # AUC: the mean over the curve (trapezoid over two points): 40 against 6
+    assert single["auc"]["ratio"] == pytest.approx(40 / 6)
+    assert rows["vi-learn-22 beats fixed multi-view"]["final"]["ratio"] == pytest.approx(2.5)
     assert rows["vi-random-22 beats single-view"]["final"]["verdict"] == "does not hold"
-    assert rows["vi-random-22 falls short of fixed multi-view"]["final"]["verdict"] == "holds"
+    # 24 against a mean of 2 that its 3 seeds do not tell from 0 (t = 4.30): no bound on the ratio
+    short = rows["vi-random-22 falls short of fixed multi-view"]["final"]
+    assert short["verdict"].startswith("not resolved (unbounded")
     oracle = rows["vi-learn-22 beats single-view, imagining with the oracle (upper bound)"]
-    assert oracle["oracle"] and oracle["final"]["ratio"] == pytest.approx(4.0) and oracle["seeds"] == [2, 3]
-    assert rows["vi-learn-22 beats single-view, imagining with the oracle (upper bound)"]["final"]["verdict"] == "holds"
-    md, _ = write_claims(list(rows.values()), tmp_path / "claims")
+    assert oracle["oracle"] and oracle["final"]["ratio"] == pytest.approx(80 / 12) and oracle["seeds"] == [3, 3]
+    assert oracle["final"]["verdict"] == "holds"
+    md, js = write_claims(list(rows.values()), tmp_path / "claims")
     assert ("| lift | vi-learn-22 beats single-view (lift-vi-learn-22-cpu [fig1-lift-nerf-cpu] / "
-            "lift-single-front-cpu) | 2.2x | 3 / 3 | 2,000 | 3.00 [") in md.read_text()
-    # an arm still running is compared at the steps both reached, not at its own last one
-    _plant(tmp_path / "h", "fig1-lift-h", {"lift-single-front-cpu": [[0, 10, 90]],
-                                           "lift-vi-learn-22-cpu": [[0, 40]]})
+            "lift-single-front-cpu) | 2.2x | 3 / 3 | 2,000 | 5.00 | [") in md.read_text()
+    assert "unbounded" in md.read_text()
+    json.loads(js.read_text(), parse_constant=lambda c: pytest.fail(f"{c} is not strict JSON"))
+
+
+def test_claims_compare_the_seeds_that_reached_the_furthest_common_step(tmp_path):
+    # vi-learn's seed 1 is still running (2 test points): the claim compares at 3,000 steps without it
+    _plant(tmp_path / "h", "fig1-lift-h", {"lift-single-front-cpu": [[0, 10, 20], [0, 12, 22]],
+                                           "lift-vi-learn-22-cpu": [[0, 40, 50], [0, 30]]})
     row = next(r for r in claims([load_sweep(tmp_path / "h")]) if r["worse"] == "lift-single-front-cpu")
-    assert row["env_steps"] == 2000 and row["final"]["ratio"] == pytest.approx(40 / 10)
-    assert row["final"]["verdict"] == "not resolved (one seed)"  # one seed each: no interval over seeds
-    metrics = tmp_path / "h" / "lift-vi-learn-22-cpu" / "seed0" / "metrics.jsonl"
+    assert row["env_steps"] == 3000 and row["seeds"] == [1, 2] and row["final"]["ratio"] == pytest.approx(50 / 21)
+    assert row["final"]["verdict"] == "not resolved (one seed)"  # no interval over seeds
+    results = table([load_sweep(tmp_path / "h")])["runs"]["lift-vi-learn-22-cpu"]
+    assert (results["seeds"], results["running"], results["final_return"]) == (1, 1, 50)
+    assert "| lift-vi-learn-22-cpu | 1 (+1 running) | 3,000 | 50.0 ± n/a (one seed) |" in \
+        write_table(table([load_sweep(tmp_path / "h")]), tmp_path / "t")[0].read_text()
+    # test schedules that differ: compared at the steps both have
+    metrics = tmp_path / "h" / "lift-vi-learn-22-cpu" / "seed1" / "metrics.jsonl"
     metrics.write_text(metrics.read_text().replace('"step": 2000', '"step": 2500'))
-    with pytest.raises(UserError, match="tested at different steps"):
-        claims([load_sweep(tmp_path / "h")])
+    metrics = tmp_path / "h" / "lift-vi-learn-22-cpu" / "seed0" / "metrics.jsonl"
+    metrics.write_text(metrics.read_text().replace('"step": 3000', '"step": 3500'))
+    row = next(r for r in claims([load_sweep(tmp_path / "h")]) if r["worse"] == "lift-single-front-cpu")
+    assert row["env_steps"] == 2000 and row["seeds"] == [1, 2] and row["final"]["ratio"] == pytest.approx(40 / 11)
+
+
+def test_claims_prefer_one_sweeps_pair_and_take_the_occluded_fixed_multi_view(tmp_path):
+    _plant(tmp_path / "a", "cpu-a", {"lift-single-front-cpu": [[0, 10]], "lift-vi-learn-22-cpu": [[0, 20]]})
+    _plant(tmp_path / "b", "cpu-b", {"lift-single-front-cpu": [[0, 40]], "lift-vi-learn-22-cpu": [[0, 30]]})
+    rows = [r for r in claims([load_sweep(tmp_path / d) for d in "ab"]) if r["worse"].startswith("lift-single")]
+    assert [r["final"]["ratio"] for r in rows] == [pytest.approx(2.0)]  # a's pair, never a's vi-learn over b's single
+    _plant(tmp_path / "o", "cpu-occluded", {"liftoccluded-multi-front-best-cpu": [[0, 10]],
+                                            "liftoccluded-vi-learn-22-cpu": [[0, 30]]})
+    row = next(r for r in claims([load_sweep(tmp_path / "o")]) if r["claim"] == "vi-learn-22 beats fixed multi-view")
+    assert row["task"] == "liftoccluded" and row["final"]["ratio"] == pytest.approx(3.0)
+    # two sweeps of one grid keep apart: labelled with their directories
+    _plant(tmp_path / "c", "cpu-a", {"lift-single-front-cpu": [[0, 50]]})
+    labels = set(table([load_sweep(tmp_path / d) for d in "ac"])["runs"])
+    assert labels == {f"lift-single-front-cpu [{tmp_path / d}]" for d in "ac"} | {"lift-vi-learn-22-cpu"}
 
 
 def test_viewpoint_choices_pool_the_steps_of_all_seeds(tmp_path):

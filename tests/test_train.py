@@ -148,6 +148,8 @@ def test_an_exported_policy_acts_as_its_run_in_a_few_files_and_cannot_be_trained
     (["batch_length=100"], "batch_length=100 is longer than an episode (21 steps)"),
     (["model_warmup=-1"], "model_warmup=-1: must be >= 0"),
     (["agent.viewpoint.explore=1.5"], "agent.viewpoint.explore=1.5: a probability, in [0, 1]"),
+    (["agent.viewpoint.explore=0.1", "agent.viewpoint.sample_train=false"],
+     "agent.viewpoint.explore=0.1 mixes into sampled choices: it needs agent.viewpoint.sample_train=true"),
 ])
 def test_bad_train_input(tmp_path, extra, says):
     r = viewimag(*_train_args(tmp_path / "run", *extra))
@@ -279,3 +281,21 @@ def test_a_run_directory_takes_one_trainer_at_a_time(tmp_path):
         lock_run(tmp_path)
     held.close()  # the process ends: its lock goes with it
     lock_run(tmp_path).close()
+
+
+def test_a_run_holds_its_directory_until_closed_and_a_failed_open_lets_go(tmp_path):
+    from viewimag.config import apply_overrides
+    from viewimag.run.train import Run, lock_run
+    from viewimag.run.train import preset as named
+
+    cfg = apply_overrides(named("lift-single-front-cpu"), ["steps=80", *TINY])
+    run = Run(tmp_path / "run", cfg, log=lambda *_: None)
+    with pytest.raises(UserError, match="another viewimag train is running"):
+        Run(tmp_path / "run", cfg, log=lambda *_: None)
+    run.close()
+    lock_run(tmp_path / "run").close()
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(UserError, match="corrupt or unreadable checkpoint"):
+        Run(tmp_path / "bad", cfg, log=lambda *_: None)
+    lock_run(tmp_path / "bad").close()  # the failed Run did not keep the lock

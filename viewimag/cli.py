@@ -206,8 +206,14 @@ def cmd_export(args: argparse.Namespace) -> None:
     if (args.run is None) == (args.nerf is None):
         raise UserError("export takes one of --run (a training run) and --nerf (a NeRF checkpoint)")
     if args.nerf:
+        from pathlib import Path
+
         from viewimag.synthesis.nerf.checkpoint import export_half
 
+        if Path(args.out).is_dir():
+            raise UserError(f"--out {args.out}: a directory; name the file to write ({Path(args.out) / 'nerf.pt'})")
+        if Path(args.out).resolve() == Path(args.nerf).resolve():
+            raise UserError(f"--out {args.out} is the checkpoint itself: the fp32 weights would be lost")
         path = export_half(args.nerf, args.out)
         print(f"{path} ({path.stat().st_size / 1e6:.1f} MB, fp16 weights): train takes synthesis.checkpoint={path}")
         return

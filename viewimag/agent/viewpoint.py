@@ -39,7 +39,9 @@ class ViewpointConfig:
     sample_train: bool = True  # sample v ~ π while collecting (else its most likely viewpoint)
     sample_test: bool = False  # at test: the most likely viewpoint unless set
     # Options beyond the paper (0: off, as the paper states value learning).
-    explore: float = 0.0  # while collecting, v ~ (1 - explore)·π + explore·uniform: every view keeps being seen
+    # while collecting, v ~ (1 - explore)·π + explore·uniform: every view keeps being seen (the episode
+    # records π's probabilities, not the mixture's); needs sample_train
+    explore: float = 0.0
     # 0: π's target is the one-hot argmax of the candidates' values; > 0: the soft target
     # softmax(z / target_temperature), z the values relative to the candidates' mean in units of their
     # spread ((V - mean) / std over the N candidates), so that the temperature does not depend on the
@@ -54,6 +56,9 @@ class ViewpointConfig:
                 raise UserError(f"agent.viewpoint.{key}={getattr(self, key)}: must be positive")
         if not 0 <= self.explore <= 1:
             raise UserError(f"agent.viewpoint.explore={self.explore}: a probability, in [0, 1]")
+        if self.explore > 0 and not self.sample_train:
+            raise UserError(f"agent.viewpoint.explore={self.explore} mixes into sampled choices: it needs "
+                            "agent.viewpoint.sample_train=true (collection takes π's most likely viewpoint otherwise)")
         if self.target_temperature < 0:
             raise UserError(f"agent.viewpoint.target_temperature={self.target_temperature}: must be >= 0 "
                             "(0: the paper's one-hot argmax)")

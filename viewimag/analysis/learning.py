@@ -93,14 +93,14 @@ def report(paths: list[str | Path], out: str | Path) -> tuple[Path, Path, Path]:
     """The per-seed table (markdown and json) and the figure of a set of runs, written to ``out``/."""
     runs = [load(p) for p in find_runs(paths)]
     random, borrowed = baselines(runs)
+    waiting = [f"{r['preset']}/{r['seed']}" for r in runs if not len(r["returns"])]
+    runs = [r for r in runs if len(r["returns"])]  # a run not yet tested needs no baseline yet
+    if not runs:
+        raise UserError(f"no test returns yet in {', '.join(map(str, paths))}")
     missing = sorted({r["preset"] for r in runs} - set(random))
     if missing:
         raise UserError(f"no random-policy baseline for {', '.join(missing)}: run viewimag eval --run RUN "
                         "--policy random --episodes 20 on one of its runs")
-    waiting = [f"{r['preset']}/{r['seed']}" for r in runs if not len(r["returns"])]
-    runs = [r for r in runs if len(r["returns"])]
-    if not runs:
-        raise UserError(f"no test returns yet in {', '.join(map(str, paths))}")
     rows = [summarise(r, random[r["preset"]]) for r in runs]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from viewimag.analysis import results as res
-from viewimag.analysis.claims import claims, write_claims
+from viewimag.analysis.claims import CAPTION, HEADER, cells, claims, write_claims
 from viewimag.analysis.views import pyplot
 from viewimag.run.logger import read_metrics
 
@@ -83,9 +83,7 @@ def build(sweep_dirs: list[str | Path], out: str | Path) -> Path:
     parts.append("<h2>Results</h2><table><tr><th>run</th><th>seeds</th><th>env steps</th>"
                  "<th>final test return ± 95%</th><th>best</th><th>success</th></tr>")
     for name, r in results["runs"].items():
-        parts.append(f"<tr><td>{html.escape(name)}</td><td>{r['seeds']}</td><td>{r['env_steps']:,}</td>"
-                     f"<td>{r['final_return']:.1f} ± {r['final_return_ci95']:.1f}</td><td>{r['best_return']:.1f}</td>"
-                     f"<td>{r['success_rate']:.0%}</td></tr>")
+        parts.append(f"<tr><td>{html.escape(name)}</td>" + "".join(f"<td>{c}</td>" for c in res.cells(r)) + "</tr>")
     parts.append("</table>")
     chose = {name: r["viewpoint"] for name, r in results["runs"].items() if "viewpoint" in r}
     if chose:
@@ -96,12 +94,9 @@ def build(sweep_dirs: list[str | Path], out: str | Path) -> Path:
         parts.append("</table>")
     if rows := claims(sweeps):
         write_claims(rows, out.parent / "claims")
-        parts.append("<h2>The paper's claims</h2><p>Ratio of test return (better / worse arm) with a 95% bootstrap "
-                     "interval over seeds.</p><table><tr><th>task</th><th>claim</th><th>paper</th><th>final</th>"
-                     "<th>verdict</th><th>AUC</th><th>verdict</th></tr>")
-        cell = "<td>{ratio:.2f} [{lo:.2f}, {hi:.2f}]</td><td>{verdict}</td>"
-        parts += [f"<tr><td>{r['task']}</td><td>{html.escape(r['claim'])}</td><td>{r['paper']}</td>"
-                  + "".join(cell.format(**r[k]) for k in ("final", "auc")) + "</tr>" for r in rows]
+        parts.append(f"<h2>The paper's claims</h2><p>{html.escape(CAPTION)}</p><table><tr>"
+                     + "".join(f"<th>{html.escape(h)}</th>" for h in HEADER) + "</tr>")
+        parts += ["<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in cells(r)) + "</tr>" for r in rows]
         parts.append("</table>")
     videos, saliency, stats = [], [], []
     for sweep in sweeps:

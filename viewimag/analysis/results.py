@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 from collections import Counter
 from pathlib import Path
@@ -58,17 +59,28 @@ def panels(sweep: dict) -> list[dict]:
             for name in PANELS.get(sweep["grid"], [])] or [sweep]
 
 
+def aligned(runs: list[tuple], upto: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The seeds whose curves reach ``upto`` (default: the furthest test step any seed reached), at the
+    test steps up to it that all of them share: (steps, returns (seeds, T), successes (seeds, T)). A seed
+    still running is left out, so that it does not pull the finished ones back to its own step."""
+    upto = max(r[0][-1] for r in runs) if upto is None else upto
+    kept = [r for r in runs if r[0][-1] >= upto]
+    steps = functools.reduce(np.intersect1d, [r[0][r[0] <= upto] for r in kept])
+    at = [np.isin(r[0], steps) for r in kept]
+    return (steps, np.stack([r[1][m] for r, m in zip(kept, at, strict=True)]),
+            np.stack([r[2][m] for r, m in zip(kept, at, strict=True)]))
+
+
 def mean_band(runs: list[tuple]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Mean test return over seeds at the test steps all seeds reached, and a 95% t-interval."""
+    """Mean test return over the seeds that reached the furthest test step (:func:`aligned`), and a 95%
+    t-interval (zero for one seed)."""
     from scipy import stats
 
-    length = min(len(r[0]) for r in runs)
-    steps = runs[0][0][:length]
-    values = np.stack([r[1][:length] for r in runs])
+    steps, values, _ = aligned(runs)
     mean = values.mean(0)
-    if len(runs) < 2:
+    if len(values) < 2:
         return steps, mean, np.zeros_like(mean)
-    half = stats.t.ppf(0.975, len(runs) - 1) * values.std(0, ddof=1) / np.sqrt(len(runs))
+    half = stats.t.ppf(0.975, len(values) - 1) * values.std(0, ddof=1) / np.sqrt(len(values))
     return steps, mean, half
 
 
@@ -87,7 +99,7 @@ def draw(sweeps: list[dict]):
             if not runs:
                 continue
             steps, mean, half = mean_band(runs)
-            ax.plot(steps, mean, color=colour[name], label=f"{name} ({len(runs)} seeds)")
+            ax.plot(steps, mean, color=colour[name], label=f"{name} ({seeds_text(runs)})")
             ax.fill_between(steps, mean - half, mean + half, color=colour[name], alpha=0.2)
             for seed_steps, returns, _ in runs:
                 ax.plot(seed_steps, returns, color=colour[name], lw=0.6, alpha=0.5)
@@ -117,26 +129,50 @@ def figure(sweeps: list[dict], out: str | Path) -> list[Path]:
 
 def arms(sweeps: list[dict]) -> dict[str, tuple[dict, str]]:
     """{label: (sweep, preset)}: one arm per preset and sweep; a preset in several sweeps (e.g. with
-    another synthesizer) is labelled with its grid."""
-    counts = Counter(name for sweep in sweeps for name in sweep["curves"])
-    return {name if counts[name] == 1 else f"{name} [{sweep['grid']}]": (sweep, name)
-            for sweep in sweeps for name in sweep["curves"]}
+    another synthesizer) is labelled with its grid, or with its directory where two sweeps share the grid."""
+    names = Counter(name for sweep in sweeps for name in sweep["curves"])
+    grids = Counter((name, sweep["grid"]) for sweep in sweeps for name in sweep["curves"])
+
+    def label(sweep: dict, name: str) -> str:
+        if names[name] == 1:
+            return name
+        return f"{name} [{sweep['grid'] if grids[name, sweep['grid']] == 1 else sweep['dir']}]"
+
+    return {label(sweep, name): (sweep, name) for sweep in sweeps for name in sweep["curves"]}
+
+
+def seeds_text(runs: list[tuple]) -> str:
+    """'3 seeds', or '1 seed, 2 running' where seeds have not reached the furthest test step yet."""
+    n = len(aligned(runs)[1])
+    running = f", {len(runs) - n} running" if len(runs) > n else ""
+    return f"{n} seed{'s' if n > 1 else ''}{running}"
 
 
 def table(sweeps: list[dict]) -> dict:
-    """Per arm: the final test return (mean and 95% t-interval over seeds, at the last test step all
-    seeds reached), the best of the mean curve, and the success rate; the paper's ratios are claims.py's."""
+    """Per arm: the final test return (mean and 95% t-interval over the seeds that reached the furthest
+    test step; no interval for one seed), the best of the mean curve, and the success rate; the paper's
+    ratios are claims.py's."""
     rows = {}
     for key, (sweep, name) in arms(sweeps).items():
         runs = sweep["curves"][name]
         steps, mean, half = mean_band(runs)
-        rows[key] = {"seeds": len(runs), "final_return": float(mean[-1]), "final_return_ci95": float(half[-1]),
+        successes = aligned(runs)[2]
+        rows[key] = {"seeds": len(successes), "running": len(runs) - len(successes), "final_return": float(mean[-1]),
+                     "final_return_ci95": float(half[-1]) if len(successes) > 1 else None,
                      "best_return": float(mean.max()), "env_steps": int(steps[-1]),
-                     "success_rate": float(np.mean([r[2][len(steps) - 1] for r in runs]))}
+                     "success_rate": float(successes[:, -1].mean())}
         if seen := sweep["choices"].get(name):  # steps of all seeds' test episodes pooled
             n = sum(c["steps"] for c in seen)
             rows[key]["viewpoint"] = {k: sum(c[k] * c["steps"] for c in seen) / n for k in CHOICE_COLUMNS}
     return {"runs": rows}
+
+
+def cells(r: dict) -> list[str]:
+    """A table row of :func:`table` as text: seeds, env steps, final return ± interval, best, success."""
+    seeds = f"{r['seeds']} (+{r['running']} running)" if r["running"] else str(r["seeds"])
+    ci = "n/a (one seed)" if r["final_return_ci95"] is None else f"{r['final_return_ci95']:.1f}"
+    return [seeds, f"{r['env_steps']:,}", f"{r['final_return']:.1f} ± {ci}", f"{r['best_return']:.1f}",
+            f"{r['success_rate']:.0%}"]
 
 
 def write_table(results: dict, out: str | Path) -> tuple[Path, Path]:
@@ -144,8 +180,7 @@ def write_table(results: dict, out: str | Path) -> tuple[Path, Path]:
     lines = ["| run | seeds | env steps | final test return ± 95% t-interval | best (mean curve) | success |",
              "|---|---|---|---|---|---|"]
     for name, r in results["runs"].items():
-        lines.append(f"| {name} | {r['seeds']} | {r['env_steps']:,} | {r['final_return']:.1f} ± "
-                     f"{r['final_return_ci95']:.1f} | {r['best_return']:.1f} | {r['success_rate']:.0%} |")
+        lines.append(f"| {name} | " + " | ".join(cells(r)) + " |")
     chose = {name: r["viewpoint"] for name, r in results["runs"].items() if "viewpoint" in r}
     if chose:
         lines += ["", "Fraction of greedy test steps in which the target is visible (viewimag visibility --run):", "",

@@ -402,8 +402,10 @@ def lock_run(directory: Path) -> IO[str]:
         fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
         f.seek(0)
+        holder = f.read().strip() or "?"
+        f.close()
         raise UserError(f"{directory}: another viewimag train is running in this directory "
-                        f"(pid {f.read().strip() or '?'}); wait for it or choose another --run") from None
+                        f"(pid {holder}); wait for it or choose another --run") from None
     f.truncate(0)
     f.write(str(os.getpid()))
     f.flush()
@@ -419,6 +421,15 @@ class Run:
         check_resumable(self.dir, cfg)
         self.dir.mkdir(parents=True, exist_ok=True)
         self.lock = lock_run(self.dir)
+        try:
+            self._open(log)
+        except BaseException:
+            self.lock.close()  # a run that failed to open holds no lock
+            raise
+
+    def _open(self, log) -> None:
+        """Load the checkpoint (if any), build env, agent and replay, and restore them."""
+        cfg = self.cfg
         self.ckpt = self.dir / "checkpoint.pt"
         state = load_checkpoint(self.ckpt, ("viewimag-dreamer",)) if self.ckpt.exists() else None
 
@@ -600,6 +611,7 @@ class Run:
     def close(self) -> None:
         self.logger.close()
         self.env.close()
+        self.lock.close()
 
 
 def train(run_dir: str | Path, cfg: TrainConfig, log=print) -> Path:
