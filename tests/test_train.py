@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 import torch
 
@@ -63,6 +64,12 @@ def test_run_trains_tests_and_writes_its_artifacts(straight_run):
     assert "behavior/actor_loss" not in trained[0] and "behavior/actor_loss" in trained[1]
     state = torch.load(run / "checkpoint.pt", weights_only=False)
     assert state["counters"]["env_steps"] == STEPS and state["counters"]["updates"] == 14
+    # the replay's memory beside the process's: the bytes of the episodes' arrays as the files hold them
+    logged = [m for m in (json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines())
+              if "system/replay_mb" in m]
+    on_disk = sum(a.nbytes for f in sorted((run / "episodes").glob("episode-*.npz")) for a in np.load(f).values())
+    assert logged[-1]["system/replay_mb"] == pytest.approx(on_disk / 2 ** 20)
+    assert 0 < logged[0]["system/replay_mb"] < logged[-1]["system/replay_mb"] < logged[-1]["system/rss_mb"]
 
 
 def kill_then_resume(args, run, reference=None):

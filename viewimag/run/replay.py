@@ -34,6 +34,11 @@ class EpisodeReplay:
     def steps(self) -> int:
         return sum(len(e["reward"]) for e in self.episodes)
 
+    @property
+    def megabytes(self) -> float:
+        """What the episodes held in memory take (their arrays' bytes, pools included)."""
+        return sum(a.nbytes for e in self.episodes for a in e.values()) / 2 ** 20
+
     def add(self, episode: dict[str, np.ndarray]) -> str:
         lengths = {k: len(v) for k, v in episode.items() if not k.startswith(POOL)}
         if len(set(lengths.values())) != 1:

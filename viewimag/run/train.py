@@ -520,6 +520,10 @@ class Run:
             metrics["time/value_s"] = time.perf_counter() - t0
         return metrics
 
+    def memory(self) -> dict[str, float]:
+        """The process's resident memory and the replay's share of it: the rest should stay flat."""
+        return {"system/rss_mb": rss_mb(), "system/replay_mb": self.replay.megabytes}
+
     def train_phase(self, updates: int, behavior: bool = True) -> None:
         sums: dict[str, float] = defaultdict(float)
         counts: dict[str, int] = defaultdict(int)  # value learning reports only on updates with pool states
@@ -527,14 +531,14 @@ class Run:
             if not behavior and i % 100 == 0:  # progress, and memory every 100 updates of the long warm-up
                 self.log(f"[train] world-model warm-up: update {i:,}/{updates:,}")
                 self.logger.scalars(self.counters.env_steps, {"train/updates": self.counters.updates + i,
-                                                              "system/rss_mb": rss_mb()})
+                                                              **self.memory()})
             for k, v in self.update(drawn, behavior).items():
                 sums[k] += v
                 counts[k] += 1
         self.counters.updates += updates
         means = {k: v / counts[k] for k, v in sums.items()}
         self.logger.scalars(self.counters.env_steps, means | {"train/updates": self.counters.updates,
-                                                              "system/rss_mb": rss_mb()})
+                                                              **self.memory()})
         if means.get("behavior/value_max", 0.0) > means.get("behavior/value_bound", math.inf):
             self.log(f"[train] warning: the critic's largest value {means['behavior/value_max']:.1f} exceeds "
                      f"{means['behavior/value_bound']:.1f}, the most the imagined rewards allow (max r / (1 - γ)): "
