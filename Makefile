@@ -69,11 +69,11 @@ fig1-door-cpu: setup
 	scripts/keep-results.sh results/fig1-door-cpu $(FIG1)
 
 # Figure 1 on Lift at the learn-cpu budget, pixels only (docs/experiments.md): five arms of grids/fig1-lift-cpu.yaml,
-# three seeds each, seed 0 of every arm first (30,000 steps a run; 75-100 min a single-view run on one core, more
-# with an imagined view; two at a time), every run resuming or skipped when done; then the random policy's return,
-# the chosen viewpoints' visibility, the per-seed learning table, Figure 1, the results and claims tables, the saliency
-# of vi-learn-22 beside single-front and the HTML report, and
-# every run's small files under results/fig1-lift-cpu/. Imagines with the NeRF of models/nerf-lift (make nerf-lift).
+# three seeds each, seed 0 of every arm first (30,000 steps a run, two at a time; the wall times of each run:
+# results/fig1-lift-cpu/README.md), every run resuming or skipped when done; then the random policy's return, the
+# chosen viewpoints' visibility, the per-seed learning table, Figure 1, the results and claims tables, the saliency
+# of vi-learn-22 beside single-front and the HTML report, and every run's small files under results/fig1-lift-cpu/.
+# Imagines with the NeRF of models/nerf-lift (make nerf-lift).
 FIG1_LIFT := runs/fig1-lift-cpu
 FIG1_LIFT_OUT := results/fig1-lift-cpu
 fig1-lift-cpu: setup models/nerf-lift/nerf.pt
