@@ -207,7 +207,8 @@ def test_a_run_resumes_when_its_config_lacks_keys_added_since_at_their_defaults(
         check_resumable(tmp_path, cfg)
 
 
-def test_training_warns_when_the_critic_exceeds_the_imagined_reward_bound():
+def test_training_warns_when_the_critic_exceeds_the_imagined_reward_bound(tmp_path):
+    from viewimag.run.replay import EpisodeReplay
     from viewimag.run.train import Counters, Run
 
     class Logger:
@@ -217,6 +218,7 @@ def test_training_warns_when_the_critic_exceeds_the_imagined_reward_bound():
     lines = []
     run = Run.__new__(Run)  # the training phase alone, with updates that report given metrics
     run.counters, run.logger, run.log = Counters(), Logger(), lines.append
+    run.replay = EpisodeReplay(tmp_path)
     run.batches = lambda updates: [None] * updates
     for value_max, warned in ((50.0, False), (120.0, True)):
         lines.clear()
