@@ -60,6 +60,11 @@ def final_and_auc(steps: np.ndarray, returns: np.ndarray) -> tuple[np.ndarray, n
     return finals, auc
 
 
+def mean_ratio(better: np.ndarray, worse: np.ndarray) -> float:
+    """mean(better) / mean(worse); NaN where the worse arm's mean is 0."""
+    return float(better.mean() / worse.mean()) if worse.mean() else math.nan
+
+
 def fieller_ratio(better: np.ndarray, worse: np.ndarray, level: float = 0.95) -> tuple[float, float, float]:
     """mean(better) / mean(worse) and Fieller's interval: the ratios θ that a t-test of
     mean(better) - θ mean(worse) = 0 does not reject, with min(seeds) - 1 degrees of freedom (conservative
@@ -69,7 +74,7 @@ def fieller_ratio(better: np.ndarray, worse: np.ndarray, level: float = 0.95) ->
     mb, mw = better.mean(), worse.mean()
     vb, vw = better.var(ddof=1) / len(better), worse.var(ddof=1) / len(worse)
     t2 = stats.t.ppf(0.5 + level / 2, min(len(better), len(worse)) - 1) ** 2
-    ratio = float(mb / mw) if mw else math.nan
+    ratio = mean_ratio(better, worse)
     a = mw ** 2 - t2 * vw  # the quadratic (mb - θ mw)^2 - t2 (vb + θ^2 vw) <= 0 in θ
     if a <= 0:
         return ratio, -math.inf, math.inf
@@ -83,7 +88,7 @@ def bootstrap_ratio(better: np.ndarray, worse: np.ndarray, rng: np.random.Genera
     replacement on their own; unbounded where some resample divides by a mean of 0."""
     b = better[rng.integers(0, len(better), (resamples, len(better)))].mean(1)
     w = worse[rng.integers(0, len(worse), (resamples, len(worse)))].mean(1)
-    ratio = float(better.mean() / worse.mean()) if worse.mean() else math.nan
+    ratio = mean_ratio(better, worse)
     if (w == 0).any():
         return ratio, -math.inf, math.inf
     lo, hi = np.percentile(b / w, [2.5, 97.5])
@@ -148,7 +153,7 @@ def claims(sweeps: list[dict], seed: int = 0) -> list[dict]:
             (fb, ab), (fw, aw) = final_and_auc(steps, rb), final_and_auc(steps, rw)
             for key, b, w in (("final", fb, fw), ("auc", ab, aw)):
                 if min(len(b), len(w)) < 2:  # one seed gives no interval over seeds
-                    ratio = float(b.mean() / w.mean()) if w.mean() else math.nan
+                    ratio = mean_ratio(b, w)
                     row[key] = {"ratio": ratio, "lo": None, "hi": None, "boot_lo": None, "boot_hi": None,
                                 "verdict": "not resolved (one seed)"}
                     continue
