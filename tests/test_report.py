@@ -36,3 +36,23 @@ def test_report_renders_every_figure_in_headless_chromium(tmp_path):
     assert loaded.group(1) == loaded.group(2) == "3"  # Figure 1, the test video, the viewpoint statistics
     assert "door-vi-learn-3-cpu" in dom and "Viewpoint statistics" in dom
     assert "<td>door-vi-learn-3-cpu</td><td>70%</td><td>90%</td><td>30%</td><td>50%</td>" in dom  # the choices
+
+
+def test_choice_phases_average_each_phase_of_training_episodes_and_skip_the_prefill():
+    from viewimag.analysis.viewpoints import choice_phases, choices_figure
+
+    def episode(step, frac, prefill=False):
+        return {"step": step, "train/prefill": float(prefill),
+                **{f"viewpoint/chosen/v{i}": x for i, x in enumerate(frac)}}
+
+    metrics = [episode(100, [1 / 3] * 3, prefill=True), episode(200, [1 / 3] * 3, prefill=True),
+               episode(300, [1.0, 0.0, 0.0]), episode(400, [0.5, 0.5, 0.0]), {"step": 400, "test/return": 1.0},
+               episode(500, [0.0, 0.2, 0.8]), episode(600, [0.0, 0.0, 1.0]), episode(700, [0.0, 0.4, 0.6])]
+    names, spans, shares = choice_phases(metrics, phases=2)
+    assert names == ["v0", "v1", "v2"]
+    assert spans == [(300, 500), (600, 700)]  # five training episodes: groups of three and two
+    np.testing.assert_allclose(shares, [[0.5, 0.7 / 3, 0.8 / 3], [0.0, 0.2, 0.8]])
+    np.testing.assert_allclose(shares.sum(1), 1.0)
+    assert choices_figure(metrics) is not None
+    assert choice_phases(metrics[:2])[:2] == ([], [])
+    assert choices_figure(metrics[:2]) is None  # prefill only: nothing chosen by the agent yet

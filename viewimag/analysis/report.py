@@ -9,10 +9,9 @@ import html
 import io
 from pathlib import Path
 
-import numpy as np
-
 from viewimag.analysis import results as res
 from viewimag.analysis.claims import CAPTION, HEADER, cells, claims, write_claims
+from viewimag.analysis.viewpoints import choices_figure
 from viewimag.analysis.views import pyplot
 from viewimag.run.logger import read_metrics
 
@@ -44,31 +43,9 @@ def _img(uri: str, caption: str) -> str:
 
 
 def viewpoint_stats_figure(run: Path) -> str | None:
-    """How often each candidate was chosen (train episodes), and the policy's entropy over training."""
-    metrics = read_metrics(run / "metrics.jsonl")
-    chosen = [m for m in metrics if any(k.startswith("viewpoint/chosen/") for k in m)]
-    if not chosen:
-        return None
-    names = [k.removeprefix("viewpoint/chosen/") for k in chosen[0] if k.startswith("viewpoint/chosen/")]
-    frac = np.mean([[m[f"viewpoint/chosen/{n}"] for n in names] for m in chosen], 0)
-    ent = [(m["step"], m["viewpoint/policy_entropy"]) for m in metrics if "viewpoint/policy_entropy" in m]
-    plt = pyplot()  # the entropy panel only where a viewpoint policy learns (not vi-random)
-    fig, axes = plt.subplots(1, 2 if ent else 1, figsize=(9 if ent else 4.5, 2.8), squeeze=False)
-    a = axes[0, 0]
-    a.bar(range(len(names)), frac)
-    a.set_xticks(range(len(names)), names, rotation=90, fontsize=6)
-    a.set_ylabel("fraction of steps")
-    a.set_title("viewpoints chosen while training", fontsize=9)
-    if ent:
-        b = axes[0, 1]
-        s, e = np.array(ent).T
-        b.plot(s, e)
-        b.axhline(np.log(len(names)), color="gray", ls="--", label="uniform")
-        b.legend(fontsize=7)
-        b.set_xlabel("environment steps")
-        b.set_title("viewpoint policy entropy (value-learning states)", fontsize=9)
-    fig.tight_layout()
-    return _figure_uri(fig)
+    """π's choices over the run (train episodes) and, where it learns, its entropy and agreement with the critic."""
+    fig = choices_figure(read_metrics(run / "metrics.jsonl"))
+    return None if fig is None else _figure_uri(fig)
 
 
 def build(sweep_dirs: list[str | Path], out: str | Path) -> Path:
