@@ -41,11 +41,11 @@ $(DEMO)/vi/returns.png: $(DEMO)/nerf/nerf.pt
 		steps=2000 prefill=1000 model_warmup=100 env.horizon=100 train_every=500 train_steps=25 agent.compile=false \
 		test_every=1000 test_episodes=1
 
-# The CPU-scale protocol on LiftOccluded, at the learn-cpu budget (30,000 steps a run; about 70 min per
-# single-view run on one core, more with the NeRF), every step resuming or skipped when
-# done): the visibility table, the oracle grid and a random policy's return, a NeRF trained on mixed
-# LiftOccluded data with its held-out evaluation and pictures, vi-learn-22 with that NeRF, then
-# Figure 1, the table and every run's metrics and config under results/cpu-occluded/.
+# The CPU-scale protocol on LiftOccluded, at the learn-cpu budget (30,000 steps a run; what a run costs:
+# docs/experiments.md), every step resuming or skipped when done): the visibility table, the oracle grid
+# and a random policy's return, a NeRF trained on mixed LiftOccluded data with its held-out evaluation
+# and pictures, vi-learn-22 with that NeRF, then Figure 1, the table and every run's metrics and config
+# under results/cpu-occluded/.
 OCC_ENV := --task LiftOccluded --controller OSC_POSITION --hand-box true --horizon 200 --views front,22 --policy mixed
 OCC := results/cpu-occluded
 cpu-occluded: setup $(OCC)/visibility.json
@@ -121,7 +121,7 @@ results/nerf-lift/eval.json: | models/nerf-lift/nerf.pt data/lift_eval.h5
 results/nerf-lift/fig2_left.png: | models/nerf-lift/nerf.pt data/lift_eval.h5
 	$(VENV)/viewimag nerf-figure --checkpoint models/nerf-lift/nerf.pt --data data/lift_eval.h5 --out $@
 
-# The view-synthesis protocol on Door (about 35 min of collection and 1-2 h of training on two cores; every step
+# The view-synthesis protocol on Door (its cost: docs/view-synthesis-experiments.md; every step
 # resumes or is skipped when done): 80 random-policy episodes recorded every 5th step, the cpu-preset NeRF,
 # its held-out evaluation from the front view, Figure 2 (left) and the renderer benchmark, under $(NERF)/.
 DOOR_ENV := --task Door --views front,22
@@ -186,7 +186,7 @@ bench: setup
 	$(VENV)/viewimag bench agent
 
 # The single-view agents at the CPU budget (docs/agent.md): 3 seeds of Lift and Door single-front, 30,000
-# steps each (about 70 min a run on one core here, two at a time), their random baselines, the per-seed
+# steps each (what a run costs: docs/experiments.md), their random baselines, the per-seed
 # table and figure, and every run's small files under results/learn-cpu/.
 LEARN := runs/learn-cpu
 learn-cpu: setup
