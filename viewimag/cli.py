@@ -293,7 +293,8 @@ def _plot_nerf_runs(args: argparse.Namespace) -> None:
     """train-nerf runs (with --eval-data) compared: their held-out curves in one figure, and a table."""
     from pathlib import Path
 
-    from viewimag.analysis.curves import heldout_curve, heldout_rows, heldout_table
+    from viewimag.analysis.nerf_eval import heldout_table
+    from viewimag.run.figures import heldout_curve, heldout_rows
     from viewimag.run.logger import read_metrics
 
     runs = {}

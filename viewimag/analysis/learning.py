@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from viewimag.analysis.views import pyplot, save
 from viewimag.errors import UserError
+from viewimag.plotting import pyplot, save
 from viewimag.run.logger import read_metrics
 
 

@@ -17,6 +17,7 @@ import torch
 
 from viewimag.envs.dataset import MultiViewDataset
 from viewimag.errors import UserError
+from viewimag.run.figures import heldout_rows
 from viewimag.synthesis.base import Scene, Synthesizer
 from viewimag.synthesis.metrics import moving_mask, psnr, ssim
 
@@ -99,3 +100,20 @@ def write(results: dict, out: str | Path) -> Path:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=2))
     return out
+
+
+def heldout_table(runs: dict[str, list[dict]]) -> str:
+    """NeRF runs side by side: each run's last held-out scores, and its mean gain against the first run's
+    at the iterations both scored (an A/B at a glance: how far ahead, and at how many of the points)."""
+    rows = {label: heldout_rows(m) for label, m in runs.items()}
+    base = next(iter(rows))
+    width = max(len(label) for label in rows)
+    lines = [f"{'run':<{width}} {'iteration':>9} {'mean gain':>9} {'weakest':>8} | vs {base}", "-" * (width + 40)]
+    for label, r in rows.items():
+        last = max(r)
+        common = sorted(set(r) & set(rows[base]))
+        diffs = [r[i][0] - rows[base][i][0] for i in common]
+        versus = (f"{np.mean(diffs):+.2f} dB over {len(common)} points, ahead at {sum(d > 0 for d in diffs)}"
+                  if label != base and common else "")
+        lines.append(f"{label:<{width}} {last:>9} {r[last][0]:>+9.2f} {r[last][1]:>+8.2f} | {versus}")
+    return "\n".join(lines)

@@ -12,7 +12,7 @@ from pathlib import Path
 from viewimag.analysis import results as res
 from viewimag.analysis.claims import CAPTION, HEADER, cells, claims, write_claims
 from viewimag.analysis.viewpoints import choices_figure
-from viewimag.analysis.views import pyplot
+from viewimag.plotting import pyplot
 from viewimag.run.logger import read_metrics
 
 # Each image reports whether it loaded; the page's <body> says how many did (checked by the tests

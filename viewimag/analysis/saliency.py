@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from viewimag.analysis.views import pyplot, save
+from viewimag.plotting import pyplot, save
 
 
 class ActorOutput(torch.nn.Module):

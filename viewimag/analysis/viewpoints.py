@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from viewimag.analysis.views import pyplot, save
+from viewimag.plotting import pyplot, save
 
 
 def viewpoint_figure(rows: list[dict], names: list[str], out: str | Path, title: str = "") -> Path:

@@ -7,23 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-
-def pyplot():
-    """matplotlib's pyplot on the file-only Agg backend (no display needed)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def save(fig, out: str | Path) -> Path:
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=100)
-    pyplot().close(fig)
-    return out
+from viewimag.plotting import pyplot, save
 
 
 def views_figure(images: np.ndarray, names: list[str], out: str | Path, title: str = "") -> Path:
@@ -68,20 +52,6 @@ def true_vs_imagined_figure(rows: list[tuple[str, np.ndarray, np.ndarray]], name
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     return save(fig, out)
-
-
-def label_frames(frames: np.ndarray, labels: list[str], scale: int = 2) -> np.ndarray:
-    """Frames (T, H, W, 3) uint8 enlarged ``scale`` times with a caption strip under each."""
-    from PIL import Image, ImageDraw
-
-    out = []
-    for frame, label in zip(frames, labels, strict=True):
-        img = Image.fromarray(frame).resize((frame.shape[1] * scale, frame.shape[0] * scale), Image.NEAREST)
-        canvas = Image.new("RGB", (img.width, img.height + 14), "white")
-        canvas.paste(img, (0, 0))
-        ImageDraw.Draw(canvas).text((3, img.height + 1), label, fill="black")
-        out.append(np.asarray(canvas))
-    return np.stack(out)
 
 
 def imagined_rows(synth, data, real: int, picks: list[int],

@@ -28,14 +28,13 @@ import torch
 import yaml
 
 from viewimag.agent.dreamer import AgentConfig, Dreamer
-from viewimag.analysis.curves import filmstrip, return_curve
-from viewimag.analysis.views import label_frames
 from viewimag.config import apply_overrides, check_unchanged, from_dict
 from viewimag.device import cuda_rng_states, restore_cuda_rng, to_floats
 from viewimag.envs.policies import POLICIES, expert_class, make_policy
 from viewimag.envs.tasks import EnvConfig, ViewEnv, resolve_views
 from viewimag.errors import UserError
 from viewimag.run.collect import episode_seed
+from viewimag.run.figures import filmstrip, label_frames, return_curve
 from viewimag.run.grids import CPU_GRID_BUDGET
 from viewimag.run.imagine import Imaginer
 from viewimag.run.logger import RunLogger, record_start

@@ -28,13 +28,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from viewimag.analysis.curves import heldout_curve
 from viewimag.config import check_unchanged
 from viewimag.device import autocast, resolve_device, resolve_precision
 from viewimag.envs.cameras import rays_through
 from viewimag.envs.dataset import MultiViewDataset
 from viewimag.envs.tasks import ROOM, task_spec
 from viewimag.errors import UserError
+from viewimag.run.figures import heldout_curve
 from viewimag.run.logger import RunLogger, read_metrics, record_start
 from viewimag.synthesis.metrics import moving_gain, moving_mask, psnr
 from viewimag.synthesis.nerf import NerfCheckpoint, NerfConfig, ViewNeRF, full_image_rays, load_model, to_uint8

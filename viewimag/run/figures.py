@@ -1,4 +1,5 @@
-"""Learning curves of runs, from their ``metrics.jsonl``."""
+"""The figures a run draws of itself as it trains: its return curve, the world model's open-loop
+filmstrip, captioned episode frames, and a NeRF run's held-out curve."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from viewimag.analysis.views import pyplot, save
+from viewimag.plotting import pyplot, save
 
 
 def return_curve(metrics: list[dict], out: str | Path, title: str = "", prefill_policy: str = "random",
@@ -68,23 +69,6 @@ def heldout_rows(metrics: list[dict]) -> dict[int, tuple[float, float]]:
             if "heldout_gain_mean" in m}
 
 
-def heldout_table(runs: dict[str, list[dict]]) -> str:
-    """NeRF runs side by side: each run's last held-out scores, and its mean gain against the first run's
-    at the iterations both scored (an A/B at a glance: how far ahead, and at how many of the points)."""
-    rows = {label: heldout_rows(m) for label, m in runs.items()}
-    base = next(iter(rows))
-    width = max(len(label) for label in rows)
-    lines = [f"{'run':<{width}} {'iteration':>9} {'mean gain':>9} {'weakest':>8} | vs {base}", "-" * (width + 40)]
-    for label, r in rows.items():
-        last = max(r)
-        common = sorted(set(r) & set(rows[base]))
-        diffs = [r[i][0] - rows[base][i][0] for i in common]
-        versus = (f"{np.mean(diffs):+.2f} dB over {len(common)} points, ahead at {sum(d > 0 for d in diffs)}"
-                  if label != base and common else "")
-        lines.append(f"{label:<{width}} {last:>9} {r[last][0]:>+9.2f} {r[last][1]:>+8.2f} | {versus}")
-    return "\n".join(lines)
-
-
 def filmstrip(true: np.ndarray, pred: np.ndarray, stride: int = 3) -> np.ndarray:
     """Rows of true, predicted and |error| frames for sequences (B, T, V, H, W, 3) uint8; the views
     of a step are stacked vertically. One (H', W', 3) uint8 picture."""
@@ -95,3 +79,15 @@ def filmstrip(true: np.ndarray, pred: np.ndarray, stride: int = 3) -> np.ndarray
         for x in (t, p, err):  # (T, V, H, W, 3) -> (V*H, T*W, 3)
             rows.append(np.concatenate(np.concatenate(list(x), 2), 0))
     return np.concatenate(rows, 0)
+def label_frames(frames: np.ndarray, labels: list[str], scale: int = 2) -> np.ndarray:
+    """Frames (T, H, W, 3) uint8 enlarged ``scale`` times with a caption strip under each."""
+    from PIL import Image, ImageDraw
+
+    out = []
+    for frame, label in zip(frames, labels, strict=True):
+        img = Image.fromarray(frame).resize((frame.shape[1] * scale, frame.shape[0] * scale), Image.NEAREST)
+        canvas = Image.new("RGB", (img.width, img.height + 14), "white")
+        canvas.paste(img, (0, 0))
+        ImageDraw.Draw(canvas).text((3, img.height + 1), label, fill="black")
+        out.append(np.asarray(canvas))
+    return np.stack(out)
