@@ -70,9 +70,11 @@ fig1-door-cpu: setup
 
 # Figure 1 on Lift at the learn-cpu budget, pixels only (docs/experiments.md): five arms of grids/fig1-lift-cpu.yaml,
 # three seeds each, seed 0 of every arm first (30,000 steps a run, two at a time; the wall times of each run:
-# results/fig1-lift-cpu/README.md), every run resuming or skipped when done; then the random policy's return, the
+# docs/experiments.md), every run resuming or skipped when done; then the random policy's return, the
 # chosen viewpoints' visibility, the per-seed learning table, Figure 1, the results and claims tables, the saliency
-# of vi-learn-22 beside single-front and the HTML report, and every run's small files under results/fig1-lift-cpu/.
+# of vi-learn-22 beside single-front (beside the shipped single-front agent where seed 0 has no checkpoint, as
+# after restoring finished runs from results/) and the HTML report, and every run's small files under
+# results/fig1-lift-cpu/.
 # Imagines with the NeRF of models/nerf-lift (make nerf-lift).
 FIG1_LIFT := runs/fig1-lift-cpu
 FIG1_LIFT_OUT := results/fig1-lift-cpu
@@ -84,7 +86,8 @@ fig1-lift-cpu: setup models/nerf-lift/nerf.pt
 	  test -e $$run/choice_visibility.json || $(VENV)/viewimag visibility --run $$run --episodes 4 || exit 1; done
 	$(VENV)/viewimag learning --runs $(FIG1_LIFT) --out $(FIG1_LIFT_OUT)
 	$(VENV)/viewimag plot --runs $(FIG1_LIFT) --out $(FIG1_LIFT_OUT)/figure1
-	$(VENV)/viewimag saliency --run $(FIG1_LIFT)/lift-vi-learn-22-cpu/seed0 --baseline $(FIG1_LIFT)/lift-single-front-cpu/seed0
+	base=$(FIG1_LIFT)/lift-single-front-cpu/seed0; test -e $$base/checkpoint.pt || base=$(DEMO_MODEL); \
+	  $(VENV)/viewimag saliency --run $(FIG1_LIFT)/lift-vi-learn-22-cpu/seed0 --baseline $$base
 	cp $(FIG1_LIFT)/lift-vi-learn-22-cpu/seed0/saliency.png $(FIG1_LIFT_OUT)/saliency_vi-learn-22_vs_single-front_seed0.png
 	$(VENV)/viewimag report --runs $(FIG1_LIFT) --out $(FIG1_LIFT_OUT)/report.html
 	scripts/keep-results.sh $(FIG1_LIFT_OUT) $(FIG1_LIFT)
