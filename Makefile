@@ -42,7 +42,7 @@ $(DEMO)/vi/returns.png: $(DEMO)/nerf/nerf.pt
 		test_every=1000 test_episodes=1
 
 # The CPU-scale protocol on LiftOccluded, at the learn-cpu budget (30,000 steps a run; what a run costs:
-# docs/experiments.md), every step resuming or skipped when done): the visibility table, the oracle grid
+# docs/experiments.md, "What a run costs"), every step resuming or skipped when done): the visibility table, the oracle grid
 # and a random policy's return, a NeRF trained on mixed LiftOccluded data with its held-out evaluation
 # and pictures, vi-learn-22 with that NeRF, then Figure 1, the table and every run's metrics and config
 # under results/cpu-occluded/.
@@ -72,9 +72,9 @@ fig1-door-cpu: setup
 # three seeds each, seed 0 of every arm first (30,000 steps a run, two at a time; the wall times of each run:
 # docs/experiments.md), every run resuming or skipped when done; then the random policy's return, the
 # chosen viewpoints' visibility, the per-seed learning table, Figure 1, the results and claims tables, the saliency
-# of vi-learn-22 beside single-front (beside the shipped single-front agent where seed 0 has no checkpoint, as
-# after restoring finished runs from results/) and the HTML report, and every run's small files under
-# results/fig1-lift-cpu/.
+# of vi-learn-22 seed 0 beside single-front (beside the shipped single-front agent where seed 0 has no
+# checkpoint, as after restoring finished runs from results/; the file names the baseline), π's choices over
+# training, the HTML report, and every run's small files under results/fig1-lift-cpu/.
 # Imagines with the NeRF of models/nerf-lift (make nerf-lift).
 FIG1_LIFT := runs/fig1-lift-cpu
 FIG1_LIFT_OUT := results/fig1-lift-cpu
@@ -86,9 +86,13 @@ fig1-lift-cpu: setup models/nerf-lift/nerf.pt
 	  test -e $$run/choice_visibility.json || $(VENV)/viewimag visibility --run $$run --episodes 4 || exit 1; done
 	$(VENV)/viewimag learning --runs $(FIG1_LIFT) --out $(FIG1_LIFT_OUT)
 	$(VENV)/viewimag plot --runs $(FIG1_LIFT) --out $(FIG1_LIFT_OUT)/figure1
-	base=$(FIG1_LIFT)/lift-single-front-cpu/seed0; test -e $$base/checkpoint.pt || base=$(DEMO_MODEL); \
-	  $(VENV)/viewimag saliency --run $(FIG1_LIFT)/lift-vi-learn-22-cpu/seed0 --baseline $$base
-	cp $(FIG1_LIFT)/lift-vi-learn-22-cpu/seed0/saliency.png $(FIG1_LIFT_OUT)/saliency_vi-learn-22_vs_single-front_seed0.png
+	vi=$(FIG1_LIFT)/lift-vi-learn-22-cpu/seed0; base=$(FIG1_LIFT)/lift-single-front-cpu/seed0; \
+	  test -e $$base/checkpoint.pt || base=$(DEMO_MODEL); \
+	  if test -e $$vi/checkpoint.pt; then $(VENV)/viewimag saliency --run $$vi --baseline $$base && \
+	    cp $$vi/saliency.png $(FIG1_LIFT_OUT)/saliency_vi-learn-22_seed0_vs_$$(basename $$(dirname $$base))-$$(basename $$base).png; \
+	  else echo "saliency: $$vi has no checkpoint (restored from results/): the figure in results/ stays"; fi
+	$(VENV)/viewimag viewpoints --run $(FIG1_LIFT)/lift-vi-learn-22-cpu/seed0 --choices \
+	  --out $(FIG1_LIFT_OUT)/choices_vi-learn-22_seed0.png
 	$(VENV)/viewimag report --runs $(FIG1_LIFT) --out $(FIG1_LIFT_OUT)/report.html
 	scripts/keep-results.sh $(FIG1_LIFT_OUT) $(FIG1_LIFT)
 
@@ -189,7 +193,7 @@ bench: setup
 	$(VENV)/viewimag bench agent
 
 # The single-view agents at the CPU budget (docs/agent.md): 3 seeds of Lift and Door single-front, 30,000
-# steps each (what a run costs: docs/experiments.md), their random baselines, the per-seed
+# steps each (what a run costs: docs/experiments.md, "What a run costs"), their random baselines, the per-seed
 # table and figure, and every run's small files under results/learn-cpu/.
 LEARN := runs/learn-cpu
 learn-cpu: setup

@@ -99,3 +99,20 @@ def test_each_benchmark_takes_its_own_options():
     assert r.returncode == 2 and "--checkpoint" in r.stderr
     r = viewimag("bench", "expert", "--task", "Door", "actions=yaw")  # environment overrides are checked
     assert r.returncode == 2 and "env.actions=yaw: valid: all, position_yaw" in r.stderr, r.stderr
+
+
+def test_viewpoints_choices_draws_from_the_metrics_alone_and_refuses_a_run_without_choices(tmp_path):
+    import json
+
+    run = tmp_path / "run"
+    run.mkdir()
+    rows = [{"step": 200 * i, "train/prefill": 0.0, "viewpoint/chosen/v0": 0.25, "viewpoint/chosen/v1": 0.75}
+            for i in range(1, 4)]
+    (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    r = viewimag("viewpoints", "--run", str(run), "--choices")
+    assert r.returncode == 0, r.stderr
+    assert (run / "choices.png").stat().st_size > 5_000  # no checkpoint was needed
+    (run / "metrics.jsonl").write_text(json.dumps({"step": 200, "train/return": 1.0}) + "\n")
+    r = viewimag("viewpoints", "--run", str(run), "--choices", "--out", str(tmp_path / "c.png"))
+    assert r.returncode == 2 and "no viewpoint choices after the prefill" in r.stderr
+    assert not (tmp_path / "c.png").exists()

@@ -53,6 +53,17 @@ def test_choice_phases_average_each_phase_of_training_episodes_and_skip_the_pref
     assert spans == [(300, 500), (600, 700)]  # five training episodes: groups of three and two
     np.testing.assert_allclose(shares, [[0.5, 0.7 / 3, 0.8 / 3], [0.0, 0.2, 0.8]])
     np.testing.assert_allclose(shares.sum(1), 1.0)
-    assert choices_figure(metrics) is not None
+    learned = metrics + [{"step": 700, "viewpoint/policy_entropy": 0.9, "viewpoint/agreement": 0.5}]
+    fig = choices_figure(learned)
+    heatmap, policy, agreement = fig.axes[0], fig.axes[1], fig.axes[3]  # axes[2]: the heatmap's colour bar
+    # ten phases by default, more than the five training episodes: a row for each
+    np.testing.assert_allclose(heatmap.images[0].get_array(), [[1, 0, 0], [0.5, 0.5, 0], [0, 0.2, 0.8], [0, 0, 1],
+                                                              [0, 0.4, 0.6]])
+    assert [line.get_ydata()[0] for line in agreement.lines] == [0.5, 1 / 3]  # the policy's, then chance's
+    assert len(policy.lines) == 3  # π's entropy, the episodes' entropy and the uniform one
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    assert len(choices_figure(metrics).axes) == 2  # no policy learns: the heatmap and its colour bar alone
     assert choice_phases(metrics[:2])[:2] == ([], [])
     assert choices_figure(metrics[:2]) is None  # prefill only: nothing chosen by the agent yet

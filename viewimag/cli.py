@@ -224,6 +224,8 @@ def cmd_export(args: argparse.Namespace) -> None:
 
 
 def cmd_viewpoints(args: argparse.Namespace) -> None:
+    if args.choices:
+        return _choices(args)
     from pathlib import Path
 
     import numpy as np
@@ -243,6 +245,24 @@ def cmd_viewpoints(args: argparse.Namespace) -> None:
     out = args.out or Path(args.run) / "viewpoints.png"
     title = f"{args.run}: critic value of every candidate viewpoint (env step {extra['env_steps']:,})"
     print(viewpoint_figure(rows, [v.name for v in imaginer.candidates], out, title))
+
+
+def _choices(args: argparse.Namespace) -> None:
+    """π's choices over a run, from its metrics.jsonl alone (a run restored from results/ has no checkpoint)."""
+    from pathlib import Path
+
+    from viewimag.analysis.viewpoints import choices_figure
+    from viewimag.plotting import save
+    from viewimag.run.logger import read_metrics
+
+    metrics = Path(args.run) / "metrics.jsonl"
+    if not metrics.exists():
+        raise UserError(f"{args.run}: no metrics.jsonl (not a training run directory)")
+    fig = choices_figure(read_metrics(metrics), f"{args.run}: the viewpoints chosen over training")
+    if fig is None:
+        raise UserError(f"{args.run}: no viewpoint choices after the prefill in its metrics.jsonl "
+                        "(not a view-imagination run, or still in its prefill)")
+    print(save(fig, args.out or Path(args.run) / "choices.png"))
 
 
 def cmd_sweep(args: argparse.Namespace) -> None:
@@ -447,7 +467,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run", required=True, help="run directory of a vi-learn / vi-random training run")
     p.add_argument("--states", type=int, default=4, help="states of the episode shown")
     p.add_argument("--seed", type=int, default=0, help="which test episode")
-    p.add_argument("--out", help=".png or .pdf (default: <run>/viewpoints.png)")
+    p.add_argument("--choices", action="store_true",
+                   help="instead: the share of each viewpoint chosen per phase of training and the policy's entropy "
+                        "and agreement with the critic, from metrics.jsonl (no checkpoint needed; <run>/choices.png)")
+    p.add_argument("--out", help=".png or .pdf (default: <run>/viewpoints.png, or <run>/choices.png)")
     p.set_defaults(func=cmd_viewpoints)
 
     p = sub.add_parser("sweep", help="every (preset x seed) run of a grid, locally or on a Ray cluster")

@@ -46,7 +46,7 @@ def choice_phases(metrics: list[dict], phases: int = 10) -> tuple[list[str], lis
     if not rows:
         return [], [], np.zeros((0, 0))
     names = [k.removeprefix("viewpoint/chosen/") for k in rows[0] if k.startswith("viewpoint/chosen/")]
-    groups = [g for g in np.array_split(np.arange(len(rows)), min(phases, len(rows))) if len(g)]
+    groups = np.array_split(np.arange(len(rows)), min(phases, len(rows)))  # none empty
     shares = np.array([[np.mean([rows[i][f"viewpoint/chosen/{n}"] for i in g]) for n in names] for g in groups])
     return names, [(rows[g[0]]["step"], rows[g[-1]]["step"]) for g in groups], shares
 

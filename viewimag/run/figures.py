@@ -79,6 +79,8 @@ def filmstrip(true: np.ndarray, pred: np.ndarray, stride: int = 3) -> np.ndarray
         for x in (t, p, err):  # (T, V, H, W, 3) -> (V*H, T*W, 3)
             rows.append(np.concatenate(np.concatenate(list(x), 2), 0))
     return np.concatenate(rows, 0)
+
+
 def label_frames(frames: np.ndarray, labels: list[str], scale: int = 2) -> np.ndarray:
     """Frames (T, H, W, 3) uint8 enlarged ``scale`` times with a caption strip under each."""
     from PIL import Image, ImageDraw
