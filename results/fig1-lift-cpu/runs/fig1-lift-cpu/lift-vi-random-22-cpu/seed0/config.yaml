@@ -1,4 +1,4 @@
-# ran on cpu in fp32
+# ran on cpu in bf16
 env:
   task: Lift
   views: front
