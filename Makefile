@@ -42,8 +42,8 @@ $(DEMO)/vi/returns.png: $(DEMO)/nerf/nerf.pt
 		test_every=1000 test_episodes=1
 
 # The CPU-scale protocol on LiftOccluded, at the learn-cpu budget (30,000 steps a run; what a run costs:
-# docs/experiments.md, "What a run costs"), every step resuming or skipped when done): the visibility table, the oracle grid
-# and a random policy's return, a NeRF trained on mixed LiftOccluded data with its held-out evaluation
+# docs/experiments.md, "What a run costs"), every step resuming or skipped when done): the visibility table,
+# the oracle grid and a random policy's return, a NeRF trained on mixed LiftOccluded data with its held-out evaluation
 # and pictures, vi-learn-22 with that NeRF, then Figure 1, the table and every run's metrics and config
 # under results/cpu-occluded/.
 OCC_ENV := --task LiftOccluded --controller OSC_POSITION --hand-box true --horizon 200 --views front,22 --policy mixed
