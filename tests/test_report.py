@@ -1,5 +1,7 @@
 """The HTML report renders in a real headless browser (Debian's chromium) and shows every figure."""
 
+import base64
+import io
 import json
 import re
 import shutil
@@ -36,6 +38,28 @@ def test_report_renders_every_figure_in_headless_chromium(tmp_path):
     assert loaded.group(1) == loaded.group(2) == "3"  # Figure 1, the test video, the viewpoint statistics
     assert "door-vi-learn-3-cpu" in dom and "Viewpoint statistics" in dom
     assert "<td>door-vi-learn-3-cpu</td><td>70%</td><td>90%</td><td>30%</td><td>50%</td>" in dom  # the choices
+
+
+def test_a_large_video_keeps_every_kth_frame_shown_k_times_as_long(tmp_path):
+    from PIL import Image, ImageSequence
+
+    from viewimag.analysis.report import _video_uri
+
+    rng = np.random.default_rng(0)
+    frames = [rng.integers(0, 256, (32, 32, 3), np.uint8) for _ in range(10)]
+    gif = tmp_path / "v.gif"
+    imageio.mimsave(gif, frames, duration=100, loop=0)
+    size = gif.stat().st_size
+    assert _video_uri(gif, budget=size) == "data:image/gif;base64," + base64.b64encode(gif.read_bytes()).decode()
+    uri = _video_uri(gif, budget=size // 3 + 1)  # k = 3: frames 0, 3, 6, 9
+    with Image.open(io.BytesIO(base64.b64decode(uri.split(",", 1)[1]))) as im:
+        kept = [np.asarray(f.convert("RGB")) for f in ImageSequence.Iterator(im)]
+        assert im.info["duration"] == 300
+    with Image.open(gif) as im:
+        original = [np.asarray(f.convert("RGB")) for f in ImageSequence.Iterator(im)]
+    assert len(kept) == 4
+    for a, b in zip(kept, original[::3], strict=True):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_choice_phases_average_each_phase_of_training_episodes_and_skip_the_prefill():

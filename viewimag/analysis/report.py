@@ -1,6 +1,7 @@
 """One static HTML page for sweeps: Figure 1, the results table, real-vs-imagined videos, saliency
 maps and viewpoint statistics. Every picture is embedded (data URIs): the page works offline and
-can be mailed as one file."""
+can be mailed as one file. A video larger than VIDEO_BYTES keeps every k-th frame (each shown k
+times as long), so that the page of a whole grid stays small enough to commit beside its results."""
 
 from __future__ import annotations
 
@@ -9,11 +10,15 @@ import html
 import io
 from pathlib import Path
 
+from PIL import Image, ImageSequence
+
 from viewimag.analysis import results as res
 from viewimag.analysis.claims import CAPTION, HEADER, cells, claims, write_claims
 from viewimag.analysis.viewpoints import choices_figure
 from viewimag.plotting import pyplot
 from viewimag.run.logger import read_metrics
+
+VIDEO_BYTES = 200_000
 
 # Each image reports whether it loaded; the page's <body> says how many did (checked by the tests
 # in a headless browser).
@@ -28,6 +33,20 @@ window.addEventListener('load', () => {
 
 def _data_uri(data: bytes, mime: str) -> str:
     return f"data:{mime};base64,{base64.b64encode(data).decode()}"
+
+
+def _video_uri(gif: Path, budget: int = VIDEO_BYTES) -> str:
+    """The GIF as a data URI; above budget bytes, every k-th frame, k = ceil(size / budget)."""
+    data = gif.read_bytes()
+    k = -(-len(data) // budget)
+    if k > 1:
+        with Image.open(gif) as im:
+            duration = im.info.get("duration", 100)
+            frames = [f.copy() for f in ImageSequence.Iterator(im)][::k]
+        buf = io.BytesIO()
+        frames[0].save(buf, format="GIF", save_all=True, append_images=frames[1:], duration=duration * k, loop=0)
+        data = buf.getvalue()
+    return _data_uri(data, "image/gif")
 
 
 def _figure_uri(fig) -> str:
@@ -81,7 +100,7 @@ def build(sweep_dirs: list[str | Path], out: str | Path) -> Path:
             run = Path(sweep["dir"]) / name / "seed0"
             gifs = sorted((run / "videos").glob("test-*.gif"))
             if gifs:
-                videos.append(_img(_data_uri(gifs[-1].read_bytes(), "image/gif"), f"{name}: last test episode"))
+                videos.append(_img(_video_uri(gifs[-1]), f"{name}: last test episode"))
             for sal in sorted(run.glob("saliency*.png")):
                 saliency.append(_img(_data_uri(sal.read_bytes(), "image/png"), f"{name}: {sal.name}"))
             if (run / "metrics.jsonl").exists() and (uri := viewpoint_stats_figure(run)):
