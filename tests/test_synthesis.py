@@ -385,7 +385,7 @@ def test_the_coarse_to_fine_grid_evaluates_fewer_corners_and_misses_only_what_ri
 
     def blob(centre, width):  # an analytic density: 10 at the centre, a Gaussian of the given width
         def density(lat, x):
-            evaluated.append(x.shape[1])
+            evaluated.append(len(torch.unique(x[0], dim=0)))  # corners, not the rows padding repeats
             return None, 10.0 * torch.exp(-((x - centre) ** 2).sum(-1) / (2 * width ** 2))
         return density
 
@@ -439,6 +439,26 @@ def test_rendering_through_the_occupancy_grid_is_the_dense_render_with_empty_cel
     t = stratified(room.near, room.far, model.cfg.workspace_samples, jitter=False)
     crossing = occupied(o[..., None, :] + d[..., None, :] * t[..., None]).any(-1) & room.hit
     assert 0 < crossing.sum() < room.hit.sum()
+
+
+@torch.no_grad()
+def test_the_mlp_sees_row_counts_padded_to_the_quantum_and_the_padding_changes_no_pixel(monkeypatch):
+    # oneDNN builds a kernel per new row count: the occupied samples are padded to few counts. The reference
+    # renders without padding (a quantum of 1); every occupied sample is in a cell of its own count.
+    from viewimag.synthesis.nerf import field as field_module
+
+    model, latent, o, d = _mixed_field()
+    rows = []
+    model.trunk[0].register_forward_pre_hook(lambda module, args: rows.append(args[0].shape[1]))
+    occ = model.occupancy(latent, res=8, threshold=2.0)
+    colour = model.render(latent, o, d, occupancy=occ)
+    assert rows and all(n % field_module.ROW_QUANTUM == 0 for n in rows[1:])  # rows[0]: the coarse corners
+    monkeypatch.setattr(field_module, "ROW_QUANTUM", 1)
+    rows.clear()
+    occ_unpadded = model.occupancy(latent, res=8, threshold=2.0)
+    torch.testing.assert_close(occ_unpadded, occ, rtol=0, atol=0)
+    torch.testing.assert_close(model.render(latent, o, d, occupancy=occ), colour)
+    assert any(n % 2048 for n in rows[1:])  # unpadded, the counts were not multiples: padding did something
 
 
 def test_rendering_steps_and_rays_in_passes_changes_nothing():

@@ -22,6 +22,11 @@ from viewimag.synthesis.nerf.config import NerfConfig
 from viewimag.synthesis.nerf.encoder import Encoder, PixelEncoder, camera_features, scatter_views
 
 ROOM_SPLIT = 16384  # room-grid points per thread on a CPU (see NerfField.room_field)
+# oneDNN, which runs the CPU's bf16 matrix products, builds and caches a kernel for every new row count:
+# the MLP's varying count of occupied samples cost a build per call and a few MB of cache per count.
+# Counts padded to a multiple of ROW_QUANTUM keep the shapes few; rows do not interact, so the rows
+# kept are the same numbers.
+ROW_QUANTUM = 2048
 
 
 def positional_encoding(x: torch.Tensor, freqs: int) -> torch.Tensor:
@@ -30,6 +35,11 @@ def positional_encoding(x: torch.Tensor, freqs: int) -> torch.Tensor:
     return torch.cat([x, torch.sin(xs), torch.cos(xs)], -1)
 
 
+
+
+def padded_index(idx: torch.Tensor) -> torch.Tensor:
+    """Indices ``idx`` (n,) followed by zeros (a valid index) up to a multiple of ``ROW_QUANTUM``."""
+    return F.pad(idx, (0, -len(idx) % ROW_QUANTUM))
 
 
 def cell_index(cell: torch.Tensor, res: int) -> torch.Tensor:
@@ -220,6 +230,6 @@ class NerfField(nn.Module):
             need[:, ::2, ::2, ::2] = False
             idx = need.any(0).view(-1).nonzero()[:, 0]
             if len(idx):
-                sigma.view(B, -1)[:, idx] = density(x.view(-1, 3)[idx])
+                sigma.view(B, -1)[:, idx] = density(x.view(-1, 3)[padded_index(idx)])[:, :len(idx)]
         return F.max_pool3d((sigma > threshold).float()[:, None], 2, 1)[:, 0] > 0
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import torch
 
-from viewimag.synthesis.nerf.field import Latent, NerfField, cell_index
+from viewimag.synthesis.nerf.field import Latent, NerfField, cell_index, padded_index
 from viewimag.synthesis.nerf.rendering import (
     RENDER_CHUNK,
     RENDER_SAMPLES_FACTOR,
@@ -104,10 +104,11 @@ class ViewNeRF(NerfField):
         idx = keep.view(-1).nonzero()[:, 0]
         sigma, rgb = o.new_zeros(R * S), o.new_zeros(R * S, 3)
         if len(idx):
-            ray = idx // S
+            p = padded_index(idx)
+            ray = p // S
             dirs = d[0, ray]
-            s, c = self.workspace_field(latent, (o[0, ray] + dirs * t.reshape(-1)[idx, None])[None], dirs[None])
-            sigma[idx], rgb[idx] = s[0], c[0]
+            s, c = self.workspace_field(latent, (o[0, ray] + dirs * t.reshape(-1)[p, None])[None], dirs[None])
+            sigma[idx], rgb[idx] = s[0, :len(idx)], c[0, :len(idx)]
         return sigma[None], rgb[None]
 
     def _full_field(self, latent: Latent, x, d):
