@@ -444,21 +444,22 @@ def test_rendering_through_the_occupancy_grid_is_the_dense_render_with_empty_cel
 @torch.no_grad()
 def test_the_mlp_sees_row_counts_padded_to_the_quantum_and_the_padding_changes_no_pixel(monkeypatch):
     # oneDNN builds a kernel per new row count: the occupied samples are padded to few counts. The reference
-    # renders without padding (a quantum of 1); every occupied sample is in a cell of its own count.
+    # renders without padding (a quantum of 1).
     from viewimag.synthesis.nerf import field as field_module
 
+    quantum = field_module.ROW_QUANTUM
     model, latent, o, d = _mixed_field()
     rows = []
     model.trunk[0].register_forward_pre_hook(lambda module, args: rows.append(args[0].shape[1]))
     occ = model.occupancy(latent, res=8, threshold=2.0)
     colour = model.render(latent, o, d, occupancy=occ)
-    assert rows and all(n % field_module.ROW_QUANTUM == 0 for n in rows[1:])  # rows[0]: the coarse corners
+    assert rows and all(n % quantum == 0 for n in rows[1:])  # rows[0]: the coarse corners
     monkeypatch.setattr(field_module, "ROW_QUANTUM", 1)
     rows.clear()
     occ_unpadded = model.occupancy(latent, res=8, threshold=2.0)
     torch.testing.assert_close(occ_unpadded, occ, rtol=0, atol=0)
     torch.testing.assert_close(model.render(latent, o, d, occupancy=occ), colour)
-    assert any(n % 2048 for n in rows[1:])  # unpadded, the counts were not multiples: padding did something
+    assert any(n % quantum for n in rows[1:])  # unpadded, the counts were not multiples: padding did something
 
 
 def test_rendering_steps_and_rays_in_passes_changes_nothing():
