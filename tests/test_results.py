@@ -9,7 +9,7 @@ import yaml
 from scipy import stats
 
 from tests.test_cli import viewimag
-from viewimag.analysis.claims import bootstrap_ratio, claims, fieller_ratio, verdict, write_claims
+from viewimag.analysis.claims import against_paper, bootstrap_ratio, claims, fieller_ratio, verdict, write_claims
 from viewimag.analysis.results import draw, load_sweep, mean_band, table, write_table
 from viewimag.analysis.results import panels as panels_of
 
@@ -78,6 +78,23 @@ def test_fieller_interval_is_the_set_of_ratios_a_t_test_accepts():
     assert verdict(-np.inf, np.inf).startswith("not resolved (unbounded")
 
 
+def test_the_paper_ratio_is_ruled_out_exactly_where_the_t_test_at_that_ratio_rejects():
+    better, worse = np.array([10.0, 11.0, 9.0]), np.array([9.0, 11.5, 9.5])  # a ratio near 1, 3 seeds each
+    _, lo, hi = fieller_ratio(better, worse)
+    assert verdict(lo, hi).startswith("not resolved at this budget")  # direction unresolved...
+
+    def rejected(theta: float) -> bool:  # the reference: the t-test of mean(better) - θ mean(worse) = 0
+        se = np.sqrt(better.var(ddof=1) / 3 + theta ** 2 * worse.var(ddof=1) / 3)
+        return abs(better.mean() - theta * worse.mean()) / se > stats.t.ppf(0.975, 2)
+
+    for factor in (2.2, 1.4, 0.5, 1.0):
+        result = against_paper(lo, hi, factor)
+        assert result.startswith("consistent") != rejected(factor), (factor, result)
+    assert against_paper(lo, hi, 2.2).startswith("ruled out")  # ...but the paper's 2.2x is excluded
+    assert against_paper(lo, hi, 0.5).startswith("exceeded")
+    assert against_paper(-np.inf, np.inf, 2.2).startswith("not tested") and against_paper(lo, hi, None) == "–"
+
+
 def test_verdicts_at_three_seeds_keep_their_error_rate_where_the_bootstrap_does_not():
     """Both arms from one distribution (no true difference), 3 seeds each: Fieller's interval excludes 1
     in about 5% of trials or fewer; the percentile bootstrap's, far more often."""
@@ -104,6 +121,8 @@ def test_claims_score_every_claim_whose_arms_ran_and_keep_the_oracle_apart(tmp_p
     single = rows["vi-learn-22 beats single-view"]
     assert single["better"] == "lift-vi-learn-22-cpu [fig1-lift-nerf-cpu]" and single["paper"] == "2.2x"
     assert single["final"]["ratio"] == pytest.approx(5.0) and single["final"]["verdict"] == "holds"
+    assert single["final"]["paper_factor"].startswith("exceeded")  # 5x, its interval above the paper's 2.2x
+    assert rows["vi-random-22 beats single-view"]["final"]["paper_factor"] == "–"  # the paper gives no ratio
     assert (single["final"]["lo"], single["final"]["hi"]) == pytest.approx(
         fieller_ratio(np.array([60.0] * 3), np.array([10.0, 12, 14]))[1:])
     # AUC: the mean over the curve (trapezoid over two points): 40 against 6

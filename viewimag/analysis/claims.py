@@ -33,6 +33,11 @@ class Claim:
     paper: str  # the paper's number or word
     with_oracle: bool = False  # also scored with the oracle arm in place of vi-learn-22 (an upper bound)
 
+    @property
+    def factor(self) -> float | None:
+        """The paper's ratio where it states one ("2.2x" -> 2.2); None for a direction ("better")."""
+        return float(self.paper.removesuffix("x")) if self.paper.endswith("x") else None
+
 
 CLAIMS = [
     Claim("vi-learn-22 beats single-view", "vi-learn-22", "single-front", "2.2x", with_oracle=True),
@@ -105,6 +110,20 @@ def verdict(lo: float, hi: float) -> str:
     return "not resolved at this budget (interval spans 1)"
 
 
+def against_paper(lo: float, hi: float, factor: float | None) -> str:
+    """Whether the paper's ratio ``factor`` lies in the interval [lo, hi]: a claim unresolved in its
+    direction can still rule out the paper's size of effect."""
+    if factor is None:
+        return "–"
+    if not (np.isfinite(lo) and np.isfinite(hi)):
+        return "not tested (unbounded)"
+    if hi < factor:
+        return f"ruled out: {factor:g}x lies above the interval"
+    if lo > factor:
+        return f"exceeded: the interval lies above {factor:g}x"
+    return f"consistent: {factor:g}x lies in the interval"
+
+
 def compared(better: list[tuple], worse: list[tuple]) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """Two arms at the test steps they share up to the furthest step both reached, each with the seeds
     that reached it (a seed still running is left out): (steps, better's returns, worse's returns); None
@@ -155,12 +174,13 @@ def claims(sweeps: list[dict], seed: int = 0) -> list[dict]:
                 if min(len(b), len(w)) < 2:  # one seed gives no interval over seeds
                     ratio = mean_ratio(b, w)
                     row[key] = {"ratio": ratio, "lo": None, "hi": None, "boot_lo": None, "boot_hi": None,
-                                "verdict": "not resolved (one seed)"}
+                                "verdict": "not resolved (one seed)",
+                                "paper_factor": "–" if claim.factor is None else "not tested (one seed)"}
                     continue
                 ratio, lo, hi = fieller_ratio(b, w)
                 _, boot_lo, boot_hi = bootstrap_ratio(b, w, rng)
                 row[key] = {"ratio": ratio, "lo": lo, "hi": hi, "boot_lo": boot_lo, "boot_hi": boot_hi,
-                            "verdict": verdict(lo, hi)}
+                            "verdict": verdict(lo, hi), "paper_factor": against_paper(lo, hi, claim.factor)}
             rows.append(row)
     return rows
 
@@ -181,10 +201,12 @@ def _json_safe(x):
 
 
 HEADER = ["task", "claim", "paper", "seeds", "env steps", "final ratio", "95% Fieller", "95% bootstrap",
-          "verdict (final)", "AUC ratio", "95% Fieller", "95% bootstrap", "verdict (AUC)"]
+          "verdict (final)", "paper's ratio (final)", "AUC ratio", "95% Fieller", "95% bootstrap", "verdict (AUC)",
+          "paper's ratio (AUC)"]
 CAPTION = ("Ratios of test return (better arm / worse arm) at the furthest test step both arms reached, over the "
            "seeds that reached it; final: the last test point, AUC: the mean over the curve. 95% intervals over "
-           "seeds: Fieller's (t quantiles), which the verdict reads (a claim holds where it lies above 1), and the "
+           "seeds: Fieller's (t quantiles), which the verdict reads (a claim holds where it lies above 1; the paper's "
+           "ratio, where it gives one, is ruled out where it lies above it), and the "
            f"percentile bootstrap ({RESAMPLES:,} resamples, each arm's seeds on their own), too narrow at 3 seeds "
            "to rule on.")
 
@@ -193,11 +215,12 @@ def cells(r: dict) -> list[str]:
     """A row of :func:`claims` as the text of HEADER's columns."""
     head = [r["task"], f"{r['claim']} ({r['better']} / {r['worse']})", r["paper"], f"{r['seeds'][0]} / {r['seeds'][1]}"]
     if r["env_steps"] is None:
-        return head + ["–", r["note"]] + [""] * 7
+        return head + ["–", r["note"]] + [""] * 9
     parts = [f"{r['env_steps']:,}"]
     for k in ("final", "auc"):
         v = r[k]
-        parts += [f"{v['ratio']:.2f}", _interval(v["lo"], v["hi"]), _interval(v["boot_lo"], v["boot_hi"]), v["verdict"]]
+        parts += [f"{v['ratio']:.2f}", _interval(v["lo"], v["hi"]), _interval(v["boot_lo"], v["boot_hi"]), v["verdict"],
+                  v["paper_factor"]]
     return head + parts
 
 
