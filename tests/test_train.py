@@ -280,6 +280,23 @@ def test_memory_stays_flat_over_many_updates(tmp_path, preset, extra):
         run.close()
 
 
+@pytest.mark.skipif(not hasattr(__import__("ctypes").CDLL(None), "malloc_trim"), reason="glibc only")
+def test_freed_memory_that_glibc_keeps_is_released_before_memory_is_logged():
+    """The step of RSS where behaviour learning starts is glibc keeping the pages of a freed transient peak:
+    190 MB of 64 KiB blocks (glibc's heap, below its mmap threshold) freed under a block still held stay
+    resident until released."""
+    from viewimag.run.process import release_freed_memory, rss_mb
+
+    blocks = [torch.ones(16 * 1024) for _ in range(3000)]
+    held = torch.ones(16)  # above the blocks on the heap: the heap's top cannot shrink past it
+    before = rss_mb()
+    del blocks
+    kept = rss_mb()
+    release_freed_memory()
+    assert kept - rss_mb() > 0.5 * 190, (before, kept, rss_mb())
+    del held
+
+
 def test_a_run_directory_takes_one_trainer_at_a_time(tmp_path):
     import os
 

@@ -46,6 +46,15 @@ def apply_thread_limit() -> None:
         torch.set_num_threads(int(threads))
 
 
+def release_freed_memory() -> None:
+    """Hand the pages glibc keeps of freed memory back to the system (``malloc_trim``): after a transient
+    peak, such as the first behaviour update, glibc retains them, and RSS would read as growth that is not
+    live data. Nothing happens under another C library."""
+    libc = ctypes.CDLL(None)
+    if hasattr(libc, "malloc_trim"):
+        libc.malloc_trim(0)
+
+
 def rss_mb() -> float:
     """This process's resident memory in MiB now (Linux's /proc), else its peak (getrusage)."""
     try:

@@ -38,7 +38,7 @@ from viewimag.run.figures import filmstrip, label_frames, return_curve
 from viewimag.run.grids import CPU_GRID_BUDGET
 from viewimag.run.imagine import Imaginer
 from viewimag.run.logger import RunLogger, record_start
-from viewimag.run.process import rss_mb
+from viewimag.run.process import release_freed_memory, rss_mb
 from viewimag.run.replay import EpisodeReplay
 from viewimag.synthesis.base import SynthesisConfig
 
@@ -520,7 +520,9 @@ class Run:
         return metrics
 
     def memory(self) -> dict[str, float]:
-        """The process's resident memory and the replay's share of it: the rest should stay flat."""
+        """The process's resident memory and the replay's share of it: the rest should stay flat. Freed memory
+        is released first (tens of milliseconds, every 100 updates or fewer), so that RSS counts live data."""
+        release_freed_memory()
         return {"system/rss_mb": rss_mb(), "system/replay_mb": self.replay.megabytes}
 
     def train_phase(self, updates: int, behavior: bool = True) -> None:
