@@ -297,6 +297,45 @@ def test_freed_memory_that_glibc_keeps_is_released_before_memory_is_logged():
     del held
 
 
+FAULTS_PER_UPDATE = """
+import resource, statistics, sys
+from viewimag.run.process import tune_glibc_for_training
+print(sys.argv[1] == "tuned" and tune_glibc_for_training())
+import torch
+from viewimag.agent.dreamer import Dreamer
+from viewimag.benchmarks.agent import random_batch
+from viewimag.config import apply_overrides
+from viewimag.run.train import preset
+torch.set_num_threads(1)
+cfg = apply_overrides(preset("lift-single-front-cpu"), ["agent.precision=fp32", "agent.compile=false",
+    "agent.model.cnn_depth=8", "agent.model.deter=32", "agent.model.hidden=32", "agent.behavior.units=32",
+    "agent.model.reward_units=32"])
+agent = Dreamer(1, 7, cfg.agent)
+batch = agent.to_device(random_batch(8, 16, 1, 7))
+agent.update(batch)
+faults = []
+for _ in range(10):
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    agent.update(batch)
+    faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+print(statistics.median(faults))
+"""
+
+
+@pytest.mark.skipif(not hasattr(__import__("ctypes").CDLL(None), "mallopt"), reason="glibc only")
+def test_glibc_tuned_for_training_reuses_an_update_s_memory_instead_of_faulting_it_in_anew():
+    """Each in a fresh process, as `viewimag train` starts: minor page faults per update of a small agent
+    under glibc's defaults (memory mapped, unmapped and trimmed every update) and tuned."""
+    def faults(mode: str) -> tuple[str, float]:
+        out = subprocess.run([sys.executable, "-c", FAULTS_PER_UPDATE, mode], capture_output=True, text=True,
+                             check=True, env={**os.environ, "OMP_NUM_THREADS": "1"}).stdout.split()
+        return out[0], float(out[1])
+
+    (applied_default, default), (applied, tuned) = faults("default"), faults("tuned")
+    assert (applied_default, applied) == ("False", "True")  # glibc accepted every setting
+    assert tuned * 10 < default, (default, tuned)
+
+
 def test_a_run_directory_takes_one_trainer_at_a_time(tmp_path):
     import os
 

@@ -169,9 +169,10 @@ def cmd_smoke(args: argparse.Namespace) -> None:
 
 def cmd_train(args: argparse.Namespace) -> None:
     from viewimag.config import apply_overrides
-    from viewimag.run.process import apply_thread_limit
+    from viewimag.run.process import apply_thread_limit, tune_glibc_for_training
     from viewimag.run.train import preset, train
 
+    tune_glibc_for_training()
     apply_thread_limit()
     cfg = apply_overrides(preset(args.preset), args.overrides)
     run = args.run or f"runs/{args.preset}-seed{cfg.seed}"

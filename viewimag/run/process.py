@@ -1,6 +1,7 @@
 """How long runs start: NeRF training, benchmarks and evaluation with jemalloc preloaded (decay
 off) when the system has it, where it was measured faster than glibc; the agent's training loop under the
-default allocator, because under jemalloc with decay off its memory grew with every update (the
+default allocator, because under jemalloc with decay off its memory grew with every update; glibc
+there is tuned to map and unmap less, and the loop hands freed memory back each time it logs RSS (the
 measurements: docs/benchmarks.md, "Allocators"). Set VIEWIMAG_JEMALLOC=0 to run everything under the
 default allocator.
 """
@@ -44,6 +45,24 @@ def apply_thread_limit() -> None:
         import torch
 
         torch.set_num_threads(int(threads))
+
+
+# mallopt's parameters (malloc.h): a fixed mmap threshold at the most glibc accepts keeps the update's
+# tensors of up to 32 MiB on the heap, reused without page faults, instead of mapped and unmapped each
+# time; freed memory is kept (no automatic trim) and handed back by ``release_freed_memory``.
+_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
+_GLIBC_TRAINING = ((_M_MMAP_THRESHOLD, 32 * 2**20), (_M_TRIM_THRESHOLD, 2**31 - 1), (_M_TOP_PAD, 256 * 2**20))
+
+
+def tune_glibc_for_training() -> bool:
+    """Set glibc's malloc for the training loop (docs/benchmarks.md, "Allocators"); False where the C
+    library is not glibc or refuses a setting. VIEWIMAG_GLIBC_TUNING=0 keeps glibc's defaults."""
+    if os.environ.get("VIEWIMAG_GLIBC_TUNING", "1") == "0":
+        return False
+    libc = ctypes.CDLL(None)
+    if not hasattr(libc, "mallopt") or "jemalloc" in os.environ.get("LD_PRELOAD", ""):
+        return False
+    return all(libc.mallopt(param, value) == 1 for param, value in _GLIBC_TRAINING)
 
 
 def release_freed_memory() -> None:
