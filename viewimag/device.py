@@ -43,15 +43,16 @@ def _cpu_flags() -> frozenset[str]:
 
 
 def cpu_name() -> str:
-    """The CPU's model name and its widest matrix/vector units (AMX, AVX-512, AVX2), for benchmark tables."""
+    """The CPU's model name and its matrix/vector units (AMX, AVX512-BF16, AVX-512, AVX2), for benchmark
+    tables: the first two are what ``precision=auto`` reads as bf16 hardware."""
     try:
         text = Path("/proc/cpuinfo").read_text()
         model = next(line.split(":", 1)[1].strip() for line in text.splitlines() if line.startswith("model name"))
     except (OSError, StopIteration):
         model = "unknown CPU"
     flags = _cpu_flags()
-    units = [name for name, flag in (("AMX-BF16", "amx_bf16"), ("AVX-512", "avx512f"), ("AVX2", "avx2"))
-             if flag in flags]
+    units = [name for name, flag in (("AMX-BF16", "amx_bf16"), ("AVX512-BF16", "avx512_bf16"),
+                                     ("AVX-512", "avx512f"), ("AVX2", "avx2")) if flag in flags]
     return f"{model} ({', '.join(units) or 'no AVX2'})"
 
 
