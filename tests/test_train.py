@@ -50,6 +50,8 @@ def test_run_trains_tests_and_writes_its_artifacts(straight_run):
         assert (run / name).is_file(), name
     started = json.loads((run / "provenance.jsonl").read_text().splitlines()[0])
     assert started["argv"][1:3] == ["train", "--preset"] and started["commit"] and started["env_steps"] == 0
+    if hasattr(__import__("ctypes").CDLL(None), "mallopt"):
+        assert started["allocator"] == "glibc, tuned for training"
     assert json.loads((run / "done.json").read_text())["wall_min"] > 0
     assert (run / "config.yaml").read_text().startswith("# ran on cpu in fp32\n")  # as asked by TINY
     assert len(list((run / "episodes").glob("episode-*.npz"))) == 7

@@ -70,12 +70,14 @@ def keep_metrics_upto(path: Path, key: str, last: int) -> None:
 
 
 def provenance() -> dict:
-    """The command, the code's commit (with '+dirty' for uncommitted changes) and the CPU, for results files."""
+    """The command, the code's commit (with '+dirty' for uncommitted changes), the CPU and the allocator, for
+    results files."""
     import platform
     import subprocess
     import sys
 
     from viewimag.device import cpu_name
+    from viewimag.run.process import allocator
 
     root = Path(__file__).resolve().parents[2]
     try:
@@ -84,7 +86,7 @@ def provenance() -> dict:
     except (OSError, subprocess.SubprocessError):
         commit = "unknown"
     return {"started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "argv": sys.argv, "commit": commit,
-            "cpu": cpu_name(), "machine": platform.machine()}
+            "cpu": cpu_name(), "machine": platform.machine(), "allocator": allocator()}
 
 
 def record_start(run_dir: Path, **extra) -> None:

@@ -52,6 +52,7 @@ def apply_thread_limit() -> None:
 # time; freed memory is kept (no automatic trim) and handed back by ``release_freed_memory``.
 _M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
 _GLIBC_TRAINING = ((_M_MMAP_THRESHOLD, 32 * 2**20), (_M_TRIM_THRESHOLD, 2**31 - 1), (_M_TOP_PAD, 256 * 2**20))
+_glibc_tuned = False
 
 
 def tune_glibc_for_training() -> bool:
@@ -59,10 +60,19 @@ def tune_glibc_for_training() -> bool:
     library is not glibc or refuses a setting. VIEWIMAG_GLIBC_TUNING=0 keeps glibc's defaults."""
     if os.environ.get("VIEWIMAG_GLIBC_TUNING", "1") == "0":
         return False
+    global _glibc_tuned
     libc = ctypes.CDLL(None)
     if not hasattr(libc, "mallopt") or "jemalloc" in os.environ.get("LD_PRELOAD", ""):
         return False
-    return all(libc.mallopt(param, value) == 1 for param, value in _GLIBC_TRAINING)
+    _glibc_tuned = all(libc.mallopt(param, value) == 1 for param, value in _GLIBC_TRAINING)
+    return _glibc_tuned
+
+
+def allocator() -> str:
+    """The allocator this process runs under, for its provenance."""
+    if "jemalloc" in os.environ.get("LD_PRELOAD", ""):
+        return f"jemalloc ({os.environ.get('MALLOC_CONF', 'default settings')})"
+    return "glibc, tuned for training" if _glibc_tuned else "the C library's malloc, default settings"
 
 
 def release_freed_memory() -> None:
