@@ -25,9 +25,13 @@ def jemalloc_path() -> str | None:
     return ctypes.util.find_library("jemalloc")
 
 
+def jemalloc_preloaded() -> bool:
+    return "jemalloc" in os.environ.get("LD_PRELOAD", "")
+
+
 def reexec_with_jemalloc(argv: list[str]) -> None:
     """Replace this process by ``python -m viewimag.cli argv`` with jemalloc preloaded, if possible."""
-    if os.environ.get("VIEWIMAG_JEMALLOC", "1") == "0" or "jemalloc" in os.environ.get("LD_PRELOAD", ""):
+    if os.environ.get("VIEWIMAG_JEMALLOC", "1") == "0" or jemalloc_preloaded():
         return
     lib = jemalloc_path()
     if lib is None:
@@ -52,6 +56,7 @@ def apply_thread_limit() -> None:
 # time; freed memory is kept (no automatic trim) and handed back by ``release_freed_memory``.
 _M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
 _GLIBC_TRAINING = ((_M_MMAP_THRESHOLD, 32 * 2**20), (_M_TRIM_THRESHOLD, 2**31 - 1), (_M_TOP_PAD, 256 * 2**20))
+_LIBC = ctypes.CDLL(None)  # the process's C library (glibc, or another without these functions)
 _glibc_tuned = False
 
 
@@ -61,16 +66,15 @@ def tune_glibc_for_training() -> bool:
     if os.environ.get("VIEWIMAG_GLIBC_TUNING", "1") == "0":
         return False
     global _glibc_tuned
-    libc = ctypes.CDLL(None)
-    if not hasattr(libc, "mallopt") or "jemalloc" in os.environ.get("LD_PRELOAD", ""):
+    if not hasattr(_LIBC, "mallopt") or jemalloc_preloaded():
         return False
-    _glibc_tuned = all(libc.mallopt(param, value) == 1 for param, value in _GLIBC_TRAINING)
+    _glibc_tuned = all(_LIBC.mallopt(param, value) == 1 for param, value in _GLIBC_TRAINING)
     return _glibc_tuned
 
 
 def allocator() -> str:
     """The allocator this process runs under, for its provenance."""
-    if "jemalloc" in os.environ.get("LD_PRELOAD", ""):
+    if jemalloc_preloaded():
         return f"jemalloc ({os.environ.get('MALLOC_CONF', 'default settings')})"
     return "glibc, tuned for training" if _glibc_tuned else "the C library's malloc, default settings"
 
@@ -79,9 +83,8 @@ def release_freed_memory() -> None:
     """Hand the pages glibc keeps of freed memory back to the system (``malloc_trim``): after a transient
     peak, such as the first behaviour update, glibc retains them, and RSS would read as growth that is not
     live data. Nothing happens under another C library."""
-    libc = ctypes.CDLL(None)
-    if hasattr(libc, "malloc_trim"):
-        libc.malloc_trim(0)
+    if hasattr(_LIBC, "malloc_trim"):
+        _LIBC.malloc_trim(0)
 
 
 def rss_mb() -> float:
