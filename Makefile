@@ -68,8 +68,8 @@ fig1-door-cpu: setup
 	$(VENV)/viewimag report --runs $(FIG1)
 	scripts/keep-results.sh results/fig1-door-cpu $(FIG1)
 
-# Figure 1 on Lift at the learn-cpu budget, pixels only (docs/experiments.md): five arms of grids/fig1-lift-cpu.yaml,
-# three seeds each, seed 0 of every arm first (30,000 steps a run, two at a time; the wall times of each run:
+# Figure 1 on Lift at the learn-cpu budget, pixels only (docs/experiments.md): the eight arms of
+# grids/fig1-lift-cpu.yaml (the claims' six and the paper's left panel; two panels of Figure 1), three seeds each, seed 0 of every arm first (30,000 steps a run, two at a time; the wall times of each run:
 # docs/experiments.md), every run resuming or skipped when done; then the random policy's return, the
 # chosen viewpoints' visibility, the per-seed learning table, Figure 1, the results and claims tables, the saliency
 # of vi-learn-22 seed 0 beside single-front (beside the shipped single-front agent where seed 0 has no

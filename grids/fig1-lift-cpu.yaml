@@ -1,8 +1,14 @@
 # Figure 1 on Lift at the learn-cpu budget, pixels only (issue 42; make fig1-lift-cpu): single-front, the fixed
 # multi-view front + side, vi-learn-22 imagining with the oracle (the simulator's render: an upper bound), and
 # vi-random-22 and vi-learn-22 imagining with the paper's-encoder NeRF of models/nerf-lift (the oracle arm
-# ignores the checkpoint). Arms are added at the end only: a sweep directory keeps its order.
+# ignores the checkpoint); then vi-learn-3 (NeRF) and the paper's left panel, one real view each (side, bird).
+# Arms are added at the end only: a sweep directory keeps its order.
 name: fig1-lift-cpu
 presets: [lift-single-front-cpu, lift-multi-front-side-cpu, lift-vi-learn-22-oracle-cpu, lift-vi-random-22-cpu,
-          lift-vi-learn-22-cpu]
+          lift-vi-learn-22-cpu, lift-single-side-cpu, lift-single-bird-cpu, lift-vi-learn-3-cpu]
 overrides: [steps=30000, test_episodes=8, synthesis.checkpoint=models/nerf-lift/nerf.pt]
+panels:
+  "Lift: the paper's claims": [lift-single-front-cpu, lift-multi-front-side-cpu, lift-vi-random-22-cpu,
+                               lift-vi-learn-22-cpu, lift-vi-learn-3-cpu, lift-vi-learn-22-oracle-cpu]
+  "Lift: one real view each (the paper's left panel)": [lift-single-front-cpu, lift-single-side-cpu,
+                                                        lift-single-bird-cpu]

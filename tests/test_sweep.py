@@ -66,6 +66,25 @@ def test_a_grid_file_keeps_its_overrides_and_the_command_lines(tmp_path):
     assert grid.presets == ["liftoccluded-vi-learn-22-cpu"] and "synthesis.name=nerf" in grid.overrides
 
 
+def test_a_grid_file_names_its_panels_and_the_sweep_directory_keeps_them(tmp_path):
+    from viewimag.analysis.results import load_sweep, panels
+    from viewimag.run.sweep import check_out_dir, load_grid
+
+    spec = {"name": "tiny", "presets": ["lift-single-front-cpu", "lift-single-side-cpu", "lift-single-bird-cpu"],
+            "panels": {"one": ["lift-single-front-cpu", "lift-single-side-cpu"],
+                       "two": ["lift-single-front-cpu", "lift-single-bird-cpu"]}}
+    path = tmp_path / "grid.yaml"
+    path.write_text(yaml.safe_dump(spec))
+    grid = load_grid(str(path), [])
+    check_out_dir(tmp_path / "s", grid, 1)
+    drawn = panels(load_sweep(tmp_path / "s"))
+    assert [(p["grid"], p["presets"]) for p in drawn] == list(spec["panels"].items())
+    assert load_grid("fig1-door-cpu", []).panels["fig1-right-cpu"][-1] == "door-vi-random-3-cpu"  # built in
+    path.write_text(yaml.safe_dump(spec | {"panels": {"one": ["lift-single-front-cpu", "door-single-front-cpu"]}}))
+    with pytest.raises(UserError, match="panel 'one' draws door-single-front-cpu, not among the grid's presets"):
+        load_grid(str(path), [])
+
+
 def _free_port():
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -22,7 +22,8 @@ CHOICE_COLUMNS = {"chosen_sees": "chosen viewpoint", "oracle_sees": "some candid
 def load_sweep(directory: str | Path) -> dict:
     """{"grid", "presets", "curves": {preset: [(steps, returns, successes) per seed]},
     "choices": {preset: [choice_visibility.json of each seed that has one (viewimag visibility --run)]},
-    "synthesis": {preset: the synthesizer its runs imagine with (None: no imagined view)}}."""
+    "synthesis": {preset: the synthesizer its runs imagine with (None: no imagined view)},
+    "panels": {title: presets} (empty: one panel)}."""
     directory = Path(directory)
     manifest = directory / "sweep.json"
     if not manifest.exists():
@@ -47,16 +48,22 @@ def load_sweep(directory: str | Path) -> dict:
             if (run / "choice_visibility.json").exists():
                 choices.setdefault(name, []).append(json.loads((run / "choice_visibility.json").read_text()))
     return {"grid": info["grid"], "presets": info["presets"], "curves": curves, "choices": choices,
-            "synthesis": synthesis, "dir": str(directory)}
+            "synthesis": synthesis, "dir": str(directory), "panels": info.get("panels") or _built_in_panels(info)}
+
+
+def _built_in_panels(info: dict) -> dict[str, list[str]]:
+    """The panels of a named grid, for manifests written before sweep.json recorded them."""
+    from viewimag.run.grids import GRIDS, PANELS
+
+    return {name: GRIDS[name] for name in PANELS.get(info["grid"], [])}
 
 
 def panels(sweep: dict) -> list[dict]:
-    """A sweep as figure panels: one, or one per paper panel its grid combines (fig1-door-cpu)."""
-    from viewimag.run.grids import GRIDS, PANELS
-
-    return [sweep | {"grid": name, "presets": [p for p in sweep["presets"] if p in GRIDS[name]],
-                     "curves": {p: c for p, c in sweep["curves"].items() if p in GRIDS[name]}}
-            for name in PANELS.get(sweep["grid"], [])] or [sweep]
+    """A sweep as figure panels: one, or one per panel its grid names (fig1-door-cpu: the paper's middle
+    and right panels; a grid file's ``panels``)."""
+    return [sweep | {"grid": name, "presets": [p for p in sweep["presets"] if p in drawn],
+                     "curves": {p: c for p, c in sweep["curves"].items() if p in drawn}}
+            for name, drawn in sweep["panels"].items()] or [sweep]
 
 
 def aligned(runs: list[tuple], upto: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

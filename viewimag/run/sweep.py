@@ -19,7 +19,7 @@ import yaml
 
 from viewimag.config import apply_overrides
 from viewimag.errors import UserError
-from viewimag.run.grids import GRID_OVERRIDES, GRIDS
+from viewimag.run.grids import GRID_OVERRIDES, GRIDS, PANELS
 from viewimag.run.train import DONE, preset
 
 
@@ -28,19 +28,27 @@ class Grid:
     name: str
     presets: list[str]
     overrides: list[str] = field(default_factory=list)  # key=value for every run of the grid
+    # Figure 1 panels drawn from the sweep, {title: presets} (empty: one panel of every preset)
+    panels: dict[str, list[str]] = field(default_factory=dict)
 
 
 def load_grid(spec: str, overrides: list[str]) -> Grid:
-    """A named grid, or a YAML file ``{name: ..., presets: [...], overrides: [...]}``."""
+    """A named grid, or a YAML file ``{name: ..., presets: [...], overrides: [...], panels: {title: [...]}}``
+    (``overrides`` and ``panels`` optional)."""
     if spec in GRIDS:
-        grid = Grid(spec, list(GRIDS[spec]), list(GRID_OVERRIDES.get(spec, [])))
+        grid = Grid(spec, list(GRIDS[spec]), list(GRID_OVERRIDES.get(spec, [])),
+                    {name: list(GRIDS[name]) for name in PANELS.get(spec, [])})
     elif spec.endswith((".yaml", ".yml")) and Path(spec).is_file():
         try:
             data = yaml.safe_load(Path(spec).read_text())
             grid = Grid(str(data["name"]), [str(p) for p in data["presets"]],
-                        [str(o) for o in data.get("overrides", [])])
-        except (yaml.YAMLError, KeyError, TypeError) as e:
+                        [str(o) for o in data.get("overrides", [])],
+                        {str(k): [str(p) for p in v] for k, v in (data.get("panels") or {}).items()})
+        except (yaml.YAMLError, KeyError, TypeError, AttributeError) as e:
             raise UserError(f"{spec}: not a grid file with name, presets and overrides ({e})") from None
+        for title, presets in grid.panels.items():
+            if stray := [p for p in presets if p not in grid.presets]:
+                raise UserError(f"{spec}: panel '{title}' draws {', '.join(stray)}, not among the grid's presets")
     else:
         raise UserError(f"unknown grid '{spec}'; valid: {', '.join(GRIDS)} or a .yaml file")
     grid.overrides += overrides
@@ -91,7 +99,7 @@ def check_out_dir(out: Path, grid: Grid, seeds: int) -> None:
         raise UserError(f"{out} is not empty and holds no sweep; choose another --out")
     out.mkdir(parents=True, exist_ok=True)
     manifest.write_text(json.dumps({"grid": grid.name, "presets": grid.presets, "overrides": grid.overrides,
-                                    "seeds": seeds}, indent=2))
+                                    "seeds": seeds, "panels": grid.panels}, indent=2))
 
 
 def tail(path: Path, lines: int = 5) -> str:

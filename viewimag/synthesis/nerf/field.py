@@ -35,8 +35,6 @@ def positional_encoding(x: torch.Tensor, freqs: int) -> torch.Tensor:
     return torch.cat([x, torch.sin(xs), torch.cos(xs)], -1)
 
 
-
-
 def padded_index(idx: torch.Tensor) -> torch.Tensor:
     """Indices ``idx`` (n,) followed by zeros (a valid index) up to a multiple of ``ROW_QUANTUM``."""
     return F.pad(idx, (0, -len(idx) % ROW_QUANTUM))
