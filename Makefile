@@ -69,16 +69,19 @@ fig1-door-cpu: setup
 	scripts/keep-results.sh results/fig1-door-cpu $(FIG1)
 
 # Figure 1 on Lift at the learn-cpu budget, pixels only (docs/experiments.md): the eight arms of
-# grids/fig1-lift-cpu.yaml (the claims' six and the paper's left panel; two panels of Figure 1), three seeds each, seed 0 of every arm first (30,000 steps a run, two at a time; the wall times of each run:
-# docs/experiments.md), every run resuming or skipped when done; then the random policy's return, the
-# chosen viewpoints' visibility, the per-seed learning table, Figure 1, the results and claims tables, the saliency
-# of vi-learn-22 seed 0 beside single-front (beside the shipped single-front agent where seed 0 has no
+# grids/fig1-lift-cpu.yaml (the claims' six and the paper's left panel; two panels of Figure 1), three seeds
+# each, seed 0 of every arm first (30,000 steps a run, two at a time; the wall times of each run:
+# docs/experiments.md), every run resuming or skipped when done (on a fresh clone, the finished runs kept in
+# results/ are put back first, and skipped); then the random policy's return, the chosen viewpoints'
+# visibility, the per-seed learning table, Figure 1, the results and claims tables, the saliency of
+# vi-learn-22 seed 0 beside single-front (beside the shipped single-front agent where seed 0 has no
 # checkpoint, as after restoring finished runs from results/; the file names the baseline), π's choices over
 # training, the HTML report, and every run's small files under results/fig1-lift-cpu/.
 # Imagines with the NeRF of models/nerf-lift (make nerf-lift).
 FIG1_LIFT := runs/fig1-lift-cpu
 FIG1_LIFT_OUT := results/fig1-lift-cpu
 fig1-lift-cpu: setup models/nerf-lift/nerf.pt
+	scripts/restore-results.sh $(FIG1_LIFT_OUT) $(FIG1_LIFT)
 	$(VENV)/viewimag sweep --grid grids/fig1-lift-cpu.yaml --seeds 3 --workers 2 --threads 1 --out $(FIG1_LIFT)
 	test -e $(FIG1_LIFT)/lift-single-front-cpu/seed0/eval-random.json || \
 	  $(VENV)/viewimag eval --run $(FIG1_LIFT)/lift-single-front-cpu/seed0 --policy random --episodes 20

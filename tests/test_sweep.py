@@ -147,6 +147,28 @@ def test_bad_sweep_input(tmp_path, args, says):
     assert not (tmp_path / "s").exists()
 
 
+def test_kept_results_restore_only_finished_runs_and_never_over_a_run_here(tmp_path):
+    scripts = Path(__file__).parents[1] / "scripts"
+    sweep = tmp_path / "machine" / "s"
+    for run, files in {"a/seed0": ["metrics.jsonl", "done.json"], "a/seed1": ["metrics.jsonl"],
+                       "b/seed0": ["metrics.jsonl", "done.json", "checkpoint.pt"]}.items():
+        (sweep / run).mkdir(parents=True)
+        for f in files:
+            (sweep / run / f).write_text(f"{run}/{f}")
+    (sweep / "sweep.json").write_text("{}")
+    subprocess.run([scripts / "keep-results.sh", tmp_path / "kept", sweep], check=True)
+    fresh = tmp_path / "fresh" / "s"  # another machine: only the repository's copy
+    (fresh / "b/seed0").mkdir(parents=True)
+    (fresh / "b/seed0/metrics.jsonl").write_text("this machine's run")
+    r = subprocess.run([scripts / "restore-results.sh", tmp_path / "kept", fresh], check=True,
+                       capture_output=True, text=True)
+    assert r.stdout.split() == ["restored", str(fresh / "a/seed0")]
+    assert (fresh / "sweep.json").read_text() == "{}"
+    assert sorted(p.name for p in (fresh / "a/seed0").iterdir()) == ["done.json", "metrics.jsonl"]
+    assert not (fresh / "a/seed1").exists()  # unfinished: no done.json, it restarts from its first step
+    assert (fresh / "b/seed0/metrics.jsonl").read_text() == "this machine's run"
+
+
 def test_a_sweep_directory_of_another_grid_is_refused(tmp_path):
     out = tmp_path / "s"
     out.mkdir()
