@@ -140,11 +140,42 @@ def test_ray_sweep_on_a_local_instance(tmp_path, ray_head, monkeypatch):
     (["--grid", "fig1-left-cpu", "--backend", "ray", "--address", f"127.0.0.1:{_free_port()}"],
      "no Ray cluster answers at 127.0.0.1:"),
     (["--grid", "fig1-left-cpu", "--workers", "8", "--threads", "2"], "would oversubscribe"),
+    (["--grid", "fig1-left-cpu", "--only", "lift-single-top-cpu"], "--only lift-single-top-cpu: not a preset of grid"),
+    (["--grid", "fig1-left-cpu", "--seeds", "2", "--only", "lift-single-side-cpu:2"], "a seed below --seeds 2"),
 ])
 def test_bad_sweep_input(tmp_path, args, says):
     r = viewimag("sweep", "--out", str(tmp_path / "s"), *args, timeout=120)
     assert r.returncode == 2 and says in r.stderr, r.stderr
     assert not (tmp_path / "s").exists()
+
+
+def test_a_sweep_lists_its_runs_in_order_with_their_state_and_runs_only_those_asked(tmp_path):
+    from viewimag.run.sweep import budgets, load_grid, trials
+
+    grid, out = load_grid("fig1-left-cpu", []), tmp_path / "s"
+    steps = budgets(grid)["lift-single-front-cpu"]
+    (out / "lift-single-front-cpu/seed0").mkdir(parents=True)
+    manifest = json.dumps({"grid": "fig1-left-cpu", "presets": grid.presets})
+    (out / "sweep.json").write_text(manifest)
+    (out / "lift-single-front-cpu/seed0/done.json").write_text(json.dumps({"steps": steps, "wall_min": 78.1}))
+    (out / "lift-single-side-cpu/seed0").mkdir(parents=True)  # killed while writing its last line
+    (out / "lift-single-side-cpu/seed0/metrics.jsonl").write_text('{"step": 12000}\n{"step": 14000, "te')
+    (out / "lift-single-bird-cpu/seed1").mkdir(parents=True)
+    (out / "lift-single-bird-cpu/seed1/done.json").write_text(json.dumps({"steps": steps // 2}))  # another budget
+    r = viewimag("sweep", "--grid", "fig1-left-cpu", "--seeds", "2", "--out", str(out), "--list")
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.splitlines() == [
+        f"[sweep] fig1-left-cpu -> {out}: 6 runs, 1 done, 2 started, 3 not started",
+        "  lift-single-front-cpu seed 0: done (78.1 min)",
+        "  lift-single-side-cpu seed 0: started (env step 12,000 logged)",
+        "  lift-single-bird-cpu seed 0: not started",
+        "  lift-single-front-cpu seed 1: not started",
+        "  lift-single-side-cpu seed 1: not started",
+        "  lift-single-bird-cpu seed 1: started"]
+    assert (out / "sweep.json").read_text() == manifest  # listing writes nothing
+    chosen = trials(grid, 3, out, ["lift-single-bird-cpu", "lift-single-front-cpu:2"])
+    assert [(t.preset, t.seed) for t in chosen] == [("lift-single-bird-cpu", 0), ("lift-single-bird-cpu", 1),
+                                                   ("lift-single-front-cpu", 2), ("lift-single-bird-cpu", 2)]
 
 
 def test_kept_results_restore_only_finished_runs_and_never_over_a_run_here(tmp_path):

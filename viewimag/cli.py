@@ -275,6 +275,12 @@ def cmd_sweep(args: argparse.Namespace) -> None:
         raise UserError("--seeds, --workers and --threads must be positive")
     grid = sw.load_grid(args.grid, args.overrides)
     out = Path(args.out or f"runs/{grid.name}")
+    only = args.only.split(",") if args.only else None
+    if args.list:
+        sw.check_out_dir(out, grid, args.seeds, write=False)
+        print("\n".join(sw.plan(grid, args.seeds, out, only)))
+        return
+    sw.trials(grid, args.seeds, out, only)  # a bad --only is refused before anything starts
     if args.backend == "ray":
         if not args.address:
             raise UserError("--backend ray needs --address of a running Ray cluster (host:port or 'auto')")
@@ -282,7 +288,8 @@ def cmd_sweep(args: argparse.Namespace) -> None:
     else:
         backend = sw.LocalBackend(args.workers, args.threads)
     sw.check_out_dir(out, grid, args.seeds)
-    state = sw.sweep(grid, args.seeds, out, backend, log=lambda line: print(line, flush=True), poll=args.poll)
+    state = sw.sweep(grid, args.seeds, out, backend, log=lambda line: print(line, flush=True), poll=args.poll,
+                     only=only)
     if state["failed"]:
         print(f"viewimag sweep: {len(state['failed'])} run(s) failed; the same command retries them", file=sys.stderr)
         sys.exit(1)
@@ -486,6 +493,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cpus-per-trial", type=float, help="ray: CPUs reserved per run (default: --threads)")
     p.add_argument("--gpus-per-trial", type=float, default=0.0, help="ray: GPUs per run, fractions allowed")
     p.add_argument("--poll", type=float, default=30.0, help="seconds between progress lines")
+    p.add_argument("--only", help="PRESET or PRESET:SEED, comma-separated: run only these of the grid's runs")
+    p.add_argument("--list", action="store_true", help="print each run in the order the sweep runs them, with "
+                   "its state (done, started, not started), and run nothing")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="for every run, e.g. synthesis.checkpoint=PATH")
     p.set_defaults(func=cmd_sweep)
 

@@ -11,6 +11,7 @@ import queue
 import subprocess
 import sys
 import time
+from collections import Counter
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -76,15 +77,51 @@ class Trial:
         path = self.run / DONE
         return path.exists() and json.loads(path.read_text()).get("steps") == steps
 
+    def status(self, steps: int) -> tuple[str, str]:
+        """("done", "78.1 min"), ("started", "env step 12,000 logged") or ("not started", "")."""
+        if self.done(steps):
+            return "done", f"{json.loads((self.run / DONE).read_text()).get('wall_min', '?')} min"
+        metrics = self.run / "metrics.jsonl"
+        for line in reversed(metrics.read_text().splitlines() if metrics.exists() else []):
+            try:
+                return "started", f"env step {json.loads(line)['step']:,} logged"
+            except (json.JSONDecodeError, KeyError):  # a line torn by a kill
+                continue
+        return ("started", "") if self.run.exists() else ("not started", "")
 
-def trials(grid: Grid, seeds: int, out: Path) -> list[Trial]:
-    """Seed-major: seed 0 of every preset first, so that a sweep cut short still compares every arm."""
-    return [Trial(p, s, out / p / f"seed{s}") for s in range(seeds) for p in grid.presets]
+
+def trials(grid: Grid, seeds: int, out: Path, only: list[str] | None = None) -> list[Trial]:
+    """Seed-major: seed 0 of every preset first, so that a sweep cut short still compares every arm.
+    ``only``: the trials named ``PRESET`` (every seed) or ``PRESET:SEED``, in the same order."""
+    every = [Trial(p, s, out / p / f"seed{s}") for s in range(seeds) for p in grid.presets]
+    if not only:
+        return every
+    names = {f"{t.preset}:{t.seed}" for t in every} | set(grid.presets)
+    if stray := [o for o in only if o not in names]:
+        raise UserError(f"--only {', '.join(stray)}: not a preset of grid '{grid.name}' (or PRESET:SEED with a "
+                        f"seed below --seeds {seeds}); its presets: {', '.join(grid.presets)}")
+    return [t for t in every if t.preset in only or f"{t.preset}:{t.seed}" in only]
 
 
-def check_out_dir(out: Path, grid: Grid, seeds: int) -> None:
+def budgets(grid: Grid) -> dict[str, int]:
+    """The env steps at which each preset's run of the grid is done."""
+    return {p: apply_overrides(preset(p), grid.overrides).steps for p in grid.presets}
+
+
+def plan(grid: Grid, seeds: int, out: Path, only: list[str] | None = None) -> list[str]:
+    """What a sweep would do, without running anything: a line per trial in the order they run."""
+    steps = budgets(grid)
+    listed = trials(grid, seeds, out, only)
+    states = [t.status(steps[t.preset]) for t in listed]
+    counts = Counter(kind for kind, _ in states)
+    head = f"[sweep] {grid.name} -> {out}: {len(listed)} runs, " + ", ".join(f"{n} {k}" for k, n in counts.items())
+    return [head, *(f"  {t.preset} seed {t.seed}: {kind}{f' ({detail})' if detail else ''}"
+                     for t, (kind, detail) in zip(listed, states, strict=True))]
+
+
+def check_out_dir(out: Path, grid: Grid, seeds: int, write: bool = True) -> None:
     """``out`` holds this grid's sweep or nothing: never mix runs of two grids. A grid may grow presets at
-    its end (arms added once the first ones ran)."""
+    its end (arms added once the first ones ran). ``write``: create ``out`` and its manifest."""
     manifest = out / "sweep.json"
     if manifest.exists():
         saved = json.loads(manifest.read_text())
@@ -97,6 +134,8 @@ def check_out_dir(out: Path, grid: Grid, seeds: int) -> None:
                             "presets at its end, not change or reorder these; choose another --out")
     elif out.exists() and any(out.iterdir()):
         raise UserError(f"{out} is not empty and holds no sweep; choose another --out")
+    if not write:
+        return
     out.mkdir(parents=True, exist_ok=True)
     manifest.write_text(json.dumps({"grid": grid.name, "presets": grid.presets, "overrides": grid.overrides,
                                     "seeds": seeds, "panels": grid.panels}, indent=2))
@@ -199,11 +238,14 @@ class RayBackend:
         self.ray.shutdown()
 
 
-def sweep(grid: Grid, seeds: int, out: Path, backend, log=print, poll: float = 30.0) -> dict[str, list[Trial]]:
-    """Run every trial not yet done; report progress every ``poll`` seconds. Returns trials by state."""
-    steps = {p: apply_overrides(preset(p), grid.overrides).steps for p in grid.presets}
-    todo = [t for t in trials(grid, seeds, out) if not t.done(steps[t.preset])]
-    skipped = len(trials(grid, seeds, out)) - len(todo)
+def sweep(grid: Grid, seeds: int, out: Path, backend, log=print, poll: float = 30.0,
+          only: list[str] | None = None) -> dict[str, list[Trial]]:
+    """Run every trial (of ``only``: :func:`trials`) not yet done; report progress every ``poll`` seconds.
+    Returns trials by state."""
+    steps = budgets(grid)
+    chosen = trials(grid, seeds, out, only)
+    todo = [t for t in chosen if not t.done(steps[t.preset])]
+    skipped = len(chosen) - len(todo)
     log(f"[sweep] {grid.name}: {len(todo)} runs to do, {skipped} already done -> {out}")
     running: dict[Future, Trial] = {}
     for t in todo:
