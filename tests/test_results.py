@@ -9,7 +9,15 @@ import yaml
 from scipy import stats
 
 from tests.test_cli import viewimag
-from viewimag.analysis.claims import against_paper, bootstrap_ratio, claims, fieller_ratio, verdict, write_claims
+from viewimag.analysis.claims import (
+    against_paper,
+    bootstrap_ratio,
+    claims,
+    fieller_ratio,
+    seeds_to_decide,
+    verdict,
+    write_claims,
+)
 from viewimag.analysis.results import draw, load_sweep, mean_band, table, write_table
 from viewimag.analysis.results import panels as panels_of
 
@@ -93,6 +101,22 @@ def test_the_paper_ratio_is_ruled_out_exactly_where_the_t_test_at_that_ratio_rej
     assert against_paper(lo, hi, 2.2).startswith("ruled out")  # ...but the paper's 2.2x is excluded
     assert against_paper(lo, hi, 0.5).startswith("exceeded")
     assert against_paper(-np.inf, np.inf, 2.2).startswith("not tested") and against_paper(lo, hi, None) == "–"
+
+
+def test_seeds_to_decide_is_the_fewest_seeds_whose_samples_of_these_means_and_spreads_decide_the_claim():
+    better, worse = np.array([30.0, 60.0, 45.0]), np.array([10.0, 25.0, 15.0])  # unresolved at 3 seeds
+
+    def like(arm: np.ndarray, n: int) -> np.ndarray:  # n seeds with exactly the arm's mean and standard deviation
+        z = np.arange(n) - (n - 1) / 2
+        return arm.mean() + arm.std(ddof=1) * z / z.std(ddof=1)
+
+    def decided(n: int) -> bool:
+        return verdict(*fieller_ratio(like(better, n), like(worse, n))[1:]) in ("holds", "does not hold")
+
+    n = seeds_to_decide(better, worse)
+    assert not decided(3) and n > 3 and decided(n) and not decided(n - 1)
+    assert seeds_to_decide(np.array([5.0, 6.0, 7.0]), np.array([5.0, 6.0, 7.0])) is None  # equal means: never
+    assert seeds_to_decide(np.array([100.0, 101.0, 99.0]), np.array([10.0, 11.0, 9.0])) == 2  # decided at once
 
 
 def test_verdicts_at_three_seeds_keep_their_error_rate_where_the_bootstrap_does_not():

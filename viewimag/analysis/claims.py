@@ -74,17 +74,33 @@ def fieller_ratio(better: np.ndarray, worse: np.ndarray, level: float = 0.95) ->
     """mean(better) / mean(worse) and Fieller's interval: the ratios θ that a t-test of
     mean(better) - θ mean(worse) = 0 does not reject, with min(seeds) - 1 degrees of freedom (conservative
     for unequal variances). Unbounded (-inf, inf) where mean(worse) is itself within its interval of 0."""
+    lo, hi = _fieller(better.mean(), worse.mean(), better.var(ddof=1) / len(better), worse.var(ddof=1) / len(worse),
+                      min(len(better), len(worse)) - 1, level)
+    return mean_ratio(better, worse), lo, hi
+
+
+def _fieller(mb: float, mw: float, vb: float, vw: float, dof: int, level: float) -> tuple[float, float]:
+    """Fieller's interval for mb / mw from the means' variances vb, vw and the t quantile of ``dof``."""
     from scipy import stats
 
-    mb, mw = better.mean(), worse.mean()
-    vb, vw = better.var(ddof=1) / len(better), worse.var(ddof=1) / len(worse)
-    t2 = stats.t.ppf(0.5 + level / 2, min(len(better), len(worse)) - 1) ** 2
-    ratio = mean_ratio(better, worse)
+    t2 = stats.t.ppf(0.5 + level / 2, dof) ** 2
     a = mw ** 2 - t2 * vw  # the quadratic (mb - θ mw)^2 - t2 (vb + θ^2 vw) <= 0 in θ
     if a <= 0:
-        return ratio, -math.inf, math.inf
+        return -math.inf, math.inf
     half = math.sqrt(t2 * (mb ** 2 * vw + vb * a))  # the discriminant's root, >= 0 where a > 0
-    return ratio, float((mb * mw - half) / a), float((mb * mw + half) / a)
+    return float((mb * mw - half) / a), float((mb * mw + half) / a)
+
+
+def seeds_to_decide(better: np.ndarray, worse: np.ndarray, level: float = 0.95, most: int = 100) -> int | None:
+    """The fewest seeds per arm at which Fieller's interval would exclude 1, were each arm's mean and
+    standard deviation over seeds what they are now: a projection for planning, not a result. None where
+    more than ``most`` would be needed (or the means are equal)."""
+    mb, mw, sb, sw = better.mean(), worse.mean(), better.var(ddof=1), worse.var(ddof=1)
+    for n in range(2, most + 1):
+        lo, hi = _fieller(mb, mw, sb / n, sw / n, n - 1, level)
+        if math.isfinite(lo) and (lo > 1 or hi < 1):
+            return n
+    return None
 
 
 def bootstrap_ratio(better: np.ndarray, worse: np.ndarray, rng: np.random.Generator,
@@ -174,13 +190,14 @@ def claims(sweeps: list[dict], seed: int = 0) -> list[dict]:
                 if min(len(b), len(w)) < 2:  # one seed gives no interval over seeds
                     ratio = mean_ratio(b, w)
                     row[key] = {"ratio": ratio, "lo": None, "hi": None, "boot_lo": None, "boot_hi": None,
-                                "verdict": "not resolved (one seed)",
+                                "verdict": "not resolved (one seed)", "seeds_to_decide": None,
                                 "paper_factor": "–" if claim.factor is None else "not tested (one seed)"}
                     continue
                 ratio, lo, hi = fieller_ratio(b, w)
                 _, boot_lo, boot_hi = bootstrap_ratio(b, w, rng)
                 row[key] = {"ratio": ratio, "lo": lo, "hi": hi, "boot_lo": boot_lo, "boot_hi": boot_hi,
-                            "verdict": verdict(lo, hi), "paper_factor": against_paper(lo, hi, claim.factor)}
+                            "verdict": verdict(lo, hi), "paper_factor": against_paper(lo, hi, claim.factor),
+                            "seeds_to_decide": seeds_to_decide(b, w)}
             rows.append(row)
     return rows
 
@@ -201,26 +218,28 @@ def _json_safe(x):
 
 
 HEADER = ["task", "claim", "paper", "seeds", "env steps", "final ratio", "95% Fieller", "95% bootstrap",
-          "verdict (final)", "paper's ratio (final)", "AUC ratio", "95% Fieller", "95% bootstrap", "verdict (AUC)",
-          "paper's ratio (AUC)"]
+          "verdict (final)", "paper's ratio (final)", "seeds to decide (final)", "AUC ratio", "95% Fieller",
+          "95% bootstrap", "verdict (AUC)", "paper's ratio (AUC)", "seeds to decide (AUC)"]
 CAPTION = ("Ratios of test return (better arm / worse arm) at the furthest test step both arms reached, over the "
            "seeds that reached it; final: the last test point, AUC: the mean over the curve. 95% intervals over "
            "seeds: Fieller's (t quantiles), which the verdict reads (a claim holds where it lies above 1; the paper's "
            "ratio, where it gives one, is ruled out where it lies above it), and the "
            f"percentile bootstrap ({RESAMPLES:,} resamples, each arm's seeds on their own), too narrow at 3 seeds "
-           "to rule on.")
+           "to rule on. Seeds to decide, a projection for planning and not a result: the fewest seeds per arm at "
+           "which Fieller's interval would exclude 1, were each arm's mean and spread over seeds what they are now.")
 
 
 def cells(r: dict) -> list[str]:
     """A row of :func:`claims` as the text of HEADER's columns."""
     head = [r["task"], f"{r['claim']} ({r['better']} / {r['worse']})", r["paper"], f"{r['seeds'][0]} / {r['seeds'][1]}"]
     if r["env_steps"] is None:
-        return head + ["–", r["note"]] + [""] * 9
+        return head + ["–", r["note"]] + [""] * (len(HEADER) - len(head) - 2)
     parts = [f"{r['env_steps']:,}"]
     for k in ("final", "auc"):
         v = r[k]
+        n = v["seeds_to_decide"]
         parts += [f"{v['ratio']:.2f}", _interval(v["lo"], v["hi"]), _interval(v["boot_lo"], v["boot_hi"]), v["verdict"],
-                  v["paper_factor"]]
+                  v["paper_factor"], "n/a" if v["lo"] is None else str(n) if n else "over 100"]
     return head + parts
 
 
