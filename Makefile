@@ -86,7 +86,9 @@ fig1-lift-cpu: setup models/nerf-lift/nerf.pt
 	test -e $(FIG1_LIFT)/lift-single-front-cpu/seed0/eval-random.json || \
 	  $(VENV)/viewimag eval --run $(FIG1_LIFT)/lift-single-front-cpu/seed0 --policy random --episodes 20
 	for run in $(FIG1_LIFT)/*-vi-*/seed?; do \
-	  test -e $$run/choice_visibility.json || $(VENV)/viewimag visibility --run $$run --episodes 4 || exit 1; done
+	  if test -e $$run/choice_visibility.json; then :; \
+	  elif test -e $$run/checkpoint.pt; then $(VENV)/viewimag visibility --run $$run --episodes 4 || exit 1; \
+	  else echo "visibility: $$run has no checkpoint (restored from results/): not measured"; fi; done
 	$(VENV)/viewimag learning --runs $(FIG1_LIFT) --out $(FIG1_LIFT_OUT)
 	$(VENV)/viewimag plot --runs $(FIG1_LIFT) --out $(FIG1_LIFT_OUT)/figure1
 	vi=$(FIG1_LIFT)/lift-vi-learn-22-cpu/seed0; base=$(FIG1_LIFT)/lift-single-front-cpu/seed0; \
