@@ -12,6 +12,7 @@ import yaml
 
 from viewimag.errors import UserError
 from viewimag.plotting import pyplot, save
+from viewimag.run.grids import built_in_panels
 from viewimag.run.logger import read_metrics
 
 # The columns of viewimag visibility --run (choice_visibility.json) that the table shows.
@@ -48,14 +49,8 @@ def load_sweep(directory: str | Path) -> dict:
             if (run / "choice_visibility.json").exists():
                 choices.setdefault(name, []).append(json.loads((run / "choice_visibility.json").read_text()))
     return {"grid": info["grid"], "presets": info["presets"], "curves": curves, "choices": choices,
-            "synthesis": synthesis, "dir": str(directory), "panels": info.get("panels") or _built_in_panels(info)}
-
-
-def _built_in_panels(info: dict) -> dict[str, list[str]]:
-    """The panels of a named grid, for manifests written before sweep.json recorded them."""
-    from viewimag.run.grids import GRIDS, PANELS
-
-    return {name: GRIDS[name] for name in PANELS.get(info["grid"], [])}
+            "synthesis": synthesis, "dir": str(directory),
+            "panels": info.get("panels") or built_in_panels(info["grid"])}  # older manifests: the named grid's
 
 
 def panels(sweep: dict) -> list[dict]:

@@ -22,6 +22,12 @@ GRIDS |= {f"{name}-cpu": [f"{p}-cpu" for p in presets] for name, presets in list
 # Figure 1 middle and right share two runs: one sweep of the union draws both panels.
 GRIDS["fig1-door-cpu"] = list(dict.fromkeys(GRIDS["fig1-middle-cpu"] + GRIDS["fig1-right-cpu"]))
 PANELS = {"fig1-door-cpu": ["fig1-middle-cpu", "fig1-right-cpu"]}
+
+
+def built_in_panels(grid: str) -> dict[str, list[str]]:
+    """{title: presets} of the Figure 1 panels a named grid draws (none: one panel)."""
+    return {name: list(GRIDS[name]) for name in PANELS.get(grid, [])}
+
 CPU_GRID_OVERRIDES = [f"{k}={v}" for k, v in CPU_GRID_BUDGET.items()]
 GRID_OVERRIDES = {name: CPU_GRID_OVERRIDES for name in ("fig1-middle-cpu", "fig1-right-cpu", "fig1-door-cpu")}
 # The single-view agents learning at the CPU budget.

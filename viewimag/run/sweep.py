@@ -20,7 +20,7 @@ import yaml
 
 from viewimag.config import apply_overrides
 from viewimag.errors import UserError
-from viewimag.run.grids import GRID_OVERRIDES, GRIDS, PANELS
+from viewimag.run.grids import GRID_OVERRIDES, GRIDS, built_in_panels
 from viewimag.run.train import DONE, preset
 
 
@@ -37,8 +37,7 @@ def load_grid(spec: str, overrides: list[str]) -> Grid:
     """A named grid, or a YAML file ``{name: ..., presets: [...], overrides: [...], panels: {title: [...]}}``
     (``overrides`` and ``panels`` optional)."""
     if spec in GRIDS:
-        grid = Grid(spec, list(GRIDS[spec]), list(GRID_OVERRIDES.get(spec, [])),
-                    {name: list(GRIDS[name]) for name in PANELS.get(spec, [])})
+        grid = Grid(spec, list(GRIDS[spec]), list(GRID_OVERRIDES.get(spec, [])), built_in_panels(spec))
     elif spec.endswith((".yaml", ".yml")) and Path(spec).is_file():
         try:
             data = yaml.safe_load(Path(spec).read_text())
