@@ -107,8 +107,10 @@ fig1-lift-cpu: setup models/nerf-lift/nerf.pt
 # models/nerf-lift/nerf.pt (times: docs/view-synthesis.md). The checkpoint and the results come with the project:
 # with them there, this target does nothing and fig1-lift-cpu trains no NeRF (delete results/nerf-lift/ to
 # evaluate again, models/nerf-lift/ to train again).
-LIFT_ENV := --task Lift --controller OSC_POSITION --hand-box true --horizon 200 --views front,22,side --policy mixed
-nerf-lift: setup models/nerf-lift/nerf.pt results/nerf-lift/eval.json results/nerf-lift/fig2_left.png
+LIFT_TASK := --task Lift --controller OSC_POSITION --hand-box true --horizon 200 --policy mixed
+LIFT_ENV := $(LIFT_TASK) --views front,22,side
+nerf-lift: setup models/nerf-lift/nerf.pt results/nerf-lift/eval.json results/nerf-lift/fig2_left.png \
+	results/nerf-lift/eval_v3.json
 
 models/nerf-lift/nerf.pt:
 	$(MAKE) runs/nerf-lift/nerf.pt
@@ -132,6 +134,18 @@ results/nerf-lift/eval.json: | models/nerf-lift/nerf.pt data/lift_eval.h5
 
 results/nerf-lift/fig2_left.png: | models/nerf-lift/nerf.pt data/lift_eval.h5
 	$(VENV)/viewimag nerf-figure --checkpoint models/nerf-lift/nerf.pt --data data/lift_eval.h5 --out $@
+
+# The same held-out episodes from the 3-set's viewpoints, which the NeRF did not train on (docs/view-synthesis.md).
+data/lift_eval_v3.h5: | setup
+	$(VENV)/viewimag collect $(LIFT_TASK) --views front,3 --episodes 4 --seed 1000 --out $@ --resume
+
+results/nerf-lift/eval_v3.json: | models/nerf-lift/nerf.pt data/lift_eval_v3.h5
+	mkdir -p $(@D)
+	$(VENV)/viewimag eval-nerf --checkpoint models/nerf-lift/nerf.pt --data data/lift_eval_v3.h5 --out $@ --stride 10 \
+		> results/nerf-lift/eval_v3.txt
+	$(VENV)/viewimag nerf-figure --checkpoint models/nerf-lift/nerf.pt --data data/lift_eval_v3.h5 \
+		--out results/nerf-lift/fig2_v3.png
+	cat results/nerf-lift/eval_v3.txt
 
 # The view-synthesis protocol on Door (its cost: docs/view-synthesis-experiments.md; every step
 # resumes or is skipped when done): 80 random-policy episodes recorded every 5th step, the cpu-preset NeRF,

@@ -85,6 +85,32 @@ def test_a_grid_file_names_its_panels_and_the_sweep_directory_keeps_them(tmp_pat
         load_grid(str(path), [])
 
 
+def test_a_grid_file_gives_one_preset_its_own_overrides(tmp_path):
+    """preset_overrides apply to that preset's runs alone, after the grid's; they set its budget and its
+    command, the sweep directory records them, and one naming a preset outside the grid is refused."""
+    from viewimag.run.sweep import budgets, check_out_dir, load_grid, trials
+
+    spec = {"name": "tiny", "presets": ["lift-single-front-cpu", "lift-single-side-cpu"], "overrides": SWEEP_TINY,
+            "preset_overrides": {"lift-single-side-cpu": ["steps=160", "env.image_size=32"]}}
+    path = tmp_path / "grid.yaml"
+    path.write_text(yaml.safe_dump(spec))
+    grid = load_grid(str(path), ["seed=3"])
+    assert grid.overrides_for("lift-single-front-cpu") == [*SWEEP_TINY, "seed=3"]
+    assert grid.overrides_for("lift-single-side-cpu") == [*SWEEP_TINY, "seed=3", "steps=160", "env.image_size=32"]
+    assert budgets(grid) == {"lift-single-front-cpu": 80, "lift-single-side-cpu": 160}
+    front, side = trials(grid, 1, tmp_path / "s")
+    assert "steps=160" in side.command(grid.overrides_for(side.preset))
+    assert "steps=160" not in front.command(grid.overrides_for(front.preset))
+    check_out_dir(tmp_path / "s", grid, 1)
+    assert json.loads((tmp_path / "s" / "sweep.json").read_text())["preset_overrides"] == spec["preset_overrides"]
+    path.write_text(yaml.safe_dump(spec | {"preset_overrides": {"door-single-front-cpu": ["steps=10"]}}))
+    with pytest.raises(UserError, match="preset_overrides name door-single-front-cpu, not among the grid's presets"):
+        load_grid(str(path), [])
+    path.write_text(yaml.safe_dump(spec | {"preset_overrides": {"lift-single-side-cpu": ["stpes=10"]}}))
+    with pytest.raises(UserError, match="stpes"):
+        load_grid(str(path), [])
+
+
 def _free_port():
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

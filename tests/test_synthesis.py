@@ -873,6 +873,42 @@ def test_eval_nerf_records_its_sample_count_and_provenance(small_data, tmp_path)
     assert [s["iteration"] for s in started] == [0]
 
 
+@pytest.mark.filterwarnings("ignore:viewpoint 'b' lies outside the range")
+def test_eval_nerf_scores_a_viewpoint_the_nerf_did_not_train_on_against_the_held_out_mean(small_data, tmp_path,
+                                                                                           capsys):
+    """A NeRF whose training views lack 'b' (its checkpoint's meta cut to front and a): eval-nerf still scores b,
+    with the mean of b's held-out images (computed here by hand) as its baseline, marked in the table; a and
+    front keep the training means. A named camera the NeRF never saw is a clear error."""
+    from viewimag import cli
+
+    out = tmp_path / "run"
+    train_nerf(str(small_data), str(out), tiny_config(1))
+    blob = torch.load(out / "nerf.pt", weights_only=False)
+    meta = blob["meta"]
+    trained_means = np.asarray(meta["mean_images"])
+    for key in ("viewpoints", "c2w", "K", "mean_images"):
+        meta[key] = meta[key][:2]
+    torch.save(blob, tmp_path / "two.pt")
+    with MultiViewDataset(small_data) as data:
+        means, held_out = nerf_eval.baseline_means(load_model(tmp_path / "two.pt")[1], data)
+        b = np.concatenate([data.group(e)["images"][:, 2] for e in range(len(data))]).astype(np.float64)
+    assert held_out == ["b"]
+    np.testing.assert_array_equal(means[:2], trained_means[:2])
+    np.testing.assert_array_equal(means[2], b.mean(0).round().astype(np.uint8))
+    cli.main(["eval-nerf", "--checkpoint", str(tmp_path / "two.pt"), "--data", str(small_data),
+              "--out", str(tmp_path / "eval.json"), "--stride", "2"])
+    saved = json.loads((tmp_path / "eval.json").read_text())["viewpoints"]
+    assert saved["a"]["mean_from"] == "training" and saved["b"]["mean_from"] == "held-out"
+    printed = capsys.readouterr().out
+    assert "\nb*  " in printed and "\na   " in printed and "* not a training viewpoint of the NeRF (1)" in printed
+    meta["viewpoints"][0] = dict(meta["viewpoints"][0], name="side", camera="side")  # front: a camera it never saw
+    torch.save(blob, tmp_path / "side.pt")
+    with pytest.raises(SystemExit):
+        cli.main(["eval-nerf", "--checkpoint", str(tmp_path / "side.pt"), "--data", str(small_data),
+                  "--out", str(tmp_path / "eval.json")])
+    assert "named cameras front were not among them" in capsys.readouterr().err
+
+
 def test_nerf_figure_takes_viewpoints_in_any_order_and_names_a_bad_one(small_data, tmp_path, monkeypatch, capsys):
     from viewimag import cli
     from viewimag.analysis import views

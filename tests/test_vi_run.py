@@ -3,9 +3,11 @@ proprioception): it trains, tests, checkpoints, and a run killed with SIGKILL re
 optimizer included)."""
 
 import json
+from concurrent.futures import Future
 
 import pytest
 import torch
+import yaml
 
 from tests.test_cli import viewimag
 from tests.test_train import TINY, kill_then_resume
@@ -73,3 +75,39 @@ def test_vi_needs_a_matching_nerf(tiny_nerf, tmp_path):
     r = viewimag("train", "--preset", "lift-vi-learn-3-cpu", "--run", str(tmp_path / "d"), "env.views=front,side",
                  "synthesis.name=oracle", *VI_TINY)
     assert r.returncode == 2 and "view-imagination takes one real view" in r.stderr
+
+
+class _Recorder:
+    """A sweep backend that runs nothing: it records each command and answers success."""
+
+    def __init__(self):
+        self.commands = []
+
+    def submit(self, command, log):
+        self.commands.append(command)
+        done = Future()
+        done.set_result(0)
+        return done
+
+    def close(self):
+        pass
+
+
+def test_a_sweep_refuses_a_nerf_that_cannot_imagine_a_run_before_starting_any(tiny_nerf, tmp_path):
+    """The NeRF knows front and the 3-set: a grid with vi-learn-22 is refused before its single-view run
+    starts; with that arm's candidates set to views the NeRF knows (preset_overrides), every run is submitted,
+    the override on the vi arm's command alone."""
+    from viewimag.run.sweep import load_grid, sweep
+
+    spec = {"name": "nerf", "presets": ["lift-single-front-cpu", "lift-vi-learn-22-cpu"],
+            "overrides": [*VI_TINY, f"synthesis.checkpoint={tiny_nerf}"]}
+    path, out = tmp_path / "grid.yaml", tmp_path / "sweep"
+    path.write_text(yaml.safe_dump(spec))
+    r = viewimag("sweep", "--grid", str(path), "--seeds", "1", "--out", str(out), "--workers", "1")
+    assert r.returncode == 2 and "not trained on the candidate viewpoints v22_00" in r.stderr, r.stderr
+    assert not (out / "lift-single-front-cpu").exists()
+    pick = "agent.viewpoint.candidates=v3_00,v3_02"
+    path.write_text(yaml.safe_dump(spec | {"preset_overrides": {"lift-vi-learn-22-cpu": [pick]}}))
+    backend = _Recorder()
+    state = sweep(load_grid(str(path), []), 1, out, backend, log=lambda _: None, poll=0.01)
+    assert len(state["done"]) == 2 and [pick in c for c in backend.commands] == [False, True]

@@ -97,10 +97,13 @@ def _eval_data(args: argparse.Namespace, meta):
     from viewimag.envs.dataset import MultiViewDataset
 
     data = MultiViewDataset(args.data)
-    if data.task != meta.task or data.viewpoint_names != [v.name for v in meta.viewpoints]:
+    trained = {v.name for v in meta.viewpoints}
+    unknown = [v.name for v in data.viewpoints if v.name not in trained and not v.is_free]
+    if data.task != meta.task or unknown:
         data.close()
-        raise UserError(f"{args.data}: task {data.task} with views {data.viewpoint_names[:3]}... does not match "
-                        f"the NeRF's training data (task {meta.task}, {len(meta.viewpoints)} views)")
+        raise UserError(f"{args.data}: task {data.task} with views {', '.join(data.viewpoint_names[:3])}... does not "
+                        f"match the NeRF's training data (task {meta.task}, {len(meta.viewpoints)} views): "
+                        + (f"named cameras {', '.join(unknown)} were not among them" if unknown else "another task"))
     return data
 
 
@@ -118,8 +121,9 @@ def cmd_eval_nerf(args: argparse.Namespace) -> None:
 
     synth, meta = _synthesizer(args)
     with _eval_data(args, meta) as data:
-        results = nerf_eval.evaluate(synth, data, meta.mean_images, args.real_view, args.stride,
-                                     episodes=args.episodes)
+        means, held_out = nerf_eval.baseline_means(meta, data)
+        results = nerf_eval.evaluate(synth, data, means, args.real_view, args.stride, episodes=args.episodes,
+                                     held_out_means=held_out)
     results.update(checkpoint=args.checkpoint, data=args.data, synthesizer=args.synthesizer,
                    samples=getattr(synth, "samples", None), provenance=provenance())
     print(nerf_eval.table(results))

@@ -2,9 +2,10 @@
 
 From the single real view of each step, every other viewpoint is imagined and compared with the
 true image. Two trivial baselines sit in the same table: the mean training image of that viewpoint
-and the real input view itself. PSNR is also computed over the *moving* pixels alone (where the
-true image differs from that viewpoint's mean image), since a blurry mean scene scores a high
-overall PSNR while getting the arm and the door wrong.
+(for a viewpoint the NeRF did not train on, the mean of the held-out data's own images: a baseline that
+has seen the test scenes) and the real input view itself. PSNR is also computed over the *moving*
+pixels alone (where the true image differs from that viewpoint's mean image), since a blurry mean
+scene scores a high overall PSNR while getting the arm and the door wrong.
 """
 
 from __future__ import annotations
@@ -22,11 +23,28 @@ from viewimag.synthesis.base import Scene, Synthesizer
 from viewimag.synthesis.metrics import moving_mask, psnr, ssim
 
 
+def baseline_means(meta, data: MultiViewDataset) -> tuple[np.ndarray, list[str]]:
+    """The mean image of each viewpoint of ``data`` (V, H, W, 3) uint8: the NeRF's training mean where it
+    trained on that viewpoint, else the mean of every recorded step of ``data``; and the names of the latter."""
+    trained = {v.name: i for i, v in enumerate(meta.viewpoints)}
+    held_out = [n for n in data.viewpoint_names if n not in trained]
+    means = []
+    for j, name in enumerate(data.viewpoint_names):
+        if name in trained:
+            means.append(meta.mean_images[trained[name]])
+        else:
+            rows = np.concatenate([data.group(e)["images"][:, j] for e in range(len(data))]).astype(np.float64)
+            means.append(rows.mean(0).round().astype(np.uint8))
+    return np.stack(means), held_out
+
+
 def evaluate(synth: Synthesizer, data: MultiViewDataset, mean_images: np.ndarray, real_view: str = "front",
-             stride: int = 5, log=print, episodes: int | None = None) -> dict:
+             stride: int = 5, log=print, episodes: int | None = None, held_out_means: list[str] = ()) -> dict:
     """Scores per viewpoint (every viewpoint of ``data`` but the real one) of ``synth`` and the baselines,
     on every ``stride``-th agent step of the first ``episodes`` episodes (all by default; a few training
-    episodes give the generalisation gap). On data recorded every k-th step, ``stride`` is a multiple of k."""
+    episodes give the generalisation gap). On data recorded every k-th step, ``stride`` is a multiple of k.
+    ``mean_images``: one per viewpoint of ``data``; ``held_out_means``: the viewpoints whose mean image is the
+    held-out data's own (:func:`baseline_means`)."""
     if real_view not in data.viewpoint_names:
         raise UserError(f"{data.path}: has no '{real_view}' view to imagine from; views: {data.viewpoint_names}")
     episodes = len(data) if episodes is None else episodes
@@ -70,6 +88,7 @@ def evaluate(synth: Synthesizer, data: MultiViewDataset, mean_images: np.ndarray
             "mean_psnr": psnr(m, t), "mean_ssim": ssim(m, t), "mean_psnr_moving": psnr(m, t, mask) if moves else None,
             "input_psnr": psnr(real_img, t), "input_ssim": ssim(real_img, t),
             "moving_fraction": float(mask.float().mean()),
+            "mean_from": "held-out" if data.viewpoint_names[i] in held_out_means else "training",
         }
     return {"steps": len(pred), "episodes": episodes, "stride": stride, "real_view": real_view, "viewpoints": rows}
 
@@ -78,6 +97,7 @@ def table(results: dict) -> str:
     head = (f"{'viewpoint':<10} {'PSNR':>6} {'SSIM':>5} {'PSNRmov':>7} | {'mean PSNR':>9} {'SSIM':>5} {'PSNRmov':>7} | "
             f"{'input PSNR':>10} {'SSIM':>5} | {'gain mov':>8}")
     lines, gains, still = [head, "-" * len(head)], [], []
+    novel = [name for name, r in results["viewpoints"].items() if r.get("mean_from") == "held-out"]
     for name, r in results["viewpoints"].items():
         if r["psnr_moving"] is None:
             still.append(name)
@@ -85,11 +105,15 @@ def table(results: dict) -> str:
         else:
             gains.append(r["psnr_moving"] - r["mean_psnr_moving"])
             mov, mean_mov, gain = f"{r['psnr_moving']:7.2f}", f"{r['mean_psnr_moving']:7.2f}", f"{gains[-1]:+8.2f}"
-        lines.append(f"{name:<10} {r['psnr']:6.2f} {r['ssim']:5.3f} {mov} | {r['mean_psnr']:9.2f} "
+        label = name + ("*" if name in novel else "")
+        lines.append(f"{label:<10} {r['psnr']:6.2f} {r['ssim']:5.3f} {mov} | {r['mean_psnr']:9.2f} "
                      f"{r['mean_ssim']:5.3f} {mean_mov} | {r['input_psnr']:10.2f} {r['input_ssim']:5.3f} | {gain}")
     if gains:
         lines.append(f"moving-pixel gain over the mean image: min {min(gains):+.2f} dB, mean {np.mean(gains):+.2f} dB "
                      f"({sum(g >= 3 for g in gains)}/{len(gains)} viewpoints >= +3 dB)")
+    if novel:
+        lines.append(f"* not a training viewpoint of the NeRF ({len(novel)}): "
+                     "its mean image is the held-out data's own")
     if still:
         lines.append(f"nothing moves in {len(still)} viewpoint(s), left out of the gain: {', '.join(still)}")
     return "\n".join(lines)

@@ -21,7 +21,7 @@ import yaml
 from viewimag.config import apply_overrides
 from viewimag.errors import UserError
 from viewimag.run.grids import GRID_OVERRIDES, GRIDS, built_in_panels
-from viewimag.run.train import DONE, preset
+from viewimag.run.train import DONE, check_imagination, preset
 
 
 @dataclass
@@ -31,11 +31,17 @@ class Grid:
     overrides: list[str] = field(default_factory=list)  # key=value for every run of the grid
     # Figure 1 panels drawn from the sweep, {title: presets} (empty: one panel of every preset)
     panels: dict[str, list[str]] = field(default_factory=dict)
+    # key=value for the runs of one preset, after ``overrides`` (an arm that needs a setting the others must not get)
+    preset_overrides: dict[str, list[str]] = field(default_factory=dict)
+
+    def overrides_for(self, name: str) -> list[str]:
+        return [*self.overrides, *self.preset_overrides.get(name, [])]
 
 
 def load_grid(spec: str, overrides: list[str]) -> Grid:
-    """A named grid, or a YAML file ``{name: ..., presets: [...], overrides: [...], panels: {title: [...]}}``
-    (``overrides`` and ``panels`` optional)."""
+    """A named grid, or a YAML file ``{name: ..., presets: [...], overrides: [...], panels: {title: [...]},
+    preset_overrides: {preset: [...]}}`` (all but ``name`` and ``presets`` optional). ``overrides`` (the
+    command line's) apply to every run, after the grid's own."""
     if spec in GRIDS:
         grid = Grid(spec, list(GRIDS[spec]), list(GRID_OVERRIDES.get(spec, [])), built_in_panels(spec))
     elif spec.endswith((".yaml", ".yml")) and Path(spec).is_file():
@@ -43,17 +49,19 @@ def load_grid(spec: str, overrides: list[str]) -> Grid:
             data = yaml.safe_load(Path(spec).read_text())
             grid = Grid(str(data["name"]), [str(p) for p in data["presets"]],
                         [str(o) for o in data.get("overrides", [])],
-                        {str(k): [str(p) for p in v] for k, v in (data.get("panels") or {}).items()})
+                        {str(k): [str(p) for p in v] for k, v in (data.get("panels") or {}).items()},
+                        {str(k): [str(o) for o in v] for k, v in (data.get("preset_overrides") or {}).items()})
         except (yaml.YAMLError, KeyError, TypeError, AttributeError) as e:
             raise UserError(f"{spec}: not a grid file with name, presets and overrides ({e})") from None
-        for title, presets in grid.panels.items():
+        named = [(f"panel '{title}' draws", presets) for title, presets in grid.panels.items()]
+        for what, presets in [*named, ("preset_overrides name", list(grid.preset_overrides))]:
             if stray := [p for p in presets if p not in grid.presets]:
-                raise UserError(f"{spec}: panel '{title}' draws {', '.join(stray)}, not among the grid's presets")
+                raise UserError(f"{spec}: {what} {', '.join(stray)}, not among the grid's presets")
     else:
         raise UserError(f"unknown grid '{spec}'; valid: {', '.join(GRIDS)} or a .yaml file")
     grid.overrides += overrides
     for name in grid.presets:  # every run's config must resolve before anything starts
-        cfg = apply_overrides(preset(name), grid.overrides)
+        cfg = apply_overrides(preset(name), grid.overrides_for(name))
         cfg.validate()
     return grid
 
@@ -104,7 +112,7 @@ def trials(grid: Grid, seeds: int, out: Path, only: list[str] | None = None) -> 
 
 def budgets(grid: Grid) -> dict[str, int]:
     """The env steps at which each preset's run of the grid is done."""
-    return {p: apply_overrides(preset(p), grid.overrides).steps for p in grid.presets}
+    return {p: apply_overrides(preset(p), grid.overrides_for(p)).steps for p in grid.presets}
 
 
 def plan(grid: Grid, seeds: int, out: Path, only: list[str] | None = None) -> list[str]:
@@ -137,7 +145,8 @@ def check_out_dir(out: Path, grid: Grid, seeds: int, write: bool = True) -> None
         return
     out.mkdir(parents=True, exist_ok=True)
     manifest.write_text(json.dumps({"grid": grid.name, "presets": grid.presets, "overrides": grid.overrides,
-                                    "seeds": seeds, "panels": grid.panels}, indent=2))
+                                    "preset_overrides": grid.preset_overrides, "seeds": seeds, "panels": grid.panels},
+                                   indent=2))
 
 
 def tail(path: Path, lines: int = 5) -> str:
@@ -240,16 +249,19 @@ class RayBackend:
 def sweep(grid: Grid, seeds: int, out: Path, backend, log=print, poll: float = 30.0,
           only: list[str] | None = None) -> dict[str, list[Trial]]:
     """Run every trial (of ``only``: :func:`trials`) not yet done; report progress every ``poll`` seconds.
-    Returns trials by state."""
+    Returns trials by state. Refuses (UserError) before starting any where a run's synthesizer cannot imagine
+    its candidates."""
     steps = budgets(grid)
     chosen = trials(grid, seeds, out, only)
     todo = [t for t in chosen if not t.done(steps[t.preset])]
     skipped = len(chosen) - len(todo)
+    for name in dict.fromkeys(t.preset for t in todo):  # a synthesizer that cannot imagine a run's views fails now
+        check_imagination(apply_overrides(preset(name), grid.overrides_for(name)))
     log(f"[sweep] {grid.name}: {len(todo)} runs to do, {skipped} already done -> {out}")
     running: dict[Future, Trial] = {}
     for t in todo:
         t.run.parent.mkdir(parents=True, exist_ok=True)
-        running[backend.submit(t.command(grid.overrides), str(t.log))] = t
+        running[backend.submit(t.command(grid.overrides_for(t.preset)), str(t.log))] = t
     state: dict[str, list[Trial]] = {"done": [], "failed": []}
     start = time.time()
     while running:

@@ -40,7 +40,7 @@ from viewimag.run.imagine import Imaginer
 from viewimag.run.logger import RunLogger, record_start
 from viewimag.run.process import release_freed_memory, rss_mb
 from viewimag.run.replay import EpisodeReplay
-from viewimag.synthesis.base import SynthesisConfig
+from viewimag.synthesis.base import SynthesisConfig, make_synthesizer
 
 DONE = "done.json"  # written when a run reaches its ``steps``
 RESUMABLE_CHANGES = ("steps", "test_episodes", "agent.device", "agent.compile")  # may differ when a run resumes
@@ -374,6 +374,14 @@ def build_agent(cfg: TrainConfig, env: ViewEnv) -> tuple[Dreamer, Imaginer | Non
     candidates = resolve_views(cfg.agent.viewpoint.candidates, cfg.env.task) if cfg.imagines else []
     agent = Dreamer(views, env.action_dim, cfg.agent, len(candidates), env.proprio_dim)
     return agent, Imaginer(env, agent, candidates, cfg.synthesis) if cfg.imagines else None
+
+
+def check_imagination(cfg: TrainConfig) -> None:
+    """A UserError, before anything runs, where the config's synthesizer cannot imagine its candidates
+    (a NeRF of another task or not trained on them); the run's Imaginer checks the same."""
+    if cfg.imagines:
+        candidates = resolve_views(cfg.agent.viewpoint.candidates, cfg.env.task)
+        make_synthesizer(cfg.synthesis).check(cfg.env.task, candidates)
 
 
 def restore_agent(agent: Dreamer, state: dict, path: Path) -> None:

@@ -46,11 +46,14 @@ class NerfSynthesizer(Synthesizer):
         path = self.config.checkpoint
         if self.meta.task != task:
             raise UserError(f"{path}: the NeRF was trained on {self.meta.task}, not {task}")
-        trained = {v.name for v in self.meta.viewpoints}
+        trained = [v.name for v in self.meta.viewpoints]
         missing = [v.name for v in targets if v.name not in trained]
         if missing:
+            known = ", ".join(trained[:4]) + (f" ... {trained[-1]}" if len(trained) > 4 else "")
             raise UserError(f"{path}: the NeRF was not trained on the candidate viewpoints {', '.join(missing[:5])}"
-                            f"{' ...' if len(missing) > 5 else ''} (it knows {len(trained)} views)")
+                            f"{' ...' if len(missing) > 5 else ''} (it knows {len(trained)} views: {known}); "
+                            "choose candidates among those (agent.viewpoint.candidates=NAME,NAME,...) or train a NeRF "
+                            "on data with these views")
 
     def target_cameras(self, targets: list[Viewpoint]) -> tuple[torch.Tensor, torch.Tensor]:
         size = self.meta.image_size
