@@ -53,7 +53,7 @@ def test_named_cpu_grids_carry_their_budget():
     grid = load_grid("fig1-door-cpu", ["seed=3"])
     middle, right = load_grid("fig1-middle-cpu", []).presets, load_grid("fig1-right-cpu", []).presets
     assert grid.presets == list(dict.fromkeys(middle + right)) and len(grid.presets) == 6
-    assert grid.overrides == [*CPU_GRID_OVERRIDES, "seed=3"]  # the command line's overrides come last
+    assert grid.overrides_for("door-vi-learn-3-cpu") == [*CPU_GRID_OVERRIDES, "seed=3"]  # the command line's last
     assert preset("door-single-front-cpu").steps == 200_000  # the preset itself keeps its size
 
 
@@ -61,7 +61,7 @@ def test_a_grid_file_keeps_its_overrides_and_the_command_lines(tmp_path):
     from viewimag.run.sweep import load_grid
 
     grid = load_grid(str(_grid(tmp_path)), ["seed=3"])
-    assert grid.name == "tiny" and grid.overrides == [*SWEEP_TINY, "seed=3"]
+    assert grid.name == "tiny" and grid.overrides_for("lift-single-side-cpu") == [*SWEEP_TINY, "seed=3"]
     grid = load_grid(str(Path(__file__).parents[1] / "grids/cpu-occluded-nerf.yaml"), [])  # the repository's
     assert grid.presets == ["liftoccluded-vi-learn-22-cpu"] and "synthesis.name=nerf" in grid.overrides
 
@@ -86,8 +86,9 @@ def test_a_grid_file_names_its_panels_and_the_sweep_directory_keeps_them(tmp_pat
 
 
 def test_a_grid_file_gives_one_preset_its_own_overrides(tmp_path):
-    """preset_overrides apply to that preset's runs alone, after the grid's; they set its budget and its
-    command, the sweep directory records them, and one naming a preset outside the grid is refused."""
+    """preset_overrides apply to that preset's runs alone, after the grid's and before the command line's; they
+    set its budget and its command, the sweep directory records them, and one naming a preset outside the grid
+    is refused."""
     from viewimag.run.sweep import budgets, check_out_dir, load_grid, trials
 
     spec = {"name": "tiny", "presets": ["lift-single-front-cpu", "lift-single-side-cpu"], "overrides": SWEEP_TINY,
@@ -96,8 +97,9 @@ def test_a_grid_file_gives_one_preset_its_own_overrides(tmp_path):
     path.write_text(yaml.safe_dump(spec))
     grid = load_grid(str(path), ["seed=3"])
     assert grid.overrides_for("lift-single-front-cpu") == [*SWEEP_TINY, "seed=3"]
-    assert grid.overrides_for("lift-single-side-cpu") == [*SWEEP_TINY, "seed=3", "steps=160", "env.image_size=32"]
+    assert grid.overrides_for("lift-single-side-cpu") == [*SWEEP_TINY, "steps=160", "env.image_size=32", "seed=3"]
     assert budgets(grid) == {"lift-single-front-cpu": 80, "lift-single-side-cpu": 160}
+    assert budgets(load_grid(str(path), ["steps=240"]))["lift-single-side-cpu"] == 240  # the command line wins
     front, side = trials(grid, 1, tmp_path / "s")
     assert "steps=160" in side.command(grid.overrides_for(side.preset))
     assert "steps=160" not in front.command(grid.overrides_for(front.preset))

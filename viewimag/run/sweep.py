@@ -33,9 +33,10 @@ class Grid:
     panels: dict[str, list[str]] = field(default_factory=dict)
     # key=value for the runs of one preset, after ``overrides`` (an arm that needs a setting the others must not get)
     preset_overrides: dict[str, list[str]] = field(default_factory=dict)
+    command_line: list[str] = field(default_factory=list)  # key=value for every run, last of all
 
     def overrides_for(self, name: str) -> list[str]:
-        return [*self.overrides, *self.preset_overrides.get(name, [])]
+        return [*self.overrides, *self.preset_overrides.get(name, []), *self.command_line]
 
 
 def load_grid(spec: str, overrides: list[str]) -> Grid:
@@ -59,7 +60,7 @@ def load_grid(spec: str, overrides: list[str]) -> Grid:
                 raise UserError(f"{spec}: {what} {', '.join(stray)}, not among the grid's presets")
     else:
         raise UserError(f"unknown grid '{spec}'; valid: {', '.join(GRIDS)} or a .yaml file")
-    grid.overrides += overrides
+    grid.command_line = list(overrides)
     for name in grid.presets:  # every run's config must resolve before anything starts
         cfg = apply_overrides(preset(name), grid.overrides_for(name))
         cfg.validate()
@@ -145,8 +146,8 @@ def check_out_dir(out: Path, grid: Grid, seeds: int, write: bool = True) -> None
         return
     out.mkdir(parents=True, exist_ok=True)
     manifest.write_text(json.dumps({"grid": grid.name, "presets": grid.presets, "overrides": grid.overrides,
-                                    "preset_overrides": grid.preset_overrides, "seeds": seeds, "panels": grid.panels},
-                                   indent=2))
+                                    "preset_overrides": grid.preset_overrides, "command_line": grid.command_line,
+                                    "seeds": seeds, "panels": grid.panels}, indent=2))
 
 
 def tail(path: Path, lines: int = 5) -> str:
