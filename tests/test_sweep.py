@@ -89,7 +89,7 @@ def test_a_grid_file_gives_one_preset_its_own_overrides(tmp_path):
     """preset_overrides apply to that preset's runs alone, after the grid's and before the command line's; they
     set its budget and its command, the sweep directory records them, and one naming a preset outside the grid
     is refused."""
-    from viewimag.run.sweep import budgets, check_out_dir, load_grid, trials
+    from viewimag.run.sweep import budgets, check_out_dir, load_grid, plan, trials
 
     spec = {"name": "tiny", "presets": ["lift-single-front-cpu", "lift-single-side-cpu"], "overrides": SWEEP_TINY,
             "preset_overrides": {"lift-single-side-cpu": ["steps=160", "env.image_size=32"]}}
@@ -103,6 +103,7 @@ def test_a_grid_file_gives_one_preset_its_own_overrides(tmp_path):
     front, side = trials(grid, 1, tmp_path / "s")
     assert "steps=160" in side.command(grid.overrides_for(side.preset))
     assert "steps=160" not in front.command(grid.overrides_for(front.preset))
+    assert plan(grid, 1, tmp_path / "s")[1] == "  lift-single-side-cpu's runs also take: steps=160 env.image_size=32"
     check_out_dir(tmp_path / "s", grid, 1)
     assert json.loads((tmp_path / "s" / "sweep.json").read_text())["preset_overrides"] == spec["preset_overrides"]
     path.write_text(yaml.safe_dump(spec | {"preset_overrides": {"door-single-front-cpu": ["steps=10"]}}))

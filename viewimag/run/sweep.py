@@ -123,8 +123,9 @@ def plan(grid: Grid, seeds: int, out: Path, only: list[str] | None = None) -> li
     states = [t.status(steps[t.preset]) for t in listed]
     counts = Counter(kind for kind, _ in states)
     head = f"[sweep] {grid.name} -> {out}: {len(listed)} runs, " + ", ".join(f"{n} {k}" for k, n in counts.items())
-    return [head, *(f"  {t.preset} seed {t.seed}: {kind}{f' ({detail})' if detail else ''}"
-                     for t, (kind, detail) in zip(listed, states, strict=True))]
+    own = [f"  {name}'s runs also take: {' '.join(extra)}" for name, extra in grid.preset_overrides.items()]
+    return [head, *own, *(f"  {t.preset} seed {t.seed}: {kind}{f' ({detail})' if detail else ''}"
+                          for t, (kind, detail) in zip(listed, states, strict=True))]
 
 
 def check_out_dir(out: Path, grid: Grid, seeds: int, write: bool = True) -> None:
