@@ -11,6 +11,7 @@ scene scores a high overall PSNR while getting the arm and the door wrong.
 from __future__ import annotations
 
 import json
+from collections.abc import Collection
 from pathlib import Path
 
 import numpy as np
@@ -39,7 +40,7 @@ def baseline_means(meta, data: MultiViewDataset) -> tuple[np.ndarray, list[str]]
 
 
 def evaluate(synth: Synthesizer, data: MultiViewDataset, mean_images: np.ndarray, real_view: str = "front",
-             stride: int = 5, log=print, episodes: int | None = None, held_out_means: list[str] = ()) -> dict:
+             stride: int = 5, log=print, episodes: int | None = None, held_out_means: Collection[str] = ()) -> dict:
     """Scores per viewpoint (every viewpoint of ``data`` but the real one) of ``synth`` and the baselines,
     on every ``stride``-th agent step of the first ``episodes`` episodes (all by default; a few training
     episodes give the generalisation gap). On data recorded every k-th step, ``stride`` is a multiple of k.

@@ -42,7 +42,7 @@ class Grid:
 def load_grid(spec: str, overrides: list[str]) -> Grid:
     """A named grid, or a YAML file ``{name: ..., presets: [...], overrides: [...], panels: {title: [...]},
     preset_overrides: {preset: [...]}}`` (all but ``name`` and ``presets`` optional). ``overrides`` (the
-    command line's) apply to every run, after the grid's own."""
+    command line's) apply to every run, last: after the grid's own and its ``preset_overrides``."""
     if spec in GRIDS:
         grid = Grid(spec, list(GRIDS[spec]), list(GRID_OVERRIDES.get(spec, [])), built_in_panels(spec))
     elif spec.endswith((".yaml", ".yml")) and Path(spec).is_file():
