@@ -366,3 +366,44 @@ def test_a_run_holds_its_directory_until_closed_and_a_failed_open_lets_go(tmp_pa
     with pytest.raises(UserError, match="corrupt or unreadable checkpoint"):
         Run(tmp_path / "bad", cfg, log=lambda *_: None)
     lock_run(tmp_path / "bad").close()  # the failed Run did not keep the lock
+
+
+def test_a_run_stopped_in_its_warm_up_resumes_from_its_last_chunk_to_the_same_result(tmp_path, monkeypatch):
+    """Stopped first inside the world-model warm-up, then in the first test after it (once the pretraining's
+    metrics are logged at the warm-up's env step): each resume starts from the last warm-up checkpoint, logs
+    no row twice, and the run ends as one never stopped."""
+    import viewimag.run.train as train_module
+
+    monkeypatch.setattr(train_module, "WARMUP_CHUNK", 2)
+    cfg = apply_overrides(preset("lift-single-front-cpu"), ["steps=160", *TINY, "model_warmup=5"])
+    train_module.train(tmp_path / "straight", cfg, log=lambda *_: None)
+    update, test_phase = train_module.Run.update, train_module.Run.test_phase
+    calls = []
+
+    def stop_at_the_fifth_update(self, drawn, behavior=True):
+        calls.append(behavior)
+        if len(calls) == 5:  # the third chunk's first update: chunks of 2 and 2 are checkpointed
+            raise KeyboardInterrupt
+        return update(self, drawn, behavior)
+
+    def stop_in_the_test(self):
+        raise KeyboardInterrupt
+
+    run = tmp_path / "stopped"
+    for stop, updates_at_stop in ((stop_at_the_fifth_update, 4), (stop_in_the_test, 5)):
+        monkeypatch.setattr(train_module.Run, "update" if stop is stop_at_the_fifth_update else "test_phase", stop)
+        with pytest.raises(KeyboardInterrupt):
+            train_module.train(run, cfg, log=lambda *_: None)
+        monkeypatch.setattr(train_module.Run, "update", update)
+        monkeypatch.setattr(train_module.Run, "test_phase", test_phase)
+        state = torch.load(run / "checkpoint.pt", weights_only=False)
+        assert (state["counters"]["updates"], state["counters"]["trained_until"]) == (updates_at_stop, -1)
+        assert not calls[-1]  # stopped in a world-model-only update, or after them all
+    assert len(_metrics(run)) > state["metrics_rows"]  # the pretraining's row, logged after the checkpoint
+    said = []
+    train_module.train(run, cfg, log=said.append)
+    assert "resumed" in said[0] and "5 updates" in said[0]
+    assert _metrics(run) == _metrics(tmp_path / "straight")
+    a, b = (torch.load(r / "checkpoint.pt", weights_only=False) for r in (run, tmp_path / "straight"))
+    assert all(torch.equal(a["agent"][k], b["agent"][k]) for k in a["agent"])
+    assert a["counters"] == b["counters"]

@@ -12,16 +12,20 @@ import numpy as np
 
 
 class RunLogger:
-    def __init__(self, run_dir: Path, resume_step: int | None = None, key: str = "step"):
+    def __init__(self, run_dir: Path, resume_step: int | None = None, key: str = "step",
+                 resume_rows: int | None = None):
         """``resume_step``: the checkpoint's step, after which the rows logged go (None: a fresh run, whose
-        leftovers all go); ``key``: the name of the step in the rows (an agent's env step, a NeRF's iteration)."""
+        leftovers all go); ``resume_rows``: the rows the file had at the checkpoint (``rows``), where several
+        checkpoints share a step; ``key``: the name of the step in the rows (an agent's env step, a NeRF's
+        iteration)."""
         from torch.utils.tensorboard import SummaryWriter
 
         self.path, self.key = run_dir / "metrics.jsonl", key
         if resume_step is None:
             self.path.unlink(missing_ok=True)
+            self.rows = 0
         else:
-            keep_metrics_upto(self.path, key, resume_step)
+            self.rows = keep_metrics_upto(self.path, key, resume_step, resume_rows)
         self._file = open(self.path, "a")
         # TensorBoard hides events at steps >= purge_step: those of the checkpoint's step stay
         self._tb = SummaryWriter(str(run_dir / "tb"), purge_step=0 if resume_step is None else resume_step + 1)
@@ -30,6 +34,7 @@ class RunLogger:
         """One row of metrics.jsonl; in TensorBoard each value under ``group/`` (its key without ``group_``)."""
         self._file.write(json.dumps({self.key: step, **values}) + "\n")
         self._file.flush()
+        self.rows += 1
         for key, value in values.items():
             self._tb.add_scalar(f"{group}/{key.removeprefix(group + '_')}" if group else key, value, step)
 
@@ -51,11 +56,12 @@ def read_metrics(path: str | Path) -> list[dict]:
         return [json.loads(line) for line in f if line.strip()]
 
 
-def keep_metrics_upto(path: Path, key: str, last: int) -> None:
-    """Drop the rows of ``path`` whose ``key`` exceeds ``last``, a checkpoint's position: a resumed run logs
-    them again. The file is replaced whole, so an interruption leaves either the old rows or the kept ones."""
+def keep_metrics_upto(path: Path, key: str, last: int, rows: int | None = None) -> int:
+    """Drop the rows of ``path`` whose ``key`` exceeds ``last``, a checkpoint's position, and those past its
+    first ``rows``: a resumed run logs them again. The file is replaced whole, so an interruption leaves
+    either the old rows or the kept ones. Returns the rows kept."""
     if not path.exists():
-        return
+        return 0
     kept = []
     for line in filter(str.strip, path.read_text().splitlines()):  # blank lines skipped, as read_metrics does
         try:
@@ -64,9 +70,11 @@ def keep_metrics_upto(path: Path, key: str, last: int) -> None:
             break
         if row[key] <= last:
             kept.append(row)
+    kept = kept[:rows]
     part = path.with_suffix(".part")
     part.write_text("".join(json.dumps(row) + "\n" for row in kept))
     os.replace(part, path)
+    return len(kept)
 
 
 def provenance() -> dict:

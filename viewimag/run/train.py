@@ -43,6 +43,7 @@ from viewimag.run.replay import EpisodeReplay
 from viewimag.synthesis.base import SynthesisConfig, make_synthesizer
 
 DONE = "done.json"  # written when a run reaches its ``steps``
+WARMUP_CHUNK = 100  # world-model warm-up updates between its checkpoints (and its progress lines)
 RESUMABLE_CHANGES = ("steps", "test_episodes", "agent.device", "agent.compile")  # may differ when a run resumes
 
 
@@ -465,8 +466,10 @@ class Run:
                 f"({len(self.replay)} episodes, {self.counters.updates:,} updates)")
         else:
             self.replay.restore([])
-        self.logger = RunLogger(self.dir, self.counters.env_steps if state else None)
+        self.logger = RunLogger(self.dir, self.counters.env_steps if state else None,
+                                resume_rows=state.get("metrics_rows") if state else None)
         self.wall_s = state.get("wall_s", 0.0) if state else 0.0  # seconds in the training loop, resumes included
+        self.clock = time.time()  # where wall_s was last brought up to date
         gl = self.env.renderer.gl_renderer()
         compiled = "; the world model's loss compiles at the first update (minutes)" if self.cfg.agent.compile else ""
         log(f"[train] agent on {self.agent.device} in {self.agent.precision}{compiled}; rendering with {gl}")
@@ -474,6 +477,8 @@ class Run:
                      precision=self.agent.precision, gl=gl)
 
     def checkpoint(self) -> None:
+        now = time.time()
+        self.wall_s, self.clock = self.wall_s + now - self.clock, now
         state = {
             "kind": "viewimag-dreamer",
             "config": dataclasses.asdict(self.cfg),
@@ -485,6 +490,7 @@ class Run:
                     "cuda": cuda_rng_states()},
             "episodes": list(self.replay.names),
             "wall_s": self.wall_s,
+            "metrics_rows": self.logger.rows,  # the warm-up's checkpoints share an env step: cut by row on resume
         }
         tmp = self.ckpt.with_suffix(".tmp")
         torch.save(state, tmp)
@@ -536,11 +542,7 @@ class Run:
     def train_phase(self, updates: int, behavior: bool = True) -> None:
         sums: dict[str, float] = defaultdict(float)
         counts: dict[str, int] = defaultdict(int)  # value learning reports only on updates with pool states
-        for i, drawn in enumerate(self.batches(updates)):
-            if not behavior and i % 100 == 0:  # progress, and memory every 100 updates of the long warm-up
-                self.log(f"[train] world-model warm-up: update {i:,}/{updates:,}")
-                self.logger.scalars(self.counters.env_steps, {"train/updates": self.counters.updates + i,
-                                                              **self.memory()})
+        for drawn in self.batches(updates):
             for k, v in self.update(drawn, behavior).items():
                 sums[k] += v
                 counts[k] += 1
@@ -552,6 +554,16 @@ class Run:
             self.log(f"[train] warning: the critic's largest value {means['behavior/value_max']:.1f} exceeds "
                      f"{means['behavior/value_bound']:.1f}, the most the imagined rewards allow (max r / (1 - γ)): "
                      "it extrapolates, and the actor may follow it")
+
+    def warm_up(self) -> None:
+        """The world-model-only updates before behaviour learning, ``WARMUP_CHUNK`` at a time, each chunk
+        checkpointed: a run stopped in the warm-up resumes from its last chunk. Until the warm-up is done
+        the counters' updates are all warm-up updates."""
+        c, total = self.counters, self.cfg.model_warmup
+        while c.updates < total:
+            self.log(f"[train] world-model warm-up: update {c.updates:,}/{total:,}")
+            self.train_phase(min(WARMUP_CHUNK, total - c.updates), behavior=False)
+            self.checkpoint()
 
     def test_phase(self) -> None:
         c = self.counters
@@ -578,10 +590,29 @@ class Run:
         self.log(f"[train] test at env step {c.env_steps:,}: return {np.mean(returns):.1f} ± {np.std(returns):.1f}, "
                  f"success {np.mean(successes):.0%}")
 
+    def learn(self) -> None:
+        """The updates and the test due at the current env step (none before the prefill is collected)."""
+        cfg, c = self.cfg, self.counters
+        if not c.episodes or c.env_steps < cfg.prefill:
+            return
+        if c.trained_until < 0:  # pretraining on the prefill data, as DreamerV1
+            self.warm_up()
+            self.train_phase(cfg.train_steps)
+            c.trained_until = c.env_steps
+        due = (c.env_steps - c.trained_until) // cfg.train_every
+        if due:
+            self.train_phase(due * cfg.train_steps)
+            c.trained_until += due * cfg.train_every
+        if c.env_steps >= c.next_test:
+            self.test_phase()
+            c.next_test = c.env_steps + cfg.test_every
+            plot_run(self.dir, self.logger.read(), cfg.prefill_policy)
+
     def train(self) -> Path:
         cfg, c = self.cfg, self.counters
         start_time, start_steps = time.time(), c.env_steps
-        last = start_time
+        self.clock = start_time
+        self.learn()  # what a run stopped in its warm-up had left to do before its next episode; else nothing
         while c.env_steps < cfg.steps:
             mode = "prefill" if c.env_steps < cfg.prefill else "explore"
             episode = run_episode(self.env, self.agent, episode_seed(cfg.seed, c.episodes), mode, self.rng,
@@ -596,22 +627,7 @@ class Run:
                                               "train/prefill": float(mode == "prefill"),
                                               "train/hand_blocked": float(episode["blocked"][1:].mean())}
                                 | viewpoint_stats(episode, self.imaginer))
-            if c.env_steps >= cfg.prefill:
-                if c.trained_until < 0:  # pretraining on the prefill data, as DreamerV1
-                    if cfg.model_warmup:
-                        self.train_phase(cfg.model_warmup, behavior=False)
-                    self.train_phase(cfg.train_steps)
-                    c.trained_until = c.env_steps
-                due = (c.env_steps - c.trained_until) // cfg.train_every
-                if due:
-                    self.train_phase(due * cfg.train_steps)
-                    c.trained_until += due * cfg.train_every
-                if c.env_steps >= c.next_test:
-                    self.test_phase()
-                    c.next_test = c.env_steps + cfg.test_every
-                    plot_run(self.dir, self.logger.read(), cfg.prefill_policy)
-            now = time.time()
-            self.wall_s, last = self.wall_s + now - last, now
+            self.learn()
             self.checkpoint()
             rate = (c.env_steps - start_steps) / max(time.time() - start_time, 1e-9)
             eta = (cfg.steps - c.env_steps) / max(rate, 1e-9)
