@@ -10,9 +10,10 @@ from viewimag.analysis.learning import report
 from viewimag.errors import UserError
 
 
-def _run(path, tests, phases, random=None, done=None, env=None):
+def _run(path, tests, phases, random=None, done=None, env=None, train=()):
     path.mkdir(parents=True)
-    lines = [{"step": s, "behavior/action_saturation": sat, "behavior/value_max": vmax, "behavior/value_bound": 78.0}
+    lines = [{"step": s, "train/return": r, "train/success": ok, "train/prefill": pre} for s, r, ok, pre in train]
+    lines += [{"step": s, "behavior/action_saturation": sat, "behavior/value_max": vmax, "behavior/value_bound": 78.0}
              for s, sat, vmax in phases]
     lines += [{"step": s, "test/return": r, "test/success": ok} for s, r, ok in tests]
     (path / "metrics.jsonl").write_text("\n".join(json.dumps(m) for m in lines) + "\n")
@@ -27,7 +28,11 @@ def _run(path, tests, phases, random=None, done=None, env=None):
 def test_learning_report_per_seed(tmp_path):
     sweep = tmp_path / "sweep"
     _run(sweep / "lift-x-cpu" / "seed0", [(10000, 1.0, 0.0), (20000, 80.0, 0.5), (30000, 30.0, 0.0)],
-         [(10000, 0.1, 5.0), (20000, 0.3, 90.0)], random=4.0, done=70.5)
+         [(10000, 0.1, 5.0), (20000, 0.3, 90.0)], random=4.0, done=70.5,
+         # exploring episodes after the 20,000 test up to the 30,000 one count (60 and 90); prefill, earlier and
+         # later ones do not
+         train=[(5000, 100.0, 1.0, 1.0), (20000, 20.0, 0.0, 0.0), (25000, 60.0, 1.0, 0.0), (30000, 90.0, 0.0, 0.0),
+                (30200, 5.0, 0.0, 0.0)])
     _run(sweep / "lift-x-cpu" / "seed1", [(10000, 2.0, 0.0), (20000, 50.0, 0.25), (30000, 60.0, 0.375)],
          [(10000, 0.05, 1.0), (20000, 0.15, 10.0)])
     md, js, png = report([sweep], tmp_path / "out")
@@ -36,9 +41,12 @@ def test_learning_report_per_seed(tmp_path):
     assert (a["final_return"], a["final_vs_random"], a["best_return"], a["best_at"]) == (30.0, 7.5, 80.0, 20000)
     assert a["fell_below_half_best"] and not b["fell_below_half_best"]  # 30 < 40; 60 is the best
     assert (a["max_saturation"], a["critic_above_bound"], a["wall_min"], a["finished"]) == (0.3, 1, 70.5, True)
+    assert (a["explore_return"], a["explore_success"], a["explore_episodes"]) == (75.0, 0.5, 2)
+    assert b["explore_episodes"] == 0
     assert b["random_return"] == 4.0 and b["final_vs_random"] == 15.0  # the preset's baseline, from seed0
     assert (b["final_success"], b["best_success"], b["finished"]) == (0.375, 0.375, False)
     assert "| lift-x-cpu | seed1 (running) | 30,000 | 60.0 | 15.0× |" in md.read_text()
+    assert "| no | – |" in md.read_text() and "| yes | 75.0 / 50% (2) |" in md.read_text()
     assert "Test episodes per point: 8" in md.read_text() and png.stat().st_size > 10_000
     _run(tmp_path / "lone", [(10000, 1.0, 0.0)], [(10000, 0.1, 1.0)])
     with pytest.raises(UserError, match="no random-policy baseline for lone"):

@@ -1,5 +1,9 @@
 """Whether agents learn: every seed's test curve against the random policy, and the signs of collapse
-(saturated actions, a critic above what the imagined rewards allow), from run directories.
+(saturated actions, a critic above what the imagined rewards allow), from run directories. Beside each
+seed's last test point (its greedy policy, a few test episodes) stands what the same agent did while
+training since the test point before (the actor's samples with exploration noise, and with view-imagination
+viewpoints sampled from π; more episodes): a last test far below it is the greedy policy or the test's few
+episodes, a low one in both is a collapse.
 
 ``viewimag learning --runs DIR ...`` takes training runs or sweep directories (every ``<preset>/seed<k>``
 run in them); each run's random baseline is its ``eval-random.json`` (``viewimag eval --policy random``)
@@ -38,6 +42,7 @@ def load(run: Path) -> dict:
     metrics = read_metrics(run / "metrics.jsonl")
     tests = [m for m in metrics if "test/return" in m]
     phases = [m for m in metrics if "behavior/action_saturation" in m]
+    explored = [m for m in metrics if "train/return" in m and not m.get("train/prefill")]
     done = json.loads((run / "done.json").read_text()) if (run / "done.json").exists() else {}
     random = json.loads((run / "eval-random.json").read_text()) if (run / "eval-random.json").exists() else None
     name = run.parent.name if run.name.startswith("seed") else run.name
@@ -46,6 +51,9 @@ def load(run: Path) -> dict:
     return {"run": str(run), "preset": name, "seed": run.name, "done": bool(done), "wall_min": done.get("wall_min"),
             "steps": np.array([m["step"] for m in tests]), "returns": np.array([m["test/return"] for m in tests]),
             "success": np.array([m["test/success"] for m in tests]), "env": env,
+            "train_steps": np.array([m["step"] for m in explored]),
+            "train_returns": np.array([m["train/return"] for m in explored]),
+            "train_success": np.array([m["train/success"] for m in explored]),
             "test_episodes": cfg["test_episodes"],
             "phase_steps": np.array([m["step"] for m in phases]),
             "saturation": np.array([m["behavior/action_saturation"] for m in phases]),
@@ -59,6 +67,9 @@ def summarise(run: dict, random_return: float) -> dict:
     best = int(np.argmax(r)) if len(r) else 0
     # after its best point, did the curve fall below half of it?
     fell = bool(len(r) and (r[best:] < 0.5 * r[best]).any())
+    # the exploring episodes that ended after the test point before the last one, up to the last
+    since = steps[-2] if len(steps) > 1 else -1
+    recent = (run["train_steps"] > since) & (run["train_steps"] <= (steps[-1] if len(steps) else -1))
     return {"preset": run["preset"], "seed": run["seed"], "test_episodes": run["test_episodes"],
             "env_steps": int(steps[-1]) if len(steps) else 0,
             "finished": run["done"], "final_return": float(r[-1]) if len(r) else float("nan"),
@@ -68,6 +79,9 @@ def summarise(run: dict, random_return: float) -> dict:
             "final_success": float(run["success"][-1]) if len(r) else float("nan"),
             "best_success": float(run["success"].max()) if len(r) else float("nan"),
             "fell_below_half_best": fell,
+            "explore_return": float(run["train_returns"][recent].mean()) if recent.any() else float("nan"),
+            "explore_success": float(run["train_success"][recent].mean()) if recent.any() else float("nan"),
+            "explore_episodes": int(recent.sum()),
             "max_saturation": float(run["saturation"].max()) if len(run["saturation"]) else float("nan"),
             "critic_above_bound": int(np.sum(run["value_max"] > run["value_bound"])),
             "phases": len(run["phase_steps"]), "wall_min": run["wall_min"]}
@@ -89,6 +103,12 @@ def baselines(runs: list[dict]) -> tuple[dict[str, float], dict[str, str]]:
     return out, borrowed
 
 
+def explored(row: dict) -> str:
+    if not row["explore_episodes"]:
+        return "–"
+    return f"{row['explore_return']:.1f} / {row['explore_success']:.0%} ({row['explore_episodes']})"
+
+
 def report(paths: list[str | Path], out: str | Path) -> tuple[Path, Path, Path]:
     """The per-seed table (markdown and json) and the figure of a set of runs, written to ``out``/."""
     runs = [load(p) for p in find_runs(paths)]
@@ -105,13 +125,14 @@ def report(paths: list[str | Path], out: str | Path) -> tuple[Path, Path, Path]:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     lines = ["| preset | seed | env steps | final test return | × random | best (at step) | final / best success "
-             "| fell below half its best | max saturated share | critic above bound (phases) | wall min |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| fell below half its best | exploring since the test before: return / success (episodes) "
+             "| max saturated share | critic above bound (phases) | wall min |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['preset']} | {r['seed']}{'' if r['finished'] else ' (running)'} | {r['env_steps']:,} "
                      f"| {r['final_return']:.1f} | {r['final_vs_random']:.1f}× | {r['best_return']:.1f} "
                      f"({r['best_at']:,}) | {r['final_success']:.0%} / {r['best_success']:.0%} "
-                     f"| {'yes' if r['fell_below_half_best'] else 'no'} | {r['max_saturation']:.2f} "
+                     f"| {'yes' if r['fell_below_half_best'] else 'no'} | {explored(r)} | {r['max_saturation']:.2f} "
                      f"| {r['critic_above_bound']} of {r['phases']} "
                      f"| {'-' if r['wall_min'] is None else r['wall_min']} |")
     episodes = sorted({r["test_episodes"] for r in rows})
