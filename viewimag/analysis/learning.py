@@ -103,7 +103,8 @@ def baselines(runs: list[dict]) -> tuple[dict[str, float], dict[str, str]]:
     return out, borrowed
 
 
-def explored(row: dict) -> str:
+def exploring_cell(row: dict) -> str:
+    """The table cell of a seed's exploring episodes since the test before its last."""
     if not row["explore_episodes"]:
         return "–"
     return f"{row['explore_return']:.1f} / {row['explore_success']:.0%} ({row['explore_episodes']})"
@@ -132,8 +133,8 @@ def report(paths: list[str | Path], out: str | Path) -> tuple[Path, Path, Path]:
         lines.append(f"| {r['preset']} | {r['seed']}{'' if r['finished'] else ' (running)'} | {r['env_steps']:,} "
                      f"| {r['final_return']:.1f} | {r['final_vs_random']:.1f}× | {r['best_return']:.1f} "
                      f"({r['best_at']:,}) | {r['final_success']:.0%} / {r['best_success']:.0%} "
-                     f"| {'yes' if r['fell_below_half_best'] else 'no'} | {explored(r)} | {r['max_saturation']:.2f} "
-                     f"| {r['critic_above_bound']} of {r['phases']} "
+                     f"| {'yes' if r['fell_below_half_best'] else 'no'} | {exploring_cell(r)} "
+                     f"| {r['max_saturation']:.2f} | {r['critic_above_bound']} of {r['phases']} "
                      f"| {'-' if r['wall_min'] is None else r['wall_min']} |")
     episodes = sorted({r["test_episodes"] for r in rows})
     lines += ["", f"Test episodes per point: {', '.join(map(str, episodes))}. Random policy (mean test return, "
