@@ -51,11 +51,12 @@ def apply_thread_limit() -> None:
         torch.set_num_threads(int(threads))
 
 
-# mallopt's parameters (malloc.h): a fixed mmap threshold at the most glibc accepts keeps the update's
-# tensors of up to 32 MiB on the heap, reused without page faults, instead of mapped and unmapped each
-# time; freed memory is kept (no automatic trim) and handed back by ``release_freed_memory``.
-_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
-_GLIBC_TRAINING = ((_M_MMAP_THRESHOLD, 32 * 2**20), (_M_TRIM_THRESHOLD, 2**31 - 1), (_M_TOP_PAD, 256 * 2**20))
+# mallopt's parameters (malloc.h). glibc maps every block above its mmap threshold (32 MiB at most) afresh and
+# unmaps it when freed, so each update of a two-view model faulted its largest tensors in anew; with mmap off
+# every block comes from the heap, reused without page faults. Freed memory is kept (no automatic trim) and
+# handed back by ``release_freed_memory``.
+_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_MAX = -1, -2, -4
+_GLIBC_TRAINING = ((_M_MMAP_MAX, 0), (_M_TRIM_THRESHOLD, 2**31 - 1), (_M_TOP_PAD, 256 * 2**20))
 _LIBC = ctypes.CDLL(None)  # the process's C library (glibc, or another without these functions)
 _glibc_tuned = False
 
