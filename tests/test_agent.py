@@ -454,3 +454,25 @@ def test_world_model_with_proprioception_embeds_and_reconstructs_it():
             opt.step()
         losses[proprio_dim] = m["model/reward_loss"].item()
     assert losses[2] < 0.3 * losses[0], losses  # a constant prediction scores 0.5 Var = 0.67
+
+
+def test_paper_presets_have_dreamerv1_s_networks_and_saved_cpu_runs_load_as_they_were_trained():
+    """DreamerV1 (Hafner et al. 2020): actor 4 × 400, value 3 × 400, reward 2 × 400 hidden layers. The `-cpu`
+    presets' critic keeps 4; a config saved before the actor's layers had their own key loads with 4 too."""
+    import dataclasses
+
+    from viewimag.agent.dreamer import Dreamer
+    from viewimag.config import from_dict
+    from viewimag.run.train import TrainConfig, preset
+
+    def hidden(net: torch.nn.Sequential) -> list[int]:
+        return [m.out_features for m in net if isinstance(m, torch.nn.Linear)][:-1]
+
+    paper = Dreamer(1, 7, preset("lift-single-front").agent)
+    assert hidden(paper.ac.actor.net) == [400] * 4
+    assert hidden(paper.ac.value) == [400] * 3
+    assert hidden(paper.wm.reward) == [400] * 2
+    saved = dataclasses.asdict(preset("lift-single-front-cpu"))
+    del saved["agent"]["behavior"]["actor_layers"]  # as in the config.yaml of a run before the key
+    cpu = Dreamer(1, 7, from_dict(TrainConfig, saved).agent)
+    assert hidden(cpu.ac.actor.net) == [200] * 4 and hidden(cpu.ac.value) == [200] * 4

@@ -271,6 +271,34 @@ def test_cpu_run_projection_from_an_update_rate():
     assert p["acting_min"] == pytest.approx((30_000 + 7 * 8 * 200) / 40 / 60)
 
 
+def test_update_flops_of_a_second_view_are_its_convolutions_and_layers_by_hand(monkeypatch):
+    """A second view adds its encoder, its decoder and the wider posterior input to the world model's work, and
+    nothing to behaviour learning's; the extra FLOPs, by hand: 2 per multiply-add, forward, and backward for the
+    weights and for every input that needs a gradient (not the images)."""
+    from viewimag.benchmarks import agent as bench
+    from viewimag.config import apply_overrides
+
+    d, deter, stoch, hidden, B, T = 4, 16, 4, 16, 2, 4
+    small = [f"agent.model.cnn_depth={d}", f"agent.model.deter={deter}", f"agent.model.stoch={stoch}",
+             f"agent.model.hidden={hidden}", "agent.model.reward_units=16", "agent.behavior.units=16",
+             f"batch_size={B}", f"batch_length={T}"]
+    preset = bench.preset
+    monkeypatch.setattr(bench, "preset", lambda name: apply_overrides(preset(name), small))
+    one, two = (bench.update_flops("lift-single-front-cpu", views) for views in (1, 2))
+    N, view = B * T, 32 * d  # images per view; a view's embedding
+    encoder = [(3, d, 31), (d, 2 * d, 14), (2 * d, 4 * d, 6), (4 * d, 8 * d, 2)]  # (in, out, output side), 4x4 kernels
+    enc = sum(2 * N * co * side**2 * ci * 16 * (2 if i == 0 else 3) for i, (ci, co, side) in enumerate(encoder))
+    deconv = [(4 * d, 2 * d, 5, 5), (2 * d, d, 6, 13), (d, 3, 6, 30)]  # (in, out, kernel, input side), stride 2
+    dec = sum(3 * 2 * N * ci * side**2 * co * k**2 for ci, co, k, side in deconv)
+    linear = (2 * 2 * N * 12 * view  # the pose's projection (no gradient to the poses)
+              + 3 * 2 * N * view * hidden  # the posterior's first layer sees one more embedding
+              + 3 * 2 * N * (stoch + deter + 12) * view  # the decoder's input layer
+              + 3 * 2 * N * view * 4 * d * 25)  # its first transposed convolution, a matmul on a 1x1 input
+    assert two["behavior"] == one["behavior"] > 0
+    assert two["model"] - one["model"] == enc + dec + linear
+    assert one["total"] == one["model"] + one["behavior"]
+
+
 def test_local_runs_are_spread_over_the_gpus_and_a_run_given_none_sees_none(tmp_path):
     from viewimag.run.sweep import LocalBackend, run_trial
 

@@ -22,7 +22,7 @@ TINY = ["env.horizon=40", "prefill=80", "train_every=40", "train_steps=2", "batc
         "test_every=80", "test_episodes=1", "agent.precision=fp32", "agent.device=cpu",
         "agent.model.cnn_depth=4", "agent.model.deter=16", "agent.model.stoch=4", "agent.model.hidden=16",
         "agent.model.reward_units=16", "agent.behavior.units=16", "agent.behavior.layers=2",
-        "agent.behavior.horizon=5", "model_warmup=2", "agent.compile=false"]
+        "agent.behavior.actor_layers=2", "agent.behavior.horizon=5", "model_warmup=2", "agent.compile=false"]
 STEPS = 280  # 7 episodes of 20 agent steps (40 control steps)
 
 
@@ -336,6 +336,36 @@ def test_glibc_tuned_for_training_reuses_an_update_s_memory_instead_of_faulting_
     (applied_default, default), (applied, tuned) = faults("default"), faults("tuned")
     assert (applied_default, applied) == ("False", "True")  # glibc accepted every setting
     assert tuned * 10 < default, (default, tuned)
+
+
+BIG_BLOCK_FAULTS = """
+import resource, statistics, sys
+from viewimag.run.process import tune_glibc_for_training
+print(sys.argv[1] == "tuned" and tune_glibc_for_training())
+import torch
+faults = []
+for _ in range(12):
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    torch.ones(16 * 2**20)  # 64 MiB, above the largest mmap threshold glibc accepts (32 MiB), freed at once
+    faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+print(statistics.median(faults[-4:]))
+"""
+
+
+@pytest.mark.skipif(not hasattr(__import__("ctypes").CDLL(None), "mallopt"), reason="glibc only")
+def test_glibc_tuned_for_training_reuses_blocks_above_any_mmap_threshold():
+    """A two-view update's largest tensors exceed 32 MiB: under glibc's defaults each is mapped afresh and
+    faulted in page by page (16,384 pages of 4 KiB); tuned, the heap's freed blocks are reused once they
+    have coalesced (the first few allocations still extend the heap)."""
+    def faults(mode: str) -> tuple[str, float]:
+        out = subprocess.run([sys.executable, "-c", BIG_BLOCK_FAULTS, mode], capture_output=True, text=True,
+                             check=True, env={**os.environ, "OMP_NUM_THREADS": "1"}).stdout.split()
+        return out[0], float(out[1])
+
+    (_, default), (applied, tuned) = faults("default"), faults("tuned")
+    assert applied == "True"
+    assert default > 0.9 * 16 * 2**20 * 4 / 4096, default  # every page of the block, every time
+    assert tuned < 100, tuned
 
 
 def test_a_run_directory_takes_one_trainer_at_a_time(tmp_path):

@@ -392,6 +392,10 @@ def cmd_bench(args: argparse.Namespace) -> None:
     from viewimag.benchmarks import nerf as bench_nerf
     from viewimag.benchmarks import vi as bench_vi
 
+    if args.what in TRAINING_BENCHES:
+        from viewimag.run.process import tune_glibc_for_training
+
+        tune_glibc_for_training()
     {"env": bench_env.main, "nerf": bench_nerf.main, "agent": bench_agent.main, "vi": bench_vi.main,
      "expert": bench_expert.main}[args.what](args)
 
@@ -579,11 +583,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 JEMALLOC_COMMANDS = ("train-nerf", "bench", "eval")  # not train: see viewimag/run/process.py
+TRAINING_BENCHES = ("agent", "vi")  # they time what train does, under train's allocator
 
 
 def main(argv: list[str] | None = None) -> None:
     args = build_parser().parse_args(argv)
-    if argv is None and args.command in JEMALLOC_COMMANDS:
+    if argv is None and args.command in JEMALLOC_COMMANDS and getattr(args, "what", None) not in TRAINING_BENCHES:
         from viewimag.run.process import reexec_with_jemalloc
 
         reexec_with_jemalloc(sys.argv[1:])

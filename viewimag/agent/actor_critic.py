@@ -35,7 +35,8 @@ class BehaviorConfig:
     lam: float = 0.95
     actor_lr: float = 8e-5
     value_lr: float = 8e-5
-    layers: int = 4
+    layers: int = 3  # hidden layers of the value model (DreamerV1: 3)
+    actor_layers: int = 4  # hidden layers of the actor (DreamerV1: 4)
     units: int = 400
     grad_clip: float = 100.0
     # tanh_normal (DreamerV1: tanh of a Gaussian, mean_scale and init_std below) or bounded_normal
@@ -106,7 +107,7 @@ class Actor(nn.Module):
     def __init__(self, feat_dim: int, action_dim: int, cfg: BehaviorConfig):
         super().__init__()
         self.cfg = cfg
-        self.net = mlp(feat_dim, 2 * action_dim, cfg.layers, cfg.units, cfg.act, cfg.norm)
+        self.net = mlp(feat_dim, 2 * action_dim, cfg.actor_layers, cfg.units, cfg.act, cfg.norm)
         self._raw_init_std = math.log(math.exp(cfg.init_std) - 1)
 
     def forward(self, feat: torch.Tensor) -> TanhGaussian | BoundedNormal:

@@ -1,6 +1,7 @@
 """Agent benchmark: seconds per DreamerV1 training update (world model, behaviour, both) at the
-paper's size and the CPU presets' size, in fp32 and bf16, and environment steps per second while
-acting against the environment alone, all in one process."""
+paper's size and the CPU presets' size, in fp32 and bf16, the work an update does and the share of the
+device's matrix-product rate it runs at, and environment steps per second while acting against the
+environment alone, all in one process."""
 
 from __future__ import annotations
 
@@ -9,12 +10,14 @@ import time
 
 import numpy as np
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 
 from viewimag.agent.dreamer import Dreamer
 from viewimag.config import apply_overrides
 from viewimag.device import cpu_name, native_bf16, resolve_device, resolve_precision
 from viewimag.envs.tasks import ViewEnv
 from viewimag.run.grids import GRID_OVERRIDES, GRIDS
+from viewimag.run.process import allocator
 from viewimag.run.train import preset
 
 
@@ -42,6 +45,38 @@ def time_updates(preset_name: str, precision: str, updates: int, device: str = "
         model, behavior = model + m["time/model_s"], behavior + m["time/behavior_s"]
     return {"model": model / updates, "behavior": behavior / updates, "total": (model + behavior) / updates,
             "first": first, "batch": f"{cfg.batch_size}x{cfg.batch_length}"}
+
+
+def update_flops(preset_name: str, views: int = 1, device: str = "auto") -> dict[str, float]:
+    """FLOPs of one update of a preset's agent (world model, behaviour): its matrix products and
+    convolutions, forward and backward, as torch's FlopCounterMode counts them (2 per multiply-add). Elementwise
+    work is not counted, so a rate computed from these is a lower bound of the arithmetic done."""
+    cfg = preset(preset_name)
+    cfg.agent.precision, cfg.agent.device, cfg.agent.compile = "fp32", device, False
+    torch.manual_seed(0)
+    agent = Dreamer(views, 7, cfg.agent)
+    batch = agent.to_device(random_batch(cfg.batch_size, cfg.batch_length, views, 7))
+    counted = {}
+    for part, behavior in (("model", False), ("total", True)):
+        with FlopCounterMode(display=False) as counter:
+            agent.update(batch, behavior=behavior)
+        counted[part] = float(counter.get_total_flops())
+    return {"model": counted["model"], "behavior": counted["total"] - counted["model"], "total": counted["total"]}
+
+
+def matmul_rate(precision: str, device: torch.device, n: int = 2048, reps: int = 5) -> float:
+    """FLOP/s of an n×n by n×n matrix product at ``precision`` on ``device``, the best of ``reps``: what the
+    library reaches on this hardware with the threads the process has, the yardstick of the rates above."""
+    dtype = torch.bfloat16 if precision == "bf16" else torch.float32
+    a, b = (torch.randn(n, n, device=device).to(dtype) for _ in range(2))
+    best = float("inf")
+    for _ in range(reps + 1):  # the first product warms the kernels up
+        t0 = time.perf_counter()
+        a @ b
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        best = min(best, time.perf_counter() - t0)
+    return 2 * n**3 / best
 
 
 def acting_rate(steps: int) -> tuple[float, float]:
@@ -97,12 +132,33 @@ def cpu_run_projection(seconds_per_update: float, env_steps_per_s: float) -> dic
             "acting_min": (cfg.steps + tested) / env_steps_per_s / 60}
 
 
+def work_table(rows: list, device: torch.device, precisions: tuple[str, ...]) -> str:
+    """The work of each size's update, the rate each timed row ran at, and that rate's share of this
+    device's matrix-product rate at its precision: how much faster the same maths could run here at most."""
+    peak = {p: matmul_rate(p, device) for p in precisions}
+    flops = {name: update_flops(name) for name in dict.fromkeys(n for n, *_ in rows)}
+    rates = ", ".join(f"{v / 1e9:.0f} GFLOP/s in {p}" for p, v in peak.items())
+    lines = ["\nWork per update (matrix products and convolutions, forward and backward; FlopCounterMode) and "
+             f"rate; a 2048x2048 matrix product runs at {rates} here",
+             "| size | precision | GFLOP: world model / behaviour / total | GFLOP/s: world model / behaviour / total "
+             "| of the matmul rate | at most faster |", "|---|---|---|---|---|---|"]
+    for name, precision, compile, r in rows:
+        f = flops[name]
+        rate = {k: f[k] / r[k] for k in ("model", "behavior", "total")}
+        label = f"{precision}, world model compiled" if compile else precision
+        lines.append(f"| {'cpu' if name.endswith('-cpu') else 'paper'} | {label} | {f['model'] / 1e9:.1f} / "
+                     f"{f['behavior'] / 1e9:.1f} / {f['total'] / 1e9:.1f} | {rate['model'] / 1e9:.1f} / "
+                     f"{rate['behavior'] / 1e9:.1f} / {rate['total'] / 1e9:.1f} "
+                     f"| {rate['total'] / peak[precision]:.0%} | {peak[precision] / rate['total']:.2f}x |")
+    return "\n".join(lines)
+
+
 def main(args: argparse.Namespace) -> None:
     device = resolve_device("auto")
     # bf16 only where the device computes it: emulated, it takes many times fp32's time and says nothing
     precisions = ("fp32", "bf16") if native_bf16(device) else ("fp32",)
     where = cpu_name() if device.type == "cpu" else torch.cuda.get_device_name(device)
-    print(f"agent benchmark on {where}; precisions {', '.join(precisions)}", flush=True)
+    print(f"agent benchmark on {where}; precisions {', '.join(precisions)}; {allocator()}", flush=True)
     used = resolve_precision("auto", device)  # what the -cpu presets' precision=auto picks here
     rows = []
     for name, updates in (("lift-single-front", args.paper_updates), ("lift-single-front-cpu", args.updates)):
@@ -128,6 +184,7 @@ def main(args: argparse.Namespace) -> None:
         eager = next(x for n, p, c, x in rows if n == name and p == used and not c)
         print(f"{name}: compiled {eager['total'] / r['total']:.2f}x the eager {used} update "
               f"(world model {eager['model'] / r['model']:.2f}x)")
+    print(work_table(rows, device, precisions), flush=True)
     agent_rate, random_rate = acting_rate(args.steps)
     print(f"\nActing (Lift, front 64x64, CPU-size actor, exploring): {agent_rate:.1f} env steps/s; random actions "
           f"{random_rate:.1f} env steps/s; the actor costs {random_rate / agent_rate - 1:+.0%} time")

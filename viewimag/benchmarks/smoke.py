@@ -32,8 +32,9 @@ TINY_NERF = ["batch_states=4", "rays_per_view=64", "log_every=5", "image_every=1
 TINY_AGENT = ["env.horizon=40", "prefill=80", "train_every=40", "train_steps=2", "batch_size=4", "batch_length=10",
               "test_every=80", "test_episodes=1", "agent.model.cnn_depth=4", "agent.model.deter=16",
               "agent.model.stoch=4", "agent.model.hidden=16", "agent.model.reward_units=16",
-              "agent.behavior.units=16", "agent.behavior.layers=2", "agent.behavior.horizon=5", "model_warmup=2",
-              "agent.viewpoint.value_states=4", "agent.viewpoint.pool_stride=5"]
+              "agent.behavior.units=16", "agent.behavior.layers=2", "agent.behavior.actor_layers=2",
+              "agent.behavior.horizon=5", "model_warmup=2", "agent.viewpoint.value_states=4",
+              "agent.viewpoint.pool_stride=5"]
 
 
 def viewimag(*args: str) -> list[str]:

@@ -12,10 +12,11 @@ from collections import defaultdict
 import numpy as np
 import torch
 
-from viewimag.benchmarks.agent import random_batch, time_updates
+from viewimag.benchmarks.agent import random_batch, time_updates, update_flops
 from viewimag.device import cpu_name, resolve_device, resolve_precision
 from viewimag.envs.tasks import EnvConfig, ViewEnv
 from viewimag.errors import UserError
+from viewimag.run.process import allocator
 from viewimag.run.train import build_agent, preset, run_episode
 from viewimag.synthesis.base import SynthesisConfig
 
@@ -104,7 +105,7 @@ def per_step_table(task: str, checkpoint: str | None, updates: int) -> str:
     precision = resolve_precision("auto", resolve_device("auto"))
     columns = {"single-front": episode_costs(f"{task.lower()}-single-front-cpu", None)}
     columns["single-front"]["updates"] = per_step * time_updates(f"{task.lower()}-single-front-cpu", precision,
-                                                                  updates)["total"]
+                                                                  updates, compile=single.agent.compile)["total"]
     model, value, lookup = update_times(task, 22, updates)
     synths = [("oracle", SynthesisConfig("oracle"))] + ([("nerf", SynthesisConfig("nerf", checkpoint))]
                                                        if checkpoint else [])
@@ -132,7 +133,7 @@ def main(args: argparse.Namespace) -> None:
         raise UserError("--updates must be positive")
     device = resolve_device("auto")
     where = cpu_name() if device.type == "cpu" else torch.cuda.get_device_name(device)
-    print(f"View-imagination on {task}, CPU presets, on {where}")
+    print(f"View-imagination on {task}, CPU presets, on {where}; {allocator()}")
     print(f"\nOne exploring episode of each, seconds per environment step (updates: {args.updates} timed, "
           "times train_steps / train_every; the pool: all N candidates at every pool_stride-th step)")
     print(per_step_table(task, args.checkpoint, args.updates), flush=True)
@@ -141,3 +142,7 @@ def main(args: argparse.Namespace) -> None:
     for n in (3, 22):
         model, value, lookup = update_times(task, n, args.updates)
         print(f"| {n} | {model:.3f} | {value:.3f} | {lookup:.4f} | {(value + lookup) / model:+.0%} |", flush=True)
+    one, two = (update_flops(f"{task.lower()}-single-front-cpu", views)["total"] for views in (1, 2))
+    print(f"\nWork of a CPU-preset update (matrix products and convolutions; FlopCounterMode): one view "
+          f"{one / 1e9:.1f} GFLOP, two views (the real and the imagined) {two / 1e9:.1f} GFLOP, {two / one:.2f}x: "
+          "at the same rate, the least a two-view run's updates cost against a one-view run's")

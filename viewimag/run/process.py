@@ -1,9 +1,9 @@
-"""How long runs start: NeRF training, benchmarks and evaluation with jemalloc preloaded (decay
-off) when the system has it, where it was measured faster than glibc; the agent's training loop under the
-default allocator, because under jemalloc with decay off its memory grew with every update; glibc
-there is tuned to map and unmap less, and the loop hands freed memory back each time it logs RSS (the
-measurements: docs/benchmarks.md, "Allocators"). Set VIEWIMAG_JEMALLOC=0 to run everything under the
-default allocator.
+"""How long runs start: NeRF training, its benchmarks and evaluation with jemalloc preloaded (decay
+off) when the system has it, where it was measured faster than glibc; the agent's training loop (and the
+benchmarks that time it, ``bench agent`` and ``bench vi``) under glibc, because under jemalloc with decay off
+its memory grew with every update; glibc there is tuned never to map memory of its own, and the loop hands
+freed memory back each time it logs RSS (the measurements: docs/benchmarks.md, "Allocators"). Set
+VIEWIMAG_JEMALLOC=0 to run everything under the default allocator.
 """
 
 from __future__ import annotations

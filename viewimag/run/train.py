@@ -113,6 +113,7 @@ CPU_CHANGES = {
     "batch_size": 16, "batch_length": 32,  # 50 x 50 -> 16 x 32 sequences per update
     "agent.model.cnn_depth": 16,  # encoder/decoder channels 32 -> 16
     "agent.behavior.units": 200, "agent.model.reward_units": 200,  # MLP widths 400 -> 200
+    "agent.behavior.layers": 4,  # the critic's hidden layers 3 -> 4, as the actor's (what fig1-lift-cpu learned with)
     "agent.precision": "auto",  # bf16 on CPUs with bf16 units (docs/benchmarks.md), else fp32
     "agent.compile": True,  # the world model's loss under torch.compile: the same maths, faster (docs/benchmarks.md)
     "steps": 200_000,
