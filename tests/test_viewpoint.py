@@ -26,7 +26,7 @@ from viewimag.synthesis.base import SynthesisConfig, Synthesizer, register
 def _agent(mode="learn", candidates=5):
     cfg = AgentConfig(model=WorldModelConfig(cnn_depth=4, deter=16, stoch=4, hidden=16, reward_units=16),
                       viewpoint=ViewpointConfig(mode=mode, units=32), device="cpu")
-    cfg.behavior.units, cfg.behavior.layers = 16, 2
+    cfg.behavior.units, cfg.behavior.layers, cfg.behavior.actor_layers = 16, 2, 2
     torch.manual_seed(0)
     return Dreamer(2, 7, cfg, candidates)
 
