@@ -179,7 +179,7 @@ HARDENED = {"actor_dist": "bounded_normal", "min_std": 0.1, "critic": "twohot", 
                                      HARDENED | {"actor_grad_mix": 0.3}])
 def test_behavior_learner_solves_a_latent_problem_with_known_optimum(options):
     torch.manual_seed(0)
-    cfg = BehaviorConfig(horizon=15, layers=2, units=64, actor_lr=1e-3, value_lr=1e-3, **options)
+    cfg = BehaviorConfig(horizon=15, layers=2, actor_layers=2, units=64, actor_lr=1e-3, value_lr=1e-3, **options)
     ac = ActorCritic(1, 1, cfg)
     world = LineWorld()
     for _ in range(250):
@@ -230,9 +230,9 @@ def test_tanh_gaussian_sample_log_prob_matches_the_density_and_stays_finite_when
 
 def test_return_normalisation_scale_and_loss():
     torch.manual_seed(0)
-    ac = ActorCritic(1, 1, BehaviorConfig(layers=2, units=8, return_norm=True))
+    ac = ActorCritic(1, 1, BehaviorConfig(layers=2, actor_layers=2, units=8, return_norm=True))
     assert "return_scale" in ac.state_dict()  # checkpointed with the agent
-    assert "return_scale" not in ActorCritic(1, 1, BehaviorConfig(layers=2, units=8)).state_dict()
+    assert "return_scale" not in ActorCritic(1, 1, BehaviorConfig(layers=2, actor_layers=2, units=8)).state_dict()
     returns = torch.linspace(0, 100, 1001)  # 5th percentile 5, 95th 95
     assert math.isclose(ac.update_return_scale(returns).item(), 0.99 * 1 + 0.01 * 90, rel_tol=1e-5)
     ac.return_scale.fill_(0.5)  # a small range never scales the returns up
@@ -241,7 +241,7 @@ def test_return_normalisation_scale_and_loss():
 
 def test_slow_target_is_the_value_model_copied_every_k_updates():
     torch.manual_seed(0)
-    ac = ActorCritic(1, 1, BehaviorConfig(horizon=3, layers=1, units=8, value_lr=1e-2, target_every=3))
+    ac = ActorCritic(1, 1, BehaviorConfig(horizon=3, layers=1, actor_layers=1, units=8, value_lr=1e-2, target_every=3))
     world, reward = LineWorld(), lambda f: -(f[..., 0] ** 2)
     values = []
     for _ in range(5):
@@ -259,7 +259,7 @@ def _tiny_agent(**kw):
 
     torch.manual_seed(0)
     cfg = AgentConfig(model=WorldModelConfig(cnn_depth=4, deter=16, stoch=4, hidden=16, reward_units=16),
-                      behavior=BehaviorConfig(layers=1, units=8, horizon=3), device="cpu", **kw)
+                      behavior=BehaviorConfig(layers=1, actor_layers=1, units=8, horizon=3), device="cpu", **kw)
     return Dreamer(1, 2, cfg)
 
 
@@ -337,8 +337,8 @@ def test_symlog_inverts_and_twohot_round_trips_with_the_expectation_by_hand():
 
 def test_bounded_normal_density_entropy_and_bounds_match_torch_distributions():
     g = torch.Generator().manual_seed(0)
-    actor = ActorCritic(3, 2, BehaviorConfig(layers=1, units=8, actor_dist="bounded_normal", min_std=0.1,
-                                             max_std=1.0)).actor
+    actor = ActorCritic(3, 2, BehaviorConfig(layers=1, actor_layers=1, units=8, actor_dist="bounded_normal",
+                                             min_std=0.1, max_std=1.0)).actor
     with torch.no_grad():
         actor.net[-1].bias.copy_(torch.tensor([40.0, -40.0, 40.0, -40.0]))  # saturate mean and std both ways
     dist = actor(torch.randn(64, 3, generator=g))
@@ -355,7 +355,7 @@ def test_bounded_normal_density_entropy_and_bounds_match_torch_distributions():
 
 def test_ema_target_follows_the_value_model_by_hand():
     torch.manual_seed(0)
-    cfg = BehaviorConfig(horizon=3, layers=1, units=8, value_lr=1e-2, target_ema=0.25, value_reg=1.0)
+    cfg = BehaviorConfig(horizon=3, layers=1, actor_layers=1, units=8, value_lr=1e-2, target_ema=0.25, value_reg=1.0)
     ac = ActorCritic(1, 1, cfg)
     world, reward = LineWorld(), lambda f: -(f[..., 0] ** 2)
     expected = [p.clone() for p in ac.target.parameters()]
@@ -369,7 +369,7 @@ def test_ema_target_follows_the_value_model_by_hand():
 
 def test_the_actor_update_leaves_the_model_it_imagines_through_without_gradients():
     torch.manual_seed(0)
-    ac = ActorCritic(2, 1, BehaviorConfig(horizon=3, layers=1, units=8))
+    ac = ActorCritic(2, 1, BehaviorConfig(horizon=3, layers=1, actor_layers=1, units=8))
 
     class Learned(torch.nn.Module):  # a dynamics and a reward head with weights of their own
         def __init__(self):
@@ -392,7 +392,7 @@ def test_reinforce_term_is_the_likelihood_ratio_gradient():
     """With actor_grad_mix=1 the actor's gradient is E[∇ log π(a) · A]: on a one-step problem whose
     reward does not depend on the model's gradient path, it must match the hand-built estimator."""
     torch.manual_seed(0)
-    cfg = BehaviorConfig(horizon=2, layers=1, units=4, actor_dist="bounded_normal", min_std=0.1,
+    cfg = BehaviorConfig(horizon=2, layers=1, actor_layers=1, units=4, actor_dist="bounded_normal", min_std=0.1,
                          actor_grad_mix=1.0, lam=1.0, gamma=0.5)
     ac = ActorCritic(1, 1, cfg)
 
