@@ -324,16 +324,20 @@ print(statistics.median(faults))
 """
 
 
+def faults_in_fresh_process(script: str, mode: str) -> tuple[str, float]:
+    """(whether glibc took every setting, minor faults) printed by a fault-counting script run in a fresh process,
+    as `viewimag train` starts, with glibc at its defaults or tuned (``mode``)."""
+    out = subprocess.run([sys.executable, "-c", script, mode], capture_output=True, text=True, check=True,
+                         env={**os.environ, "OMP_NUM_THREADS": "1"}).stdout.split()
+    return out[0], float(out[1])
+
+
 @pytest.mark.skipif(not hasattr(__import__("ctypes").CDLL(None), "mallopt"), reason="glibc only")
 def test_glibc_tuned_for_training_reuses_an_update_s_memory_instead_of_faulting_it_in_anew():
     """Each in a fresh process, as `viewimag train` starts: minor page faults per update of a small agent
     under glibc's defaults (memory mapped, unmapped and trimmed every update) and tuned."""
-    def faults(mode: str) -> tuple[str, float]:
-        out = subprocess.run([sys.executable, "-c", FAULTS_PER_UPDATE, mode], capture_output=True, text=True,
-                             check=True, env={**os.environ, "OMP_NUM_THREADS": "1"}).stdout.split()
-        return out[0], float(out[1])
-
-    (applied_default, default), (applied, tuned) = faults("default"), faults("tuned")
+    (applied_default, default), (applied, tuned) = (faults_in_fresh_process(FAULTS_PER_UPDATE, mode)
+                                                    for mode in ("default", "tuned"))
     assert (applied_default, applied) == ("False", "True")  # glibc accepted every setting
     assert tuned * 10 < default, (default, tuned)
 
@@ -357,12 +361,7 @@ def test_glibc_tuned_for_training_reuses_blocks_above_any_mmap_threshold():
     """A two-view update's largest tensors exceed 32 MiB: under glibc's defaults each is mapped afresh and
     faulted in page by page (16,384 pages of 4 KiB); tuned, the heap's freed blocks are reused once they
     have coalesced (the first few allocations still extend the heap)."""
-    def faults(mode: str) -> tuple[str, float]:
-        out = subprocess.run([sys.executable, "-c", BIG_BLOCK_FAULTS, mode], capture_output=True, text=True,
-                             check=True, env={**os.environ, "OMP_NUM_THREADS": "1"}).stdout.split()
-        return out[0], float(out[1])
-
-    (_, default), (applied, tuned) = faults("default"), faults("tuned")
+    (_, default), (applied, tuned) = (faults_in_fresh_process(BIG_BLOCK_FAULTS, mode) for mode in ("default", "tuned"))
     assert applied == "True"
     assert default > 0.9 * 16 * 2**20 * 4 / 4096, default  # every page of the block, every time
     assert tuned < 100, tuned
