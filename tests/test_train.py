@@ -348,11 +348,11 @@ from viewimag.run.process import tune_glibc_for_training
 print(sys.argv[1] == "tuned" and tune_glibc_for_training())
 import torch
 faults = []
-for _ in range(12):
+for _ in range(30):
     before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     torch.ones(16 * 2**20)  # 64 MiB, above the largest mmap threshold glibc accepts (32 MiB), freed at once
     faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
-print(statistics.median(faults[-4:]))
+print(max(faults[-10:]))
 """
 
 
@@ -360,7 +360,8 @@ print(statistics.median(faults[-4:]))
 def test_glibc_tuned_for_training_reuses_blocks_above_any_mmap_threshold():
     """A two-view update's largest tensors exceed 32 MiB: under glibc's defaults each is mapped afresh and
     faulted in page by page (16,384 pages of 4 KiB); tuned, the heap's freed blocks are reused once they
-    have coalesced (the first few allocations still extend the heap)."""
+    have coalesced. Until then each aligned allocation is a little larger than the freed block beside it and
+    extends the heap (seen: the first 7 to 9 of them), so only the last 10 of 30 count."""
     (_, default), (applied, tuned) = (faults_in_fresh_process(BIG_BLOCK_FAULTS, mode) for mode in ("default", "tuned"))
     assert applied == "True"
     assert default > 0.9 * 16 * 2**20 * 4 / 4096, default  # every page of the block, every time
