@@ -396,9 +396,9 @@ def test_the_coarse_to_fine_grid_evaluates_fewer_corners_and_misses_only_what_ri
     del model.workspace_density
     assert 0.01 < exact.float().mean() < 0.5
     torch.testing.assert_close(fine, exact)  # a smooth field: the same cells
-    assert sum(evaluated) < 0.4 * (res + 1) ** 3  # ... from under 40% of the corners (31%)
-    # A spike at one corner between coarse ones, with nothing above 2/8 at the coarse corners around it, is
-    # what the coarse-to-fine grid does not see; the exact grid keeps the 8 cells around that corner.
+    assert sum(evaluated) < 0.3 * (res + 1) ** 3  # ... from under 30% of the corners (25%; 31% at coarse=1/8)
+    # A spike at one corner between coarse ones, with nothing above half the threshold at the coarse corners
+    # around it, is what the coarse-to-fine grid does not see; the exact grid keeps the 8 cells around that corner.
     spike = lo + torch.tensor([5.0, 7.0, 9.0]) / res * (hi - lo)
     model.workspace_density = blob(spike, 0.01)
     exact, fine = model.occupancy(latent, res=res, coarse=None), model.occupancy(latent, res=res)

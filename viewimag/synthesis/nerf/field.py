@@ -198,7 +198,7 @@ class NerfField(nn.Module):
 
     @torch.no_grad()
     def occupancy(self, latent: Latent, res: int = 32, threshold: float = 2.0,
-                  coarse: float | None = 0.125) -> torch.Tensor:
+                  coarse: float | None = 0.5) -> torch.Tensor:
         """(B, res, res, res) bool: cells of the workspace box where the field may have density.
 
         A cell is kept where the density exceeds ``threshold`` at any of its eight corners; rendering
