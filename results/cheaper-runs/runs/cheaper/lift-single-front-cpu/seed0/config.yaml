@@ -62,6 +62,7 @@ agent:
     actor_lr: 8.0e-05
     value_lr: 0.0003
     layers: 4
+    actor_layers: 4
     units: 200
     grad_clip: 100.0
     actor_dist: bounded_normal
@@ -98,7 +99,7 @@ agent:
   device: auto
   proprio: false
   compile: true
-steps: 20000
+steps: 30000
 prefill: 10000
 prefill_policy: mixed
 prefill_noise: 0.1
