@@ -325,25 +325,6 @@ def test_bench_vi_moves_its_batch_to_the_agents_device(monkeypatch):
     assert ["action", "c2w", "images", "reward"] in moved
 
 
-def test_bench_vi_imagines_with_the_nerf_options_of_the_preset_it_times(monkeypatch):
-    """Lift's vi-learn-22-cpu imagines with 40 samples per ray: its NeRF column must too, not the renderer's default."""
-    from viewimag.benchmarks import vi
-
-    seen = {}
-
-    def episode_costs(name, synthesis):
-        if synthesis is not None:  # None: single-front's, which imagines nothing
-            seen[synthesis.name] = synthesis
-        return {"env": 1.0}
-
-    monkeypatch.setattr(vi, "episode_costs", episode_costs)
-    monkeypatch.setattr(vi, "time_updates", lambda *a, **k: {"total": 1.0})
-    monkeypatch.setattr(vi, "update_times", lambda *a: (1.0, 0.0, 0.0))
-    table = vi.per_step_table("Lift", "nerf.pt", 1)
-    assert (seen["nerf"].checkpoint, seen["nerf"].options) == ("nerf.pt", {"samples": 40})
-    assert seen["oracle"].options == {} and "vi-learn-22, nerf (samples=40)" in table
-
-
 def test_bench_vi_splits_an_episode_into_parts_that_add_up_to_at_most_its_time():
     """The imagined view's seconds leave out the pool's own imagine call: counted twice, the parts of an
     episode whose pool dominates would add up to more than the episode took."""

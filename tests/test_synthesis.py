@@ -451,12 +451,19 @@ def test_the_mlp_sees_row_counts_padded_to_the_quantum_and_the_padding_changes_n
     model, latent, o, d = _mixed_field()
     rows = []
     model.trunk[0].register_forward_pre_hook(lambda module, args: rows.append(args[0].shape[1]))
-    occ = model.occupancy(latent, res=8, threshold=2.0)
+    # The field's median density as the threshold: about half the cells kept, so that both the grid's fine
+    # corners and the render's occupied samples go through the MLP (at 2.0 this field has no occupied cell).
+    box = model.workspace_hi - model.workspace_lo
+    threshold = float(model.workspace_density(latent, model.workspace_lo + torch.rand(1, 4096, 3) * box)[1].median())
+    rows.clear()
+    occ = model.occupancy(latent, res=8, threshold=threshold)
+    corner_passes = len(rows)
     colour = model.render(latent, o, d, occupancy=occ)
-    assert rows and all(n % quantum == 0 for n in rows[1:])  # rows[0]: the coarse corners
+    assert 0.2 < occ.float().mean() < 0.8 and corner_passes == 2 and len(rows) > corner_passes
+    assert all(n % quantum == 0 for n in rows[1:])  # rows[0]: the coarse corners
     monkeypatch.setattr(field_module, "ROW_QUANTUM", 1)
     rows.clear()
-    occ_unpadded = model.occupancy(latent, res=8, threshold=2.0)
+    occ_unpadded = model.occupancy(latent, res=8, threshold=threshold)
     torch.testing.assert_close(occ_unpadded, occ, rtol=0, atol=0)
     torch.testing.assert_close(model.render(latent, o, d, occupancy=occ), colour)
     assert any(n % quantum for n in rows[1:])  # unpadded, the counts were not multiples: padding did something

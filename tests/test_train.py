@@ -175,19 +175,6 @@ def test_an_override_sets_one_entry_of_a_free_form_options_dict():
         apply_overrides(preset("liftoccluded-vi-learn-22-cpu"), ["synthesis.option.samples=48"])
 
 
-def test_lift_s_cpu_view_imagination_presets_imagine_with_40_nerf_samples_and_the_oracle_takes_no_options():
-    from viewimag.run.train import preset
-    from viewimag.synthesis.base import make_synthesizer
-
-    for name in ("lift-vi-learn-22-cpu", "lift-vi-random-3-cpu"):
-        assert preset(name).synthesis.options == {"samples": 40}, name
-    for name in ("lift-vi-learn-22", "door-vi-learn-22-cpu", "liftoccluded-vi-learn-22-cpu", "lift-single-front-cpu"):
-        assert preset(name).synthesis.options == {}, name  # the renderer's default where not measured
-    oracle = preset("lift-vi-learn-22-oracle-cpu").synthesis
-    assert (oracle.name, oracle.options) == ("oracle", {})
-    make_synthesizer(oracle)  # an option the oracle does not take would be refused here
-
-
 def test_unknown_preset(tmp_path):
     r = viewimag("train", "--preset", "lift-quad-view", "--run", str(tmp_path / "run"))
     assert r.returncode == 2 and "unknown preset 'lift-quad-view'; valid: lift-single-front" in r.stderr

@@ -446,7 +446,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--data", required=True, help="held-out multi-view dataset (other seeds)")
         p.add_argument("--synthesizer", default="nerf", help="nerf, oracle, or package.module:Class")
         p.add_argument("--real-view", default="front")
-        p.add_argument("--samples", type=int, help="nerf: workspace samples per ray (default: 1.5x as trained)")
+        p.add_argument("--samples", type=int, help="nerf: workspace samples per ray (default: 1.25x as trained)")
         p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda, cuda:1 ...")
         p.add_argument("--out", required=True, help=".json results" if name == "eval-nerf" else ".png or .pdf")
         if name == "eval-nerf":

@@ -6,7 +6,6 @@ with and without value learning, for N = 3 and N = 22 candidates."""
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import time
 from collections import defaultdict
 
@@ -108,12 +107,8 @@ def per_step_table(task: str, checkpoint: str | None, updates: int) -> str:
     columns["single-front"]["updates"] = per_step * time_updates(f"{task.lower()}-single-front-cpu", precision,
                                                                   updates, compile=single.agent.compile)["total"]
     model, value, lookup = update_times(task, 22, updates)
-    synths = [("oracle", SynthesisConfig("oracle"))]
-    if checkpoint:  # the NeRF with the preset's options (Lift's: its samples per ray)
-        nerf = dataclasses.replace(preset(f"{task.lower()}-vi-learn-22-cpu").synthesis, name="nerf",
-                                   checkpoint=checkpoint)
-        options = ", ".join(f"{k}={v}" for k, v in nerf.options.items())
-        synths.append((f"nerf ({options})" if options else "nerf", nerf))
+    synths = [("oracle", SynthesisConfig("oracle"))] + ([("nerf", SynthesisConfig("nerf", checkpoint))]
+                                                       if checkpoint else [])
     for name, synthesis in synths:
         costs = episode_costs(f"{task.lower()}-vi-learn-22-cpu", synthesis)
         costs["updates"] = per_step * (model + value + lookup)

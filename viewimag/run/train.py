@@ -143,9 +143,6 @@ VI_VARIANTS = {f"vi-{mode}-{n}": (mode, str(n)) for mode in ("learn", "random") 
 # the upper bound beside the NeRF arm.
 ORACLE_VARIANTS = {"vi-learn-22-oracle": "vi-learn-22"}
 CPU_VI_CHANGES = {"agent.viewpoint.value_states": 16}  # states per value-learning step 32 -> 16
-# Lift's CPU view-imagination presets imagine with 40 NeRF workspace samples per ray instead of the renderer's
-# 48 (1.5x the 32 trained with): 1.3x cheaper views for -0.03 dB held out (docs/view-synthesis-experiments.md).
-LIFT_CPU_VI_CHANGES = {"synthesis.options.samples": 40}
 
 
 # The CPU-scale protocol on LiftOccluded: Lift's CPU presets (their mixed prefill is the
@@ -159,7 +156,7 @@ OCCLUDED_VI = ("vi-random-22", "vi-learn-22")
 def _preset(task: str, name: str, cpu: bool) -> TrainConfig:
     if name in ORACLE_VARIANTS:
         cfg = _preset(task, ORACLE_VARIANTS[name], cpu)
-        cfg.synthesis.name, cfg.synthesis.options = "oracle", {}  # the NeRF's options are not the oracle's
+        cfg.synthesis.name = "oracle"
         return cfg
     if name in VI_VARIANTS:
         cfg = TrainConfig(env=EnvConfig(task=task, views="front"))
@@ -169,7 +166,6 @@ def _preset(task: str, name: str, cpu: bool) -> TrainConfig:
     if cpu:
         changes = CPU_CHANGES | (CPU_VI_CHANGES if name in VI_VARIANTS else {})
         changes |= LIFT_CPU_CHANGES if task.startswith("Lift") else {}
-        changes |= LIFT_CPU_VI_CHANGES if task == "Lift" and name in VI_VARIANTS else {}
         changes |= CPU_GRID_BUDGET if task == "LiftOccluded" else {}
         apply_overrides(cfg, [f"{k}={v}" for k, v in changes.items()])
     return cfg

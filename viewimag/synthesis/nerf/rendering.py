@@ -13,7 +13,7 @@ from viewimag.synthesis.nerf.config import Box
 RENDER_CHUNK = 8192  # rays of one step per inference pass (see ViewNeRF.render_views)
 # Workspace samples per ray when imagining, as a multiple of the count trained with (the measurement:
 # docs/view-synthesis-experiments.md).
-RENDER_SAMPLES_FACTOR = 1.5
+RENDER_SAMPLES_FACTOR = 1.25
 
 
 def ray_box(o: torch.Tensor, d: torch.Tensor, box: Box) -> tuple[torch.Tensor, torch.Tensor]:
