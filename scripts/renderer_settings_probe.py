@@ -9,6 +9,8 @@ Each setting is a JSON object: ``samples`` (workspace samples per ray) and ``occ
    it does not move with the machine's load.
 2. ``--time A B``: seconds per imagined view and per pool, A and B alternating state by state in one process.
 
+The held-out data: ``make data/lift_eval.h5``.
+
     OMP_NUM_THREADS=1 python scripts/renderer_settings_probe.py --score '{}' '{"samples": 40, "occ": {"coarse": 0.5}}'
     OMP_NUM_THREADS=1 python scripts/renderer_settings_probe.py --time '{}' '{"samples": 40, "occ": {"coarse": 0.5}}'
 """
