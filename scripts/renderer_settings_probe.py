@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from viewimag.analysis import nerf_eval
+from viewimag.analysis.views import step_scene
 from viewimag.envs.dataset import MultiViewDataset
 from viewimag.synthesis import make_synthesizer
 from viewimag.synthesis.base import Scene, SynthesisConfig
@@ -53,15 +54,8 @@ def use(setting: dict) -> None:
 
 def states(data: MultiViewDataset, episodes: tuple[int, ...], first: int, every: int) -> list[Scene]:
     real = data.viewpoint_names.index("front")
-    out = []
-    for e in episodes:
-        g = data.group(e)
-        c2w = torch.from_numpy(g["c2w"][()]).float()[None, real:real + 1]
-        K = torch.from_numpy(g["intrinsics"][()]).float()[None, real:real + 1]
-        out += [Scene(torch.from_numpy(g["images"][k:k + 1, real:real + 1]), c2w, K, g["states"][k:k + 1],
-                      [str(g.attrs["model_xml"])], torch.from_numpy(g["proprio"][k:k + 1]))
-                for k in range(first, len(g["images"]), every)]
-    return out
+    groups = [data.group(e) for e in episodes]
+    return [step_scene(g, k, real) for g in groups for k in range(first, len(g["images"]), every)]
 
 
 def main() -> None:

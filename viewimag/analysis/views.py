@@ -54,25 +54,29 @@ def true_vs_imagined_figure(rows: list[tuple[str, np.ndarray, np.ndarray]], name
     return save(fig, out)
 
 
+def step_scene(group, t: int, real: int):
+    """The :class:`Scene` of recorded step ``t`` of a dataset episode (``data.group(e)``) seen from view ``real``
+    alone: its image and camera, the simulator state and the proprioception."""
+    import torch
+
+    from viewimag.synthesis.base import Scene
+
+    return Scene(torch.from_numpy(group["images"][t:t + 1, real:real + 1]),
+                 torch.from_numpy(group["c2w"][()][None, real:real + 1]).float(),
+                 torch.from_numpy(group["intrinsics"][()][None, real:real + 1]).float(), group["states"][t:t + 1],
+                 [str(group.attrs["model_xml"])], torch.from_numpy(group["proprio"][t:t + 1]))
+
+
 def imagined_rows(synth, data, real: int, picks: list[int],
                   episodes: int = 2) -> list[tuple[str, np.ndarray, np.ndarray]]:
     """(label, true images, imagined images) of the middle step of the first ``episodes`` episodes of a
     dataset: the views ``picks`` imagined by ``synth`` from view ``real`` of that step (its camera,
     state and proprioception), beside the recorded ones."""
-    import torch
-
-    from viewimag.synthesis.base import Scene
-
     rows = []
     for e in range(min(episodes, len(data))):
         g = data.group(e)
         t = g["images"].shape[0] // 2
-        images = torch.from_numpy(g["images"][t:t + 1, real:real + 1])
-        c2w = torch.from_numpy(g["c2w"][()][None, real:real + 1]).float()
-        K = torch.from_numpy(g["intrinsics"][()][None, real:real + 1]).float()
-        scene = Scene(images, c2w, K, g["states"][t:t + 1], [str(g.attrs["model_xml"])],
-                      torch.from_numpy(g["proprio"][t:t + 1]))
-        imagined = synth.synthesize(scene, [data.viewpoints[i] for i in picks])[0].cpu().numpy()
+        imagined = synth.synthesize(step_scene(g, t, real), [data.viewpoints[i] for i in picks])[0].cpu().numpy()
         step = int(g["frames"][t]) if "frames" in g else t  # data collected --every k labels agent steps
         rows.append((f"sequence {e + 1}, step {step}", g["images"][t][picks], imagined))  # picks in any order
     return rows
