@@ -420,6 +420,7 @@ def test_a_run_stopped_in_its_warm_up_resumes_from_its_last_chunk_to_the_same_re
         raise KeyboardInterrupt
 
     run = tmp_path / "stopped"
+    rows_at_stop = []
     for stop, updates_at_stop in ((stop_at_the_fifth_update, 4), (stop_in_the_test, 5)):
         monkeypatch.setattr(train_module.Run, "update" if stop is stop_at_the_fifth_update else "test_phase", stop)
         with pytest.raises(KeyboardInterrupt):
@@ -429,10 +430,14 @@ def test_a_run_stopped_in_its_warm_up_resumes_from_its_last_chunk_to_the_same_re
         state = torch.load(run / "checkpoint.pt", weights_only=False)
         assert (state["counters"]["updates"], state["counters"]["trained_until"]) == (updates_at_stop, -1)
         assert not calls[-1]  # stopped in a world-model-only update, or after them all
+        rows_at_stop.append(state["metrics_rows"])
     assert len(_metrics(run)) > state["metrics_rows"]  # the pretraining's row, logged after the checkpoint
     said = []
     train_module.train(run, cfg, log=said.append)
     assert "resumed" in said[0] and "5 updates" in said[0]
+    # each start says where its process's rows begin (the memory report splits by them)
+    starts = [json.loads(line) for line in (run / "provenance.jsonl").read_text().splitlines()]
+    assert [(s["updates"], s["metrics_rows"]) for s in starts] == [(0, 0), (4, rows_at_stop[0]), (5, rows_at_stop[1])]
     assert _metrics(run) == _metrics(tmp_path / "straight")
     a, b = (torch.load(r / "checkpoint.pt", weights_only=False) for r in (run, tmp_path / "straight"))
     assert all(torch.equal(a["agent"][k], b["agent"][k]) for k in a["agent"])

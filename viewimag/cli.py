@@ -154,6 +154,14 @@ def cmd_learning(args: argparse.Namespace) -> None:
         print(path)
 
 
+def cmd_memory(args: argparse.Namespace) -> None:
+    from viewimag.analysis.memory import report
+
+    md, png = report(args.runs, args.out, args.since)
+    print(md.read_text())
+    print(png)
+
+
 def cmd_presets(args: argparse.Namespace) -> None:
     from viewimag.run import train, train_nerf
 
@@ -544,6 +552,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--runs", nargs="+", required=True, help="training runs or sweep directories")
     p.add_argument("--out", required=True, help="directory for learning.md, learning.json and learning.png")
     p.set_defaults(func=cmd_learning)
+
+    p = sub.add_parser("memory", help="whether memory stays flat: RSS besides the replay against updates, per "
+                       "process of each run (table and figure)")
+    p.add_argument("--runs", nargs="+", required=True, help="training runs or sweep directories")
+    p.add_argument("--out", required=True, help="directory for memory.md and memory.png")
+    p.add_argument("--since", type=int, default=300, help="updates from which a process's change counts")
+    p.set_defaults(func=cmd_memory)
 
     p = sub.add_parser("presets", help="every preset of train and train-nerf, one line each")
     p.set_defaults(func=cmd_presets)

@@ -474,8 +474,10 @@ class Run:
         gl = self.env.renderer.gl_renderer()
         compiled = "; the world model's loss compiles at the first update (minutes)" if self.cfg.agent.compile else ""
         log(f"[train] agent on {self.agent.device} in {self.agent.precision}{compiled}; rendering with {gl}")
-        record_start(self.dir, env_steps=self.counters.env_steps, device=str(self.agent.device),
-                     precision=self.agent.precision, gl=gl)
+        # where this process's rows of metrics.jsonl begin: `viewimag memory` splits a run's memory by process
+        record_start(self.dir, env_steps=self.counters.env_steps, updates=self.counters.updates,
+                     metrics_rows=self.logger.rows, device=str(self.agent.device), precision=self.agent.precision,
+                     gl=gl)
 
     def checkpoint(self) -> None:
         now = time.time()

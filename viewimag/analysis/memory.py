@@ -1,0 +1,113 @@
+"""Whether memory stays flat: a training run's resident memory besides its replay against its updates, process
+by process (a resumed run is a new process, whose memory starts anew).
+
+The training loop logs ``system/rss_mb`` and ``system/replay_mb`` with every phase's metrics; the replay grows
+with the episodes by design, so what should stay flat is RSS minus the replay. ``provenance.jsonl`` has a line
+per start: its ``metrics_rows`` says where that process's rows begin (runs started before it was recorded are
+split at the first row past the start's ``env_steps``).
+
+``viewimag memory --runs DIR ...`` writes ``memory.md`` (a row per process: RSS minus replay after ``--since``
+updates and at the last row, and the change against the 5% yardstick) and ``memory.png`` (the curves).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from viewimag.analysis.learning import find_runs
+from viewimag.errors import UserError
+from viewimag.plotting import pyplot, save
+from viewimag.run.logger import read_metrics
+
+FLAT = 0.05  # the yardstick: RSS minus replay at the end within 5% of its value after ``since`` updates
+
+
+def processes(run: Path) -> list[tuple[dict, list[dict]]]:
+    """Each process of ``run`` that logged memory: its line of provenance.jsonl (empty if the run has none)
+    and its rows of metrics.jsonl that log memory."""
+    rows = read_metrics(run / "metrics.jsonl")
+    prov = run / "provenance.jsonl"
+    starts = [json.loads(line) for line in prov.read_text().splitlines() if line.strip()] if prov.exists() else []
+    bounds = [s["metrics_rows"] if "metrics_rows" in s
+              else next((i for i, r in enumerate(rows) if r["step"] > s["env_steps"]), len(rows))
+              for s in starts[1:]]
+    edges = zip([0, *bounds], [*bounds, len(rows)], strict=True)
+    logged = [(start, [r for r in rows[a:b] if "system/rss_mb" in r])
+              for start, (a, b) in zip(starts or [{}], edges, strict=True)]
+    return [(start, mem) for start, mem in logged if mem]
+
+
+def besides_replay(row: dict) -> float:
+    return row["system/rss_mb"] - row.get("system/replay_mb", 0.0)
+
+
+def label(run: Path) -> str:
+    """sweep/preset/seed for a run of a sweep, else the directory's name."""
+    return "/".join(run.parts[-3:]) if run.name.startswith("seed") else run.name
+
+
+def summarize(runs: list[Path], since: int) -> list[dict]:
+    """A row per process: updates and RSS minus replay at its first row with at least ``since`` updates (its
+    first row if it started later) and at its last row."""
+    out = []
+    for run in runs:
+        procs = processes(run)
+        for k, (start, rows) in enumerate(procs):
+            first = next((r for r in rows if r["train/updates"] >= since), rows[0])
+            last = rows[-1]
+            a, b = besides_replay(first), besides_replay(last)
+            ran = ", ".join(start[key] for key in ("cpu", "precision") if key in start) or "?"
+            out.append({"run": label(run), "process": k + 1, "processes": len(procs), "ran": ran,
+                        "replay_logged": all("system/replay_mb" in r for r in rows),
+                        "from_updates": first["train/updates"], "to_updates": last["train/updates"],
+                        "from_mb": a, "to_mb": b, "peak_mb": max(map(besides_replay, rows)),
+                        "change": b / a - 1, "flat": abs(b / a - 1) <= FLAT})
+    return out
+
+
+def table(rows: list[dict], since: int, unlogged: list[str]) -> str:
+    lines = [f"RSS minus the replay's arrays, per process, after {since:,} updates (or the process's first logged "
+             f"row) and at its last row; flat: within {FLAT:.0%}.", "",
+             "| run | process | ran on | updates | MB besides replay | peak | change | flat |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        raw = "" if r["replay_logged"] else " (raw RSS: no replay logged)"
+        lines.append(f"| {r['run']} | {r['process']} of {r['processes']} | {r['ran']} | {r['from_updates']:,} → "
+                     f"{r['to_updates']:,} | {r['from_mb']:,.0f} → {r['to_mb']:,.0f}{raw} | {r['peak_mb']:,.0f} | "
+                     f"{r['change']:+.1%} | {'yes' if r['flat'] else 'no'} |")
+    if unlogged:
+        lines += ["", f"No memory logged (runs from before `system/rss_mb`): {', '.join(unlogged)}."]
+    return "\n".join(lines) + "\n"
+
+
+def figure(runs: list[Path], out: Path, since: int) -> Path:
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(12, 5))
+    colors = plt.get_cmap("tab20" if len(runs) > 10 else "tab10")
+    for i, run in enumerate(runs):
+        color = colors(i % colors.N)
+        for k, (_, rows) in enumerate(processes(run)):
+            ax.plot([r["train/updates"] for r in rows], [besides_replay(r) for r in rows], color=color,
+                    marker="o" if k else None, markevery=[0], label=label(run) if k == 0 else None)
+    ax.axvline(since, color="grey", lw=0.8, ls=":")
+    ax.set(xlabel="updates", ylabel="RSS minus replay (MB)",
+           title=f"memory besides the replay (a marker: a resumed process; dotted: {since:,} updates)")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1))
+    fig.tight_layout()
+    return save(fig, out)
+
+
+def report(paths: list[str | Path], out_dir: str | Path, since: int = 300) -> tuple[Path, Path]:
+    """memory.md and memory.png for training runs or sweep directories."""
+    found = find_runs(paths)
+    runs = [run for run in found if processes(run)]
+    if not runs:
+        raise UserError(f"no memory in the metrics.jsonl of {', '.join(map(str, paths))} (system/rss_mb is "
+                        "logged with every training phase)")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    md = out_dir / "memory.md"
+    unlogged = [label(run) for run in found if run not in runs]
+    md.write_text("# Memory besides the replay\n\n" + table(summarize(runs, since), since, unlogged))
+    return md, figure(runs, out_dir / "memory.png", since)
