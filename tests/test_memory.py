@@ -28,7 +28,8 @@ def test_memory_per_process_against_the_yardstick(tmp_path):
     _run(sweep / "lift-x-cpu" / "seed0",
          [{"step": 1000, "train/return": 3.0}, _mem(1000, 100, 1100, 100), _mem(1000, 300, 1150, 100),
           _mem(2000, 400, 1300, 150), _mem(2000, 400, 900, 150), _mem(3000, 500, 960, 200)],
-         [{"env_steps": 0, "updates": 0, "metrics_rows": 0, "cpu": "AMD EPYC (AVX2)", "precision": "fp32"},
+         [{"env_steps": 0, "updates": 0, "metrics_rows": 0, "commit": "0123456789ab", "cpu": "AMD EPYC (AVX2)",
+           "precision": "fp32"},
           {"env_steps": 2000, "updates": 400, "metrics_rows": 4, "cpu": "Intel Xeon (AMX)", "precision": "bf16"}])
     # a run from before metrics_rows was recorded: split at the first row past the start's env step
     _run(sweep / "lift-x-cpu" / "seed1", [_mem(1000, 300, 1000), _mem(2000, 400, 1040), _mem(3000, 500, 800)],
@@ -39,13 +40,13 @@ def test_memory_per_process_against_the_yardstick(tmp_path):
     md, png = report([sweep], tmp_path / "out")
     text = md.read_text()
     # seed0: 1150 - 100 = 1050 after 300 updates, 1300 - 150 = 1150 last: +9.5%; then 750 -> 760: +1.3%
-    assert ("| sweep/lift-x-cpu/seed0 | 1 of 2 | AMD EPYC (AVX2), fp32 | 300 → 400 | 1,050 → 1,150 | 1,150 | +9.5% "
-            "| no |") in text
-    assert ("| sweep/lift-x-cpu/seed0 | 2 of 2 | Intel Xeon (AMX), bf16 | 400 → 500 | 750 → 760 | 760 | +1.3% "
-            "| yes |") in text
-    assert "| sweep/lift-x-cpu/seed1 | 1 of 2 | ? | 300 → 400 | 1,000 → 1,040 (raw RSS: no replay logged) | 1,040 | " \
-           "+4.0% | yes |" in text
-    assert "| sweep/lift-x-cpu/seed1 | 2 of 2 | ? | 500 → 500 | 800 → 800" in text
+    assert ("| sweep/lift-x-cpu/seed0 | 1 of 2 | 0123456 | AMD EPYC (AVX2), fp32 | 300 → 400 | 1,050 → 1,150 "
+            "| 1,150 | +9.5% | no |") in text
+    assert ("| sweep/lift-x-cpu/seed0 | 2 of 2 | ? | Intel Xeon (AMX), bf16 | 400 → 500 | 750 → 760 | 760 "
+            "| +1.3% | yes |") in text
+    assert ("| sweep/lift-x-cpu/seed1 | 1 of 2 | ? | ? | 300 → 400 | 1,000 → 1,040 (raw RSS: no replay logged) "
+            "| 1,040 | +4.0% | yes |") in text
+    assert "| sweep/lift-x-cpu/seed1 | 2 of 2 | ? | ? | 500 → 500 | 800 → 800" in text
     assert "No memory logged (runs from before `system/rss_mb`): sweep/lift-x-cpu/seed2." in text
     assert png.stat().st_size > 10_000
 

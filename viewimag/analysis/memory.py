@@ -59,6 +59,7 @@ def summarize(runs: list[Path], since: int) -> list[dict]:
             a, b = besides_replay(first), besides_replay(last)
             ran = ", ".join(start[key] for key in ("cpu", "precision") if key in start) or "?"
             out.append({"run": label(run), "process": k + 1, "processes": len(procs), "ran": ran,
+                        "commit": start.get("commit", "?")[:7],
                         "replay_logged": all("system/replay_mb" in r for r in rows),
                         "from_updates": first["train/updates"], "to_updates": last["train/updates"],
                         "from_mb": a, "to_mb": b, "peak_mb": max(map(besides_replay, rows)),
@@ -69,11 +70,12 @@ def summarize(runs: list[Path], since: int) -> list[dict]:
 def table(rows: list[dict], since: int, unlogged: list[str]) -> str:
     lines = [f"RSS minus the replay's arrays, per process, after {since:,} updates (or the process's first logged "
              f"row) and at its last row; flat: within {FLAT:.0%}.", "",
-             "| run | process | ran on | updates | MB besides replay | peak | change | flat |",
-             "|---|---|---|---|---|---|---|---|"]
+             "| run | process | commit | ran on | updates | MB besides replay | peak | change | flat |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         raw = "" if r["replay_logged"] else " (raw RSS: no replay logged)"
-        lines.append(f"| {r['run']} | {r['process']} of {r['processes']} | {r['ran']} | {r['from_updates']:,} → "
+        lines.append(f"| {r['run']} | {r['process']} of {r['processes']} | {r['commit']} | {r['ran']} | "
+                     f"{r['from_updates']:,} → "
                      f"{r['to_updates']:,} | {r['from_mb']:,.0f} → {r['to_mb']:,.0f}{raw} | {r['peak_mb']:,.0f} | "
                      f"{r['change']:+.1%} | {'yes' if r['flat'] else 'no'} |")
     if unlogged:
@@ -86,9 +88,9 @@ def figure(runs: list[Path], out: Path, since: int) -> Path:
     fig, ax = plt.subplots(figsize=(12, 5))
     colors = plt.get_cmap("tab20" if len(runs) > 10 else "tab10")
     for i, run in enumerate(runs):
-        color = colors(i % colors.N)
+        color, style = colors(i % colors.N), ("-", "--", ":")[i // colors.N % 3]  # past 20 runs, dashed
         for k, (_, rows) in enumerate(processes(run)):
-            ax.plot([r["train/updates"] for r in rows], [besides_replay(r) for r in rows], color=color,
+            ax.plot([r["train/updates"] for r in rows], [besides_replay(r) for r in rows], color=color, ls=style,
                     marker="o" if k else None, markevery=[0], label=label(run) if k == 0 else None)
     ax.axvline(since, color="grey", lw=0.8, ls=":")
     ax.set(xlabel="updates", ylabel="RSS minus replay (MB)",
