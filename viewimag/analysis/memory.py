@@ -12,7 +12,6 @@ updates and at the last row, and the change against the 5% yardstick) and ``memo
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from viewimag.analysis.learning import find_runs
@@ -28,7 +27,7 @@ def processes(run: Path) -> list[tuple[dict, list[dict]]]:
     and its rows of metrics.jsonl that log memory."""
     rows = read_metrics(run / "metrics.jsonl")
     prov = run / "provenance.jsonl"
-    starts = [json.loads(line) for line in prov.read_text().splitlines() if line.strip()] if prov.exists() else []
+    starts = read_metrics(prov) if prov.exists() else []  # one JSON object per line, as metrics.jsonl
     bounds = [s["metrics_rows"] if "metrics_rows" in s
               else next((i for i, r in enumerate(rows) if r["step"] > s["env_steps"]), len(rows))
               for s in starts[1:]]
@@ -47,12 +46,11 @@ def label(run: Path) -> str:
     return "/".join(run.parts[-3:]) if run.name.startswith("seed") else run.name
 
 
-def summarize(runs: list[Path], since: int) -> list[dict]:
-    """A row per process: updates and RSS minus replay at its first row with at least ``since`` updates (its
-    first row if it started later) and at its last row."""
+def summarize(runs: dict[Path, list[tuple[dict, list[dict]]]], since: int) -> list[dict]:
+    """A row per process of each run (``runs``: run → its ``processes``): updates and RSS minus replay at its first
+    row with at least ``since`` updates (its first row if it started later) and at its last row."""
     out = []
-    for run in runs:
-        procs = processes(run)
+    for run, procs in runs.items():
         for k, (start, rows) in enumerate(procs):
             first = next((r for r in rows if r["train/updates"] >= since), rows[0])
             last = rows[-1]
@@ -75,21 +73,20 @@ def table(rows: list[dict], since: int, unlogged: list[str]) -> str:
     for r in rows:
         raw = "" if r["replay_logged"] else " (raw RSS: no replay logged)"
         lines.append(f"| {r['run']} | {r['process']} of {r['processes']} | {r['commit']} | {r['ran']} | "
-                     f"{r['from_updates']:,} → "
-                     f"{r['to_updates']:,} | {r['from_mb']:,.0f} → {r['to_mb']:,.0f}{raw} | {r['peak_mb']:,.0f} | "
-                     f"{r['change']:+.1%} | {'yes' if r['flat'] else 'no'} |")
+                     f"{r['from_updates']:,} → {r['to_updates']:,} | {r['from_mb']:,.0f} → {r['to_mb']:,.0f}{raw} | "
+                     f"{r['peak_mb']:,.0f} | {r['change']:+.1%} | {'yes' if r['flat'] else 'no'} |")
     if unlogged:
         lines += ["", f"No memory logged (runs from before `system/rss_mb`): {', '.join(unlogged)}."]
     return "\n".join(lines) + "\n"
 
 
-def figure(runs: list[Path], out: Path, since: int) -> Path:
+def figure(runs: dict[Path, list[tuple[dict, list[dict]]]], out: Path, since: int) -> Path:
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(12, 5))
     colors = plt.get_cmap("tab20" if len(runs) > 10 else "tab10")
-    for i, run in enumerate(runs):
+    for i, (run, procs) in enumerate(runs.items()):
         color, style = colors(i % colors.N), ("-", "--", ":")[i // colors.N % 3]  # past 20 runs, dashed
-        for k, (_, rows) in enumerate(processes(run)):
+        for k, (_, rows) in enumerate(procs):
             ax.plot([r["train/updates"] for r in rows], [besides_replay(r) for r in rows], color=color, ls=style,
                     marker="o" if k else None, markevery=[0], label=label(run) if k == 0 else None)
     ax.axvline(since, color="grey", lw=0.8, ls=":")
@@ -103,7 +100,7 @@ def figure(runs: list[Path], out: Path, since: int) -> Path:
 def report(paths: list[str | Path], out_dir: str | Path, since: int = 300) -> tuple[Path, Path]:
     """memory.md and memory.png for training runs or sweep directories."""
     found = find_runs(paths)
-    runs = [run for run in found if processes(run)]
+    runs = {run: procs for run in found if (procs := processes(run))}
     if not runs:
         raise UserError(f"no memory in the metrics.jsonl of {', '.join(map(str, paths))} (system/rss_mb is "
                         "logged with every training phase)")
