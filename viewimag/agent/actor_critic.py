@@ -31,6 +31,9 @@ class BehaviorConfig:
     for actors that collapse onto saturated actions and critics that extrapolate (docs/agent.md)."""
 
     horizon: int = 15
+    # Imagine from every k-th replayed step of each sequence (DreamerV1: 1, from all of them): 1/k of the
+    # behaviour work; a change of the maths (docs/agent.md, "Cheaper updates").
+    start_stride: int = 1
     gamma: float = 0.99
     lam: float = 0.95
     actor_lr: float = 8e-5
@@ -76,6 +79,8 @@ class BehaviorConfig:
         if self.actor_dist == "bounded_normal" and not 0 < self.min_std < self.max_std:
             raise UserError(f"agent.behavior: bounded_normal needs 0 < min_std < max_std "
                             f"(got {self.min_std}, {self.max_std})")
+        if self.start_stride < 1:
+            raise UserError(f"agent.behavior.start_stride={self.start_stride}: must be >= 1")
         if self.horizon < 2:
             raise UserError(f"agent.behavior.horizon={self.horizon}: must be >= 2")
 

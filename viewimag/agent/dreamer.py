@@ -100,7 +100,8 @@ class Dreamer(nn.Module):
         t1 = time.perf_counter()
         post = post.map(lambda x: x.detach())
         if behavior:
-            start = post.map(lambda x: x.reshape(-1, x.shape[-1]))
+            stride = self.cfg.behavior.start_stride
+            start = post.map(lambda x: x[:, ::stride].reshape(-1, x.shape[-1]))
             metrics |= self.ac.update(start, self.wm.rssm, self.wm.predict_reward, self.autocast)
         metrics = to_floats(metrics)  # the update's one host sync (a GPU runs ahead until here)
         t2 = time.perf_counter()

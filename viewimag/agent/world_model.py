@@ -29,10 +29,15 @@ class WorldModelConfig:
     lr: float = 6e-4
     grad_clip: float = 100.0
     reward_head: str = "mse"  # mse (DreamerV1) or twohot (DreamerV3: symlog two-hot bins, zero-initialised output)
+    # Reconstruct the images of every k-th step of each sequence only (DreamerV1: 1, every step); every step is
+    # still encoded and filtered. A change of the maths that saves decoder work (docs/agent.md, "Cheaper updates").
+    decode_stride: int = 1
 
     def validate(self) -> None:
         if self.reward_head not in SCALAR_HEADS:
             raise UserError(f"agent.model.reward_head={self.reward_head}: valid: {', '.join(SCALAR_HEADS)}")
+        if self.decode_stride < 1:
+            raise UserError(f"agent.model.decode_stride={self.decode_stride}: must be >= 1")
 
 
 PROPRIO_LAYERS, PROPRIO_UNITS = 2, 200  # the proprioception's encoder and decoder MLPs
@@ -81,8 +86,11 @@ class WorldModel(nn.Module):
         embed = self.embed(batch["images"], batch["c2w"], batch.get("proprio"))
         post, prior = self.rssm.observe(embed, batch["action"])
         feat = feature(post)
-        # The image's unit-variance Gaussian log-likelihood, up to constants: a sum of squared errors.
-        image_loss = 0.5 * ((self.decode(feat, batch["c2w"]) - preprocess(batch["images"])) ** 2).sum((-4, -3, -2, -1))
+        # The image's unit-variance Gaussian log-likelihood, up to constants: a sum of squared errors, averaged over
+        # the reconstructed steps (all of them, or every ``decode_stride``-th).
+        k = self.cfg.decode_stride
+        recon = self.decode(feat[:, ::k], batch["c2w"][:, ::k]) - preprocess(batch["images"][:, ::k])
+        image_loss = 0.5 * (recon**2).sum((-4, -3, -2, -1))
         reward_loss = self.reward_head.nll(self.reward(feat), batch["reward"])
         kl_term, kl = kl_loss(post, prior, self.cfg.free_nats, self.cfg.kl_balance)
         loss = self.cfg.kl_scale * kl_term + image_loss.mean() + reward_loss.mean()
