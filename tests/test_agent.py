@@ -476,3 +476,41 @@ def test_paper_presets_have_dreamerv1_s_networks_and_saved_cpu_runs_load_as_they
     del saved["agent"]["behavior"]["actor_layers"]  # as in the config.yaml of a run before the key
     cpu = Dreamer(1, 7, from_dict(TrainConfig, saved).agent)
     assert hidden(cpu.ac.actor.net) == [200] * 4 and hidden(cpu.ac.value) == [200] * 4
+
+
+def test_strides_reconstruct_and_imagine_from_every_kth_step_only(monkeypatch):
+    from viewimag.agent.networks import preprocess
+    from viewimag.errors import UserError
+
+    batch = _moving_square_sequences(n=3, T=10)
+    batch["images"][:, [1, 2, 4, 5, 7, 8]] = 255  # the skipped steps white: their errors differ from the others'
+    full, strided = _tiny_agent(), _tiny_agent()  # the same weights (the same seed)
+    strided.cfg.model.decode_stride = strided.cfg.behavior.start_stride = 3
+    # The reference: every step reconstructed by the stride-1 model, then the steps 0, 3, 6, 9 averaged by hand.
+    torch.manual_seed(1)  # the posterior's samples
+    _, post, m_full = full.wm.loss(batch)
+    with torch.no_grad():
+        per_step = 0.5 * ((full.wm.decode(feature(post), batch["c2w"]) - preprocess(batch["images"])) ** 2).sum(
+            (-4, -3, -2, -1))
+    decoded = []
+    strided.wm.decoder.register_forward_hook(lambda mod, args, out: decoded.append(args[0].shape[:2]))
+    torch.manual_seed(1)
+    _, _, m_strided = strided.wm.loss(batch)
+    assert decoded == [(3, 4)]
+    assert m_full["model/image_loss"].item() == pytest.approx(per_step.mean().item(), rel=1e-5)
+    assert m_strided["model/image_loss"].item() == pytest.approx(per_step[:, ::3].mean().item(), rel=1e-5)
+    assert m_strided["model/image_loss"].item() != pytest.approx(per_step.mean().item(), rel=1e-3)
+
+    starts = []
+    update = strided.ac.update
+    monkeypatch.setattr(strided.ac, "update", lambda start, *a, **k: starts.append(start) or update(start, *a, **k))
+    _, post = strided.update(batch)
+    assert starts[0].deter.shape == (3 * 4, post.deter.shape[-1])
+    assert torch.equal(starts[0].deter, post.deter[:, ::3].reshape(12, -1))
+    assert torch.equal(starts[0].stoch, post.stoch[:, ::3].reshape(12, -1))
+    for key in ("model.decode_stride", "behavior.start_stride"):
+        part, name = key.split(".")
+        cfg = _tiny_agent().cfg
+        setattr(getattr(cfg, part), name, 0)
+        with pytest.raises(UserError, match=f"agent.{key}=0"):
+            cfg.validate()

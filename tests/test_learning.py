@@ -69,3 +69,26 @@ def test_a_preset_without_a_baseline_takes_that_of_the_same_environment_through_
     rows = {r["preset"]: r for r in json.loads(js.read_text())}
     assert rows["lift-multi-front-side-cpu"]["final_vs_random"] == 5.0 and rows["lift-long-cpu"]["random_return"] == 10
     assert "lift-multi-front-side-cpu: that of lift-single-front-cpu (the same environment" in md.read_text()
+
+
+def test_one_preset_in_two_sweeps_is_two_arms_compared_over_seeds(tmp_path):
+    """Final returns 60, 80, 100 (base) and 30, 40, 50 (cheap): means 80 and 40, ratio 0.5; t-intervals by hand
+    (t_0.975 with 2 degrees of freedom 4.303, sd 20 and 10 over sqrt(3)); Fieller's interval by its formula."""
+    for sweep, finals in (("base", (60.0, 80.0, 100.0)), ("cheap", (30.0, 40.0, 50.0))):
+        for seed, final in enumerate(finals):
+            _run(tmp_path / sweep / "lift-single-front-cpu" / f"seed{seed}", [(10000, 1.0, 0.0), (30000, final, 0.5)],
+                 [], random=4.0)
+    md, js, _ = report([tmp_path / "base", tmp_path / "cheap"], tmp_path / "out")
+    rows = json.loads(js.read_text())
+    assert [r["preset"] for r in rows] == ["lift-single-front-cpu (base)"] * 3 + ["lift-single-front-cpu (cheap)"] * 3
+    t = 4.302652729911275
+    half_base, half_cheap = t * 20 / 3**0.5, t * 10 / 3**0.5
+    # Fieller: (40 - θ 80)^2 <= t^2 (100/3 + θ^2 400/3), a quadratic in θ
+    a, b, c = 80**2 - t**2 * 400 / 3, -2 * 40 * 80, 40**2 - t**2 * 100 / 3
+    lo, hi = sorted(((-b - s * (b * b - 4 * a * c) ** 0.5) / (2 * a)) for s in (1, -1))
+    text = md.read_text()
+    assert f"| lift-single-front-cpu (base) | 3 | 80.0 ({80 - half_base:.1f}, {80 + half_base:.1f}) | – |" in text
+    assert (f"| lift-single-front-cpu (cheap) | 3 | 40.0 ({40 - half_cheap:.1f}, {40 + half_cheap:.1f}) "
+            f"| 0.50× [{lo:.2f}, {hi:.2f}] |") in text
+    md, _, _ = report([tmp_path / "base"], tmp_path / "one")  # one arm: no comparison, the preset's own name
+    assert "Arms" not in md.read_text() and "| lift-single-front-cpu | seed0 (running) |" in md.read_text()

@@ -271,7 +271,7 @@ def test_cpu_run_projection_from_an_update_rate():
     assert p["acting_min"] == pytest.approx((30_000 + 7 * 8 * 200) / 40 / 60)
 
 
-def test_update_flops_of_a_second_view_are_its_convolutions_and_layers_by_hand(monkeypatch):
+def test_update_flops_of_a_second_view_and_of_the_cheaper_update_by_hand(monkeypatch):
     """A second view adds its encoder, its decoder and the wider posterior input to the world model's work, and
     nothing to behaviour learning's; the extra FLOPs, by hand: 2 per multiply-add, forward, and backward for the
     weights and for every input that needs a gradient (not the images)."""
@@ -297,6 +297,12 @@ def test_update_flops_of_a_second_view_are_its_convolutions_and_layers_by_hand(m
     assert two["behavior"] == one["behavior"] > 0
     assert two["model"] - one["model"] == enc + dec + linear
     assert one["total"] == one["model"] + one["behavior"]
+    # The cheaper update (every second step reconstructed and imagined from): half the decoder's work on the N
+    # images and half of behaviour learning's, which is linear in its starts; nothing else changes.
+    cheap = bench.update_flops("lift-single-front-cpu", 1, overrides=bench.CHEAP_UPDATE)
+    decoder = dec + 3 * 2 * N * (stoch + deter + 12) * view + 3 * 2 * N * view * 4 * d * 25
+    assert one["model"] - cheap["model"] == decoder // 2
+    assert 2 * cheap["behavior"] == one["behavior"]
 
 
 def test_local_runs_are_spread_over_the_gpus_and_a_run_given_none_sees_none(tmp_path):

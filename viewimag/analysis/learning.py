@@ -6,9 +6,12 @@ viewpoints sampled from π; more episodes): a last test far below it is the gree
 episodes, a low one in both is a collapse.
 
 ``viewimag learning --runs DIR ...`` takes training runs or sweep directories (every ``<preset>/seed<k>``
-run in them); each run's random baseline is its ``eval-random.json`` (``viewimag eval --policy random``)
-or, for a run without one, the first one found among the runs of the same preset, else among runs of
-the same environment seen through other views (a random policy does not look at what it sees).
+run in them). An arm is a preset's seeds; a preset found in more than one sweep is an arm per sweep, named
+``<preset> (<sweep>)``, and with two arms or more a table compares each arm's final test return with the
+first arm's (Fieller's interval over seeds, as ``viewimag plot``'s claims). Each run's random baseline is
+its ``eval-random.json`` (``viewimag eval --policy random``) or, for a run without one, the first one found
+among the runs of the same preset, else among runs of the same environment seen through other views (a random
+policy does not look at what it sees).
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from viewimag.analysis.claims import fieller_ratio
 from viewimag.errors import UserError
 from viewimag.plotting import pyplot, save
 from viewimag.run.logger import read_metrics
@@ -48,7 +52,9 @@ def load(run: Path) -> dict:
     name = run.parent.name if run.name.startswith("seed") else run.name
     cfg = yaml.safe_load((run / "config.yaml").read_text())
     env = json.dumps({k: v for k, v in cfg["env"].items() if k != "views"}, sort_keys=True)
-    return {"run": str(run), "preset": name, "seed": run.name, "done": bool(done), "wall_min": done.get("wall_min"),
+    sweep = run.parent.parent.name if run.name.startswith("seed") else run.parent.name
+    return {"run": str(run), "preset": name, "sweep": sweep, "seed": run.name, "done": bool(done),
+            "wall_min": done.get("wall_min"),
             "steps": np.array([m["step"] for m in tests]), "returns": np.array([m["test/return"] for m in tests]),
             "success": np.array([m["test/success"] for m in tests]), "env": env,
             "train_steps": np.array([m["step"] for m in explored]),
@@ -103,6 +109,37 @@ def baselines(runs: list[dict]) -> tuple[dict[str, float], dict[str, str]]:
     return out, borrowed
 
 
+def name_arms(runs: list[dict]) -> None:
+    """A preset whose seeds lie in more than one sweep directory becomes an arm per sweep: ``<preset> (<sweep>)``."""
+    sweeps: dict[str, set[str]] = {}
+    for run in runs:
+        sweeps.setdefault(run["preset"], set()).add(run["sweep"])
+    for run in runs:
+        if len(sweeps[run["preset"]]) > 1:
+            run["preset"] = f"{run['preset']} ({run['sweep']})"
+
+
+def arms_table(rows: list[dict]) -> list[str]:
+    """Each arm's final test return over its seeds (mean, 95% t-interval) and its ratio to the first arm's."""
+    from scipy import stats
+
+    arms = {}
+    for r in rows:
+        arms.setdefault(r["preset"], []).append(r["final_return"])
+    first = np.array(next(iter(arms.values())))
+    lines = ["| arm | seeds | final test return: mean (95% interval) | / the first arm (Fieller 95%) |",
+             "|---|---|---|---|"]
+    for arm, finals in arms.items():
+        x = np.array(finals)
+        half = stats.t.ppf(0.975, len(x) - 1) * x.std(ddof=1) / np.sqrt(len(x)) if len(x) > 1 else np.inf
+        ratio = "–"
+        if arm != next(iter(arms)) and len(x) > 1 and len(first) > 1:
+            m, lo, hi = fieller_ratio(x, first)
+            ratio = f"{m:.2f}× [{lo:.2f}, {hi:.2f}]" if np.isfinite(lo) else f"{m:.2f}× (unbounded)"
+        lines.append(f"| {arm} | {len(x)} | {x.mean():.1f} ({x.mean() - half:.1f}, {x.mean() + half:.1f}) | {ratio} |")
+    return lines
+
+
 def exploring_cell(row: dict) -> str:
     """The table cell of a seed's exploring episodes since the test before its last."""
     if not row["explore_episodes"]:
@@ -113,6 +150,7 @@ def exploring_cell(row: dict) -> str:
 def report(paths: list[str | Path], out: str | Path) -> tuple[Path, Path, Path]:
     """The per-seed table (markdown and json) and the figure of a set of runs, written to ``out``/."""
     runs = [load(p) for p in find_runs(paths)]
+    name_arms(runs)
     random, borrowed = baselines(runs)
     waiting = [f"{r['preset']}/{r['seed']}" for r in runs if not len(r["returns"])]
     runs = [r for r in runs if len(r["returns"])]  # a run not yet tested needs no baseline yet
@@ -140,6 +178,8 @@ def report(paths: list[str | Path], out: str | Path) -> tuple[Path, Path, Path]:
     lines += ["", f"Test episodes per point: {', '.join(map(str, episodes))}. Random policy (mean test return, "
               "`eval-random.json`): " + ", ".join(f"{k} {v:.2f}" for k, v in random.items())
               + "".join(f"; {k}: that of {v} (the same environment through other views)" for k, v in borrowed.items())]
+    if len({r["preset"] for r in rows}) > 1:
+        lines += ["", "Arms (each seed's last test point):", "", *arms_table(rows)]
     if waiting:
         lines += ["", f"Started, not yet tested: {', '.join(waiting)}."]
     md, js = out / "learning.md", out / "learning.json"

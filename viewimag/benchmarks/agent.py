@@ -29,9 +29,14 @@ def random_batch(batch: int, length: int, views: int, action_dim: int, size: int
             "reward": torch.rand(batch, length, generator=g)}
 
 
+# A change of the maths, timed beside the preset's own update: imagining from and reconstructing every second
+# replayed step (grid cheap-update-lift judges it by its learning curves; docs/agent.md, "Cheaper updates").
+CHEAP_UPDATE = ("agent.behavior.start_stride=2", "agent.model.decode_stride=2")
+
+
 def time_updates(preset_name: str, precision: str, updates: int, device: str = "auto",
-                 compile: bool = False) -> dict[str, float]:
-    cfg = preset(preset_name)
+                 compile: bool = False, overrides: tuple[str, ...] = ()) -> dict[str, float]:
+    cfg = apply_overrides(preset(preset_name), list(overrides))
     cfg.agent.precision, cfg.agent.device, cfg.agent.compile = precision, device, compile
     torch.manual_seed(0)
     agent = Dreamer(1, 7, cfg.agent)
@@ -47,11 +52,12 @@ def time_updates(preset_name: str, precision: str, updates: int, device: str = "
             "first": first, "batch": f"{cfg.batch_size}x{cfg.batch_length}"}
 
 
-def update_flops(preset_name: str, views: int = 1, device: str = "auto") -> dict[str, float]:
+def update_flops(preset_name: str, views: int = 1, device: str = "auto",
+                 overrides: tuple[str, ...] = ()) -> dict[str, float]:
     """FLOPs of one update of a preset's agent (world model, behaviour): its matrix products and
     convolutions, forward and backward, as torch's FlopCounterMode counts them (2 per multiply-add). Elementwise
     work is not counted, so a rate computed from these is a lower bound of the arithmetic done."""
-    cfg = preset(preset_name)
+    cfg = apply_overrides(preset(preset_name), list(overrides))
     cfg.agent.precision, cfg.agent.device, cfg.agent.compile = "fp32", device, False
     torch.manual_seed(0)
     agent = Dreamer(views, 7, cfg.agent)
@@ -136,21 +142,26 @@ def work_table(rows: list, device: torch.device, precisions: tuple[str, ...]) ->
     """The work of each size's update, the rate each timed row ran at, and that rate's share of this
     device's matrix-product rate at its precision: how much faster the same maths could run here at most."""
     peak = {p: matmul_rate(p, device) for p in precisions}
-    flops = {name: update_flops(name) for name in dict.fromkeys(n for n, *_ in rows)}
+    flops = {(name, o): update_flops(name, overrides=o) for name, o in dict.fromkeys((n, o) for n, _, _, o, _ in rows)}
     rates = ", ".join(f"{v / 1e9:.0f} GFLOP/s in {p}" for p, v in peak.items())
     lines = ["\nWork per update (matrix products and convolutions, forward and backward; FlopCounterMode) and "
              f"rate; a 2048x2048 matrix product runs at {rates} here",
              "| size | precision | GFLOP: world model / behaviour / total | GFLOP/s: world model / behaviour / total "
              "| of the matmul rate | at most faster |", "|---|---|---|---|---|---|"]
-    for name, precision, compile, r in rows:
-        f = flops[name]
+    for name, precision, compile, overrides, r in rows:
+        f = flops[name, overrides]
         rate = {k: f[k] / r[k] for k in ("model", "behavior", "total")}
-        label = f"{precision}, world model compiled" if compile else precision
+        label = row_label(precision, compile, overrides)
         lines.append(f"| {'cpu' if name.endswith('-cpu') else 'paper'} | {label} | {f['model'] / 1e9:.1f} / "
                      f"{f['behavior'] / 1e9:.1f} / {f['total'] / 1e9:.1f} | {rate['model'] / 1e9:.1f} / "
                      f"{rate['behavior'] / 1e9:.1f} / {rate['total'] / 1e9:.1f} "
                      f"| {rate['total'] / peak[precision]:.0%} | {peak[precision] / rate['total']:.2f}x |")
     return "\n".join(lines)
+
+
+def row_label(precision: str, compile: bool, overrides: tuple[str, ...]) -> str:
+    return precision + (", world model compiled" if compile else "") + (
+        f" ({', '.join(o.rsplit('.', 1)[-1] for o in overrides)}: other maths)" if overrides else "")
 
 
 def main(args: argparse.Namespace) -> None:
@@ -163,40 +174,43 @@ def main(args: argparse.Namespace) -> None:
     rows = []
     for name, updates in (("lift-single-front", args.paper_updates), ("lift-single-front-cpu", args.updates)):
         # eager at every precision, then compiled at the presets' precision: the old path beside the new one
-        for precision, compile in [(p, False) for p in precisions] + ([] if args.no_compile else [(used, True)]):
-            r = time_updates(name, precision, updates, compile=compile)
-            rows.append((name, precision, compile, r))
-            print(f"  measured {name} {precision}{' compiled' if compile else ''}: {r['total']:.3f} s/update "
+        # then, at the CPU size, the cheaper maths beside it (eager, against the eager row of its precision)
+        arms = [(p, False, ()) for p in precisions] + ([] if args.no_compile else [(used, True, ())])
+        for precision, compile, overrides in arms + ([(used, False, CHEAP_UPDATE)] if name.endswith("-cpu") else []):
+            r = time_updates(name, precision, updates, compile=compile, overrides=overrides)
+            rows.append((name, precision, compile, overrides, r))
+            print(f"  measured {name} {row_label(precision, compile, overrides)}: {r['total']:.3f} s/update "
                   f"(first update {r['first']:.0f} s)", flush=True)
     print(f"\nDreamerV1 update, seconds (mean of {args.paper_updates} paper-size / {args.updates} CPU-size updates "
           f"after a warm-up; {where})")
     print("| size | batch | precision | world model | behaviour | total | vs fp32 eager | first update |\n"
           "|---|---|---|---|---|---|---|---|")
-    for name, precision, compile, r in rows:
-        base = next(x for n, p, c, x in rows if n == name and p == "fp32" and not c)["total"]
+    for name, precision, compile, overrides, r in rows:
+        base = next(x for n, p, c, o, x in rows if n == name and p == "fp32" and not c and not o)["total"]
         size = "paper" if not name.endswith("-cpu") else "cpu"
-        label = f"{precision}, world model compiled" if compile else precision
+        label = row_label(precision, compile, overrides)
         print(f"| {size} | {r['batch']} | {label} | {r['model']:.3f} | {r['behavior']:.3f} | {r['total']:.3f} "
               f"| {base / r['total']:.2f}x | {r['first']:.1f} s |")
-    for name, _, compile, r in rows:
-        if not compile:
+    for name, _, compile, overrides, r in rows:
+        if not (compile or overrides):
             continue
-        eager = next(x for n, p, c, x in rows if n == name and p == used and not c)
-        print(f"{name}: compiled {eager['total'] / r['total']:.2f}x the eager {used} update "
-              f"(world model {eager['model'] / r['model']:.2f}x)")
+        eager = next(x for n, p, c, o, x in rows if n == name and p == used and not c and not o)
+        what = "compiled" if compile else f"with {' '.join(overrides)}"
+        print(f"{name}: {what} {eager['total'] / r['total']:.2f}x the eager {used} update "
+              f"(world model {eager['model'] / r['model']:.2f}x, behaviour {eager['behavior'] / r['behavior']:.2f}x)")
     print(work_table(rows, device, precisions), flush=True)
     agent_rate, random_rate = acting_rate(args.steps)
     print(f"\nActing (Lift, front 64x64, CPU-size actor, exploring): {agent_rate:.1f} env steps/s; random actions "
           f"{random_rate:.1f} env steps/s; the actor costs {random_rate / agent_rate - 1:+.0%} time")
     preset_compiles = preset("lift-single-front-cpu").agent.compile and not args.no_compile
-    cpu_update = next(r["total"] for n, p, c, r in rows
-                      if n == "lift-single-front-cpu" and p == used and c == preset_compiles)
+    cpu_update = next(r["total"] for n, p, c, o, r in rows
+                      if n == "lift-single-front-cpu" and p == used and c == preset_compiles and not o)
     p = cpu_run_projection(cpu_update, agent_rate)
     how = used + (", world model compiled" if preset_compiles else "")
     print(f"\nA {p['steps']:,}-step run of grid learn-cpu on this machine ({how}): {p['updates']:,} updates x "
           f"{cpu_update:.3f} s = {p['update_min']:.0f} min and {p['acting_min']:.0f} min of acting, "
           f"{p['update_min'] + p['acting_min']:.0f} min")
-    fastest = min(r["total"] for n, _, _, r in rows if n == "lift-single-front")
+    fastest = min(r["total"] for n, _, _, o, r in rows if n == "lift-single-front" and not o)
     b = paper_grid_budget(fastest, agent_rate)
     print(f"\nPaper-size budget on this device: {b['updates']:,} updates x {fastest:.3f} s = {b['update_h']:.1f} h and "
           f"{b['acting_h']:.1f} h of acting per run; Figure 1 middle + right ({b['runs']} runs) "
