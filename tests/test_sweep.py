@@ -297,12 +297,13 @@ def test_update_flops_of_a_second_view_and_of_the_cheaper_update_by_hand(monkeyp
     assert two["behavior"] == one["behavior"] > 0
     assert two["model"] - one["model"] == enc + dec + linear
     assert one["total"] == one["model"] + one["behavior"]
-    # The cheaper update (every second step reconstructed and imagined from): half the decoder's work on the N
-    # images and half of behaviour learning's, which is linear in its starts; nothing else changes.
+    # The cheaper update (every fourth step reconstructed and imagined from): a quarter of the decoder's work on
+    # the N images and of behaviour learning's, which is linear in its starts; nothing else changes.
     cheap = bench.update_flops("lift-single-front-cpu", 1, overrides=bench.CHEAP_UPDATE)
     decoder = dec + 3 * 2 * N * (stoch + deter + 12) * view + 3 * 2 * N * view * 4 * d * 25
-    assert one["model"] - cheap["model"] == decoder // 2
-    assert 2 * cheap["behavior"] == one["behavior"]
+    assert bench.CHEAP_UPDATE == ("agent.behavior.start_stride=4", "agent.model.decode_stride=4")
+    assert one["model"] - cheap["model"] == decoder * 3 // 4
+    assert 4 * cheap["behavior"] == one["behavior"]
 
 
 def test_local_runs_are_spread_over_the_gpus_and_a_run_given_none_sees_none(tmp_path):

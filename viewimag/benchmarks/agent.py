@@ -29,9 +29,9 @@ def random_batch(batch: int, length: int, views: int, action_dim: int, size: int
             "reward": torch.rand(batch, length, generator=g)}
 
 
-# A change of the maths, timed beside the preset's own update: imagining from and reconstructing every second
-# replayed step (grid cheap-update-lift judges it by its learning curves; docs/agent.md, "Cheaper updates").
-CHEAP_UPDATE = ("agent.behavior.start_stride=2", "agent.model.decode_stride=2")
+# A change of the maths, timed beside the preset's own update: imagining from and reconstructing every fourth
+# replayed step (grid cheap-update-lift-stride4 judges it by its learning curves; docs/agent.md, "Cheaper updates").
+CHEAP_UPDATE = ("agent.behavior.start_stride=4", "agent.model.decode_stride=4")
 
 
 def time_updates(preset_name: str, precision: str, updates: int, device: str = "auto",
