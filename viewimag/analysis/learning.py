@@ -177,7 +177,8 @@ def report(paths: list[str | Path], out: str | Path) -> tuple[Path, Path, Path]:
     episodes = sorted({r["test_episodes"] for r in rows})
     lines += ["", f"Test episodes per point: {', '.join(map(str, episodes))}. Random policy (mean test return, "
               "`eval-random.json`): " + ", ".join(f"{k} {v:.2f}" for k, v in random.items())
-              + "".join(f"; {k}: that of {v} (the same environment through other views)" for k, v in borrowed.items())]
+              + "".join(f"; {k}: that of {v} (the same environment; a random policy ignores the views)"
+                        for k, v in borrowed.items())]
     if len({r["preset"] for r in rows}) > 1:
         lines += ["", "Arms (each seed's last test point):", "", *arms_table(rows)]
     if waiting:
