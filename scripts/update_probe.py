@@ -20,6 +20,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from viewimag.run.process import _GLIBC_TRAINING
+
 HERE = Path(__file__).resolve().parent.parent
 ARMS = ("old", "eager", "compiled", "cheap", "cheap-compiled")
 
@@ -27,8 +29,8 @@ CHILD = """
 import ctypes, inspect, json, sys
 import torch
 torch.set_num_threads(1)
-libc = ctypes.CDLL("libc.so.6")  # train's settings (viewimag/run/process.py): mmap off, no trimming, 256 MB top pad
-assert all(libc.mallopt(p, v) == 1 for p, v in ((-4, 0), (-1, 2**31 - 1), (-2, 256 * 2**20)))
+libc = ctypes.CDLL("libc.so.6")  # train's settings, passed from this checkout (the old code may lack them)
+assert all(libc.mallopt(p, v) == 1 for p, v in json.loads(sys.argv[3]))
 from viewimag.benchmarks import agent as bench
 arm, updates = sys.argv[1], int(sys.argv[2])
 kw = {"overrides": bench.CHEAP_UPDATE} if arm.startswith("cheap") else {}
@@ -40,7 +42,8 @@ print(json.dumps(bench.time_updates("lift-single-front-cpu", "fp32", updates, **
 
 def time_arm(arm: str, tree: Path, updates: int) -> dict:
     env = os.environ | {"PYTHONPATH": str(tree), "OMP_NUM_THREADS": "1"}
-    out = subprocess.run([sys.executable, "-c", CHILD, arm, str(updates)], env=env, cwd=tree, check=True,
+    glibc = json.dumps(_GLIBC_TRAINING)
+    out = subprocess.run([sys.executable, "-c", CHILD, arm, str(updates), glibc], env=env, cwd=tree, check=True,
                          capture_output=True, text=True).stdout
     return json.loads(out.strip().splitlines()[-1])
 

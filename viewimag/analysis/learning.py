@@ -23,6 +23,7 @@ import numpy as np
 import yaml
 
 from viewimag.analysis.claims import fieller_ratio
+from viewimag.analysis.results import t_half_width
 from viewimag.errors import UserError
 from viewimag.plotting import pyplot, save
 from viewimag.run.logger import read_metrics
@@ -121,19 +122,18 @@ def name_arms(runs: list[dict]) -> None:
 
 def arms_table(rows: list[dict]) -> list[str]:
     """Each arm's final test return over its seeds (mean, 95% t-interval) and its ratio to the first arm's."""
-    from scipy import stats
-
     arms = {}
     for r in rows:
         arms.setdefault(r["preset"], []).append(r["final_return"])
-    first = np.array(next(iter(arms.values())))
+    first_arm = next(iter(arms))
+    first = np.array(arms[first_arm])
     lines = ["| arm | seeds | final test return: mean (95% interval) | / the first arm (Fieller 95%) |",
              "|---|---|---|---|"]
     for arm, finals in arms.items():
         x = np.array(finals)
-        half = stats.t.ppf(0.975, len(x) - 1) * x.std(ddof=1) / np.sqrt(len(x)) if len(x) > 1 else np.inf
+        half = t_half_width(x) if len(x) > 1 else np.inf
         ratio = "–"
-        if arm != next(iter(arms)) and len(x) > 1 and len(first) > 1:
+        if arm != first_arm and len(x) > 1 and len(first) > 1:
             m, lo, hi = fieller_ratio(x, first)
             ratio = f"{m:.2f}× [{lo:.2f}, {hi:.2f}]" if np.isfinite(lo) else f"{m:.2f}× (unbounded)"
         lines.append(f"| {arm} | {len(x)} | {x.mean():.1f} ({x.mean() - half:.1f}, {x.mean() + half:.1f}) | {ratio} |")

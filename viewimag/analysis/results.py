@@ -73,17 +73,21 @@ def aligned(runs: list[tuple], upto: float | None = None) -> tuple[np.ndarray, n
             np.stack([r[2][m] for r, m in zip(kept, at, strict=True)]))
 
 
+def t_half_width(values: np.ndarray) -> np.ndarray:
+    """Half the width of the 95% t-interval of the mean over the seeds along axis 0 (two seeds or more)."""
+    from scipy import stats
+
+    return stats.t.ppf(0.975, len(values) - 1) * values.std(0, ddof=1) / np.sqrt(len(values))
+
+
 def mean_band(runs: list[tuple]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Mean test return over the seeds that reached the furthest test step (:func:`aligned`), and a 95%
     t-interval (zero for one seed)."""
-    from scipy import stats
-
     steps, values, _ = aligned(runs)
     mean = values.mean(0)
     if len(values) < 2:
         return steps, mean, np.zeros_like(mean)
-    half = stats.t.ppf(0.975, len(values) - 1) * values.std(0, ddof=1) / np.sqrt(len(values))
-    return steps, mean, half
+    return steps, mean, t_half_width(values)
 
 
 def draw(sweeps: list[dict]):
