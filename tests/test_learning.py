@@ -6,7 +6,7 @@ import json
 import pytest
 import yaml
 
-from viewimag.analysis.learning import report
+from viewimag.analysis.learning import arm_curves, find_runs, load, name_arms, report
 from viewimag.errors import UserError
 
 
@@ -92,3 +92,22 @@ def test_one_preset_in_two_sweeps_is_two_arms_compared_over_seeds(tmp_path):
             f"| 0.50× [{lo:.2f}, {hi:.2f}] |") in text
     md, _, _ = report([tmp_path / "base"], tmp_path / "one")  # one arm: no comparison, the preset's own name
     assert "Arms" not in md.read_text() and "| lift-single-front-cpu | seed0 (running) |" in md.read_text()
+
+
+def test_the_arms_overlay_averages_the_steps_every_seed_has_reached(tmp_path):
+    """Seeds at 10k/20k/30k returning (1, 20, 60), (3, 40, 90) and one still at 20k with (2, 30): the arm's curve
+    stops at 20k, mean (2, 30), range 1-3 and 20-40."""
+    for seed, tests in enumerate(([(10000, 1.0, 0.0), (20000, 20.0, 0.0), (30000, 60.0, 0.5)],
+                                  [(10000, 3.0, 0.0), (20000, 40.0, 0.0), (30000, 90.0, 0.5)],
+                                  [(10000, 2.0, 0.0), (20000, 30.0, 0.0)])):
+        _run(tmp_path / "a" / "lift-single-front-cpu" / f"seed{seed}", tests, [], random=4.0)
+    _run(tmp_path / "b" / "lift-single-front-cpu" / "seed0", [(10000, 5.0, 0.0)], [], random=4.0)
+    runs = [load(r) for r in find_runs([tmp_path / "a", tmp_path / "b"])]
+    name_arms(runs)
+    curves = arm_curves(runs)
+    steps, mean, lo, hi = curves["lift-single-front-cpu (a)"]
+    assert steps.tolist() == [10000, 20000] and mean.tolist() == [2.0, 30.0]
+    assert (lo.tolist(), hi.tolist()) == ([1.0, 20.0], [3.0, 40.0])
+    assert curves["lift-single-front-cpu (b)"][1].tolist() == [5.0]
+    _, _, png = report([tmp_path / "a", tmp_path / "b"], tmp_path / "out")
+    assert png.stat().st_size > 10_000

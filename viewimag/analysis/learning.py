@@ -8,7 +8,8 @@ episodes, a low one in both is a collapse.
 ``viewimag learning --runs DIR ...`` takes training runs or sweep directories (every ``<preset>/seed<k>``
 run in them). An arm is a preset's seeds; a preset found in more than one sweep is an arm per sweep, named
 ``<preset> (<sweep>)``, and with two arms or more a table compares each arm's final test return with the
-first arm's (Fieller's interval over seeds, as ``viewimag plot``'s claims). Each run's random baseline is
+first arm's (Fieller's interval over seeds, as ``viewimag plot``'s claims) and the figure overlays the
+arms' mean curves. Each run's random baseline is
 its ``eval-random.json`` (``viewimag eval --policy random``) or, for a run without one, the first one found
 among the runs of the same preset, else among runs of the same environment seen through other views (a random
 policy does not look at what it sees).
@@ -189,12 +190,26 @@ def report(paths: list[str | Path], out: str | Path) -> tuple[Path, Path, Path]:
     return md, js, figure(runs, random, out / "learning.png")
 
 
+def arm_curves(runs: list[dict]) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """Per arm, at the test steps every one of its seeds has reached: (steps, mean, lowest, highest) of the
+    seeds' test returns."""
+    out = {}
+    for arm in dict.fromkeys(r["preset"] for r in runs):
+        seeds = [r for r in runs if r["preset"] == arm]
+        steps = sorted(set.intersection(*(set(r["steps"].tolist()) for r in seeds)))
+        at = np.array([[r["returns"][list(r["steps"]).index(s)] for s in steps] for r in seeds])
+        out[arm] = (np.array(steps), at.mean(0), at.min(0), at.max(0))
+    return out
+
+
 def figure(runs: list[dict], random: dict[str, float], out: Path) -> Path:
-    """Per preset: every seed's test return (top) and saturated share (bottom), with the random policy's
-    return and 10x / 20x of it."""
+    """Per preset: every seed's test return (top, one scale for all presets) and saturated share (bottom),
+    with the random policy's return and 10x / 20x of it; with two arms or more, a last column overlays
+    the arms' mean over seeds and the range of their seeds."""
     plt = pyplot()
     presets = list(dict.fromkeys(r["preset"] for r in runs))
-    fig, axes = plt.subplots(2, len(presets), figsize=(5.5 * len(presets), 6.5), squeeze=False, sharex="col")
+    cols = len(presets) + (len(presets) > 1)
+    fig, axes = plt.subplots(2, cols, figsize=(5.5 * cols, 6.5), squeeze=False, sharex="col")
     for col, preset in enumerate(presets):
         top, bottom = axes[0, col], axes[1, col]
         for run in (r for r in runs if r["preset"] == preset):
@@ -211,4 +226,20 @@ def figure(runs: list[dict], random: dict[str, float], out: Path) -> Path:
         bottom.set_xlabel("env steps")
         bottom.xaxis.set_major_formatter(lambda x, _: f"{x / 1000:g}k")
         bottom.set_ylim(0, 1)
+    if len(presets) > 1:
+        top = axes[0, -1]
+        for arm, (steps, mean, lo, hi) in arm_curves(runs).items():
+            line, = top.plot(steps, mean, marker="o", lw=1.5, label=f"{arm}: mean")
+            top.fill_between(steps, lo, hi, color=line.get_color(), alpha=0.2, lw=0)
+        top.set_title("arms: mean over seeds, band from lowest to highest seed", fontsize=9)
+        top.set_ylabel("test return")
+        top.set_xlabel("env steps")
+        top.xaxis.set_major_formatter(lambda x, _: f"{x / 1000:g}k")
+        top.tick_params(labelbottom=True)
+        top.legend(fontsize=7)
+        axes[1, -1].set_visible(False)
+    low = min(ax.get_ylim()[0] for ax in axes[0])
+    high = max(ax.get_ylim()[1] for ax in axes[0])
+    for ax in axes[0]:
+        ax.set_ylim(low, high)
     return save(fig, out)
