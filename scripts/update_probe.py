@@ -5,9 +5,9 @@ medians and each arm's speed-up over the older code.
     git worktree add /tmp/old d417206   # the code issue 41 measured
     OMP_NUM_THREADS=1 python scripts/update_probe.py --old /tmp/old --rounds 3 --updates 5
 
-Arms: the old checkout's update (eager, its own preset), this checkout's eager and compiled update, and the
-cheaper maths of `viewimag bench agent` (CHEAP_UPDATE) eager and compiled. Every process gets `train`'s glibc
-settings, set here, so that the old code runs under the same allocator.
+Arms: the old checkout's update (eager, its own preset); this checkout's with the maths before the `-cpu` presets'
+strides (`DREAMER_UPDATE` of `viewimag bench agent`), eager and compiled; and the preset's own update, eager and
+compiled. Every process gets `train`'s glibc settings, set here, so that the old code runs under the same allocator.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from pathlib import Path
 from viewimag.run.process import _GLIBC_TRAINING
 
 HERE = Path(__file__).resolve().parent.parent
-ARMS = ("old", "eager", "compiled", "cheap", "cheap-compiled")
+ARMS = ("old", "strides-1", "strides-1-compiled", "eager", "compiled")
 
 CHILD = """
 import ctypes, inspect, json, sys
@@ -33,7 +33,7 @@ libc = ctypes.CDLL("libc.so.6")  # train's settings, passed from this checkout (
 assert all(libc.mallopt(p, v) == 1 for p, v in json.loads(sys.argv[3]))
 from viewimag.benchmarks import agent as bench
 arm, updates = sys.argv[1], int(sys.argv[2])
-kw = {"overrides": bench.CHEAP_UPDATE} if arm.startswith("cheap") else {}
+kw = {"overrides": bench.DREAMER_UPDATE} if arm.startswith("strides-1") else {}
 if "compile" in inspect.signature(bench.time_updates).parameters:
     kw["compile"] = arm.endswith("compiled")
 print(json.dumps(bench.time_updates("lift-single-front-cpu", "fp32", updates, **kw)))

@@ -458,7 +458,8 @@ def test_world_model_with_proprioception_embeds_and_reconstructs_it():
 
 def test_paper_presets_have_dreamerv1_s_networks_and_saved_cpu_runs_load_as_they_were_trained():
     """DreamerV1 (Hafner et al. 2020): actor 4 × 400, value 3 × 400, reward 2 × 400 hidden layers. The `-cpu`
-    presets' critic keeps 4; a config saved before the actor's layers had their own key loads with 4 too."""
+    presets' critic keeps 4; a config saved before the actor's layers had their own key loads with 4 too, and one saved
+    before the strides' keys with stride 1."""
     import dataclasses
 
     from viewimag.agent.dreamer import Dreamer
@@ -476,6 +477,12 @@ def test_paper_presets_have_dreamerv1_s_networks_and_saved_cpu_runs_load_as_they
     del saved["agent"]["behavior"]["actor_layers"]  # as in the config.yaml of a run before the key
     cpu = Dreamer(1, 7, from_dict(TrainConfig, saved).agent)
     assert hidden(cpu.ac.actor.net) == [200] * 4 and hidden(cpu.ac.value) == [200] * 4
+    # The strides: 1 (DreamerV1) in the paper presets, 4 in the -cpu ones; a run saved before their keys had stride 1.
+    assert (paper.cfg.behavior.start_stride, paper.cfg.model.decode_stride) == (1, 1)
+    assert (cpu.cfg.behavior.start_stride, cpu.cfg.model.decode_stride) == (4, 4)
+    del saved["agent"]["behavior"]["start_stride"], saved["agent"]["model"]["decode_stride"]
+    old = from_dict(TrainConfig, saved).agent
+    assert (old.behavior.start_stride, old.model.decode_stride) == (1, 1)
 
 
 def test_strides_reconstruct_and_imagine_from_every_kth_step_only(monkeypatch):

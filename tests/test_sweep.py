@@ -284,7 +284,7 @@ def test_update_flops_of_a_second_view_and_of_the_cheaper_update_by_hand(monkeyp
              f"batch_size={B}", f"batch_length={T}"]
     preset = bench.preset
     monkeypatch.setattr(bench, "preset", lambda name: apply_overrides(preset(name), small))
-    one, two = (bench.update_flops("lift-single-front-cpu", views) for views in (1, 2))
+    one, two = (bench.update_flops("lift-single-front-cpu", views, overrides=bench.DREAMER_UPDATE) for views in (1, 2))
     N, view = B * T, 32 * d  # images per view; a view's embedding
     encoder = [(3, d, 31), (d, 2 * d, 14), (2 * d, 4 * d, 6), (4 * d, 8 * d, 2)]  # (in, out, output side), 4x4 kernels
     enc = sum(2 * N * co * side**2 * ci * 16 * (2 if i == 0 else 3) for i, (ci, co, side) in enumerate(encoder))
@@ -297,11 +297,11 @@ def test_update_flops_of_a_second_view_and_of_the_cheaper_update_by_hand(monkeyp
     assert two["behavior"] == one["behavior"] > 0
     assert two["model"] - one["model"] == enc + dec + linear
     assert one["total"] == one["model"] + one["behavior"]
-    # The cheaper update (every fourth step reconstructed and imagined from): a quarter of the decoder's work on
+    # The preset's update (every fourth step reconstructed and imagined from): a quarter of the decoder's work on
     # the N images and of behaviour learning's, which is linear in its starts; nothing else changes.
-    cheap = bench.update_flops("lift-single-front-cpu", 1, overrides=bench.CHEAP_UPDATE)
+    cheap = bench.update_flops("lift-single-front-cpu", 1)
     decoder = dec + 3 * 2 * N * (stoch + deter + 12) * view + 3 * 2 * N * view * 4 * d * 25
-    assert bench.CHEAP_UPDATE == ("agent.behavior.start_stride=4", "agent.model.decode_stride=4")
+    assert bench.DREAMER_UPDATE == ("agent.behavior.start_stride=1", "agent.model.decode_stride=1")
     assert one["model"] - cheap["model"] == decoder * 3 // 4
     assert 4 * cheap["behavior"] == one["behavior"]
 

@@ -29,9 +29,9 @@ def random_batch(batch: int, length: int, views: int, action_dim: int, size: int
             "reward": torch.rand(batch, length, generator=g)}
 
 
-# A change of the maths, timed beside the preset's own update: imagining from and reconstructing every fourth
-# replayed step (grid cheap-update-lift-stride4 judges it by its learning curves; docs/agent.md, "Cheaper updates").
-CHEAP_UPDATE = ("agent.behavior.start_stride=4", "agent.model.decode_stride=4")
+# The `-cpu` update before its strides (DreamerV1's: every replayed step imagined from and reconstructed), timed
+# beside the preset's own (docs/agent.md, "Cheaper updates").
+DREAMER_UPDATE = ("agent.behavior.start_stride=1", "agent.model.decode_stride=1")
 
 
 def time_updates(preset_name: str, precision: str, updates: int, device: str = "auto",
@@ -173,10 +173,10 @@ def main(args: argparse.Namespace) -> None:
     used = resolve_precision("auto", device)  # what the -cpu presets' precision=auto picks here
     rows = []
     for name, updates in (("lift-single-front", args.paper_updates), ("lift-single-front-cpu", args.updates)):
-        # eager at every precision, then compiled at the presets' precision: the old path beside the new one
-        # then, at the CPU size, the cheaper maths beside it (eager, against the eager row of its precision)
+        # eager at every precision, then compiled at the presets' precision: the old path beside the new one;
+        # then, at the CPU size, the maths before the strides beside it (eager, against the eager row of its precision)
         arms = [(p, False, ()) for p in precisions] + ([] if args.no_compile else [(used, True, ())])
-        for precision, compile, overrides in arms + ([(used, False, CHEAP_UPDATE)] if name.endswith("-cpu") else []):
+        for precision, compile, overrides in arms + ([(used, False, DREAMER_UPDATE)] if name.endswith("-cpu") else []):
             r = time_updates(name, precision, updates, compile=compile, overrides=overrides)
             rows.append((name, precision, compile, overrides, r))
             print(f"  measured {name} {row_label(precision, compile, overrides)}: {r['total']:.3f} s/update "
@@ -195,9 +195,13 @@ def main(args: argparse.Namespace) -> None:
         if not (compile or overrides):
             continue
         eager = next(x for n, p, c, o, x in rows if n == name and p == used and not c and not o)
-        what = "compiled" if compile else f"with {' '.join(overrides)}"
-        print(f"{name}: {what} {eager['total'] / r['total']:.2f}x the eager {used} update "
-              f"(world model {eager['model'] / r['model']:.2f}x, behaviour {eager['behavior'] / r['behavior']:.2f}x)")
+        if compile:
+            print(f"{name}: compiled {eager['total'] / r['total']:.2f}x the eager {used} update (world model "
+                  f"{eager['model'] / r['model']:.2f}x, behaviour {eager['behavior'] / r['behavior']:.2f}x)")
+        else:
+            print(f"{name}: the eager {used} update {r['total'] / eager['total']:.2f}x faster than with "
+                  f"{' '.join(overrides)}, the maths before (world model {r['model'] / eager['model']:.2f}x, "
+                  f"behaviour {r['behavior'] / eager['behavior']:.2f}x)")
     print(work_table(rows, device, precisions), flush=True)
     agent_rate, random_rate = acting_rate(args.steps)
     print(f"\nActing (Lift, front 64x64, CPU-size actor, exploring): {agent_rate:.1f} env steps/s; random actions "

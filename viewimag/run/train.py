@@ -116,6 +116,8 @@ CPU_CHANGES = {
     "agent.behavior.layers": 4,  # the critic's hidden layers 3 -> 4, as the actor's (what fig1-lift-cpu learned with)
     "agent.precision": "auto",  # bf16 on CPUs with bf16 units (docs/benchmarks.md), else fp32
     "agent.compile": True,  # the world model's loss under torch.compile: the same maths, faster (docs/benchmarks.md)
+    # a cheaper update, another maths: imagine from and reconstruct every fourth replayed step (docs/agent.md)
+    "agent.behavior.start_stride": 4, "agent.model.decode_stride": 4,
     "steps": 200_000,
     "test_every": 5000,  # a denser curve
     "env.hand_box": True,  # the hand stays around the table, where the data is
