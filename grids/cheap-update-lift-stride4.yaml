@@ -1,7 +1,7 @@
 # Issue 41, a change of the maths: the learn-cpu Lift run with a cheaper update, imagining from every fourth
 # replayed step (agent.behavior.start_stride=4) and reconstructing every fourth step's image
-# (agent.model.decode_stride=4); three seeds, against grid fig1-lift-cpu's single-front seeds (docs/agent.md,
-# "Cheaper updates").
+# (agent.model.decode_stride=4), as the -cpu presets now do; three seeds, against grid cheap-update-lift-stride1
+# (docs/agent.md, "Cheaper updates").
 name: cheap-update-lift-stride4
 presets: [lift-single-front-cpu]
 overrides: [steps=30000, test_episodes=8, agent.behavior.start_stride=4, agent.model.decode_stride=4]
