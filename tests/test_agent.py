@@ -463,8 +463,9 @@ def test_paper_presets_have_dreamerv1_s_networks_and_saved_cpu_runs_load_as_they
     import dataclasses
 
     from viewimag.agent.dreamer import Dreamer
-    from viewimag.config import from_dict
-    from viewimag.run.train import TrainConfig, preset
+    from viewimag.config import check_unchanged, from_dict
+    from viewimag.errors import UserError
+    from viewimag.run.train import RESUMABLE_CHANGES, TrainConfig, preset
 
     def hidden(net: torch.nn.Sequential) -> list[int]:
         return [m.out_features for m in net if isinstance(m, torch.nn.Linear)][:-1]
@@ -483,6 +484,10 @@ def test_paper_presets_have_dreamerv1_s_networks_and_saved_cpu_runs_load_as_they
     del saved["agent"]["behavior"]["start_stride"], saved["agent"]["model"]["decode_stride"]
     old = from_dict(TrainConfig, saved).agent
     assert (old.behavior.start_stride, old.model.decode_stride) == (1, 1)
+    # resumed with today's preset, such a run refuses and names the two keys
+    keys = r"start_stride \(run: 1, now: 4\), agent.model.decode_stride \(run: 1, now: 4\)"
+    with pytest.raises(UserError, match=keys):
+        check_unchanged(saved, preset("lift-single-front-cpu"), RESUMABLE_CHANGES, "runs/old")
 
 
 def test_strides_reconstruct_and_imagine_from_every_kth_step_only(monkeypatch):
