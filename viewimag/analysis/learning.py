@@ -24,7 +24,7 @@ import numpy as np
 import yaml
 
 from viewimag.analysis.claims import fieller_ratio
-from viewimag.analysis.results import t_half_width
+from viewimag.analysis.results import aligned, t_half_width
 from viewimag.errors import UserError
 from viewimag.plotting import pyplot, save
 from viewimag.run.logger import read_metrics
@@ -195,11 +195,14 @@ def arm_curves(runs: list[dict]) -> dict[str, tuple[np.ndarray, np.ndarray, np.n
     seeds' test returns."""
     out = {}
     for arm in dict.fromkeys(r["preset"] for r in runs):
-        seeds = [r for r in runs if r["preset"] == arm]
-        steps = sorted(set.intersection(*(set(r["steps"].tolist()) for r in seeds)))
-        at = np.array([[r["returns"][list(r["steps"]).index(s)] for s in steps] for r in seeds])
-        out[arm] = (np.array(steps), at.mean(0), at.min(0), at.max(0))
+        seeds = [(r["steps"], r["returns"], r["success"]) for r in runs if r["preset"] == arm]
+        steps, at, _ = aligned(seeds, upto=min(s[0][-1] for s in seeds))
+        out[arm] = (steps, at.mean(0), at.min(0), at.max(0))
     return out
+
+
+def kilo_steps(axis) -> None:
+    axis.xaxis.set_major_formatter(lambda x, _: f"{x / 1000:g}k")
 
 
 def figure(runs: list[dict], random: dict[str, float], out: Path) -> Path:
@@ -224,7 +227,7 @@ def figure(runs: list[dict], random: dict[str, float], out: Path) -> Path:
         bottom.axhline(0.2, color="grey", ls="--", lw=0.8)
         bottom.set_ylabel("saturated share of imagined actions")
         bottom.set_xlabel("env steps")
-        bottom.xaxis.set_major_formatter(lambda x, _: f"{x / 1000:g}k")
+        kilo_steps(bottom)
         bottom.set_ylim(0, 1)
     if len(presets) > 1:
         top = axes[0, -1]
@@ -234,7 +237,7 @@ def figure(runs: list[dict], random: dict[str, float], out: Path) -> Path:
         top.set_title("arms: mean over seeds, band from lowest to highest seed", fontsize=9)
         top.set_ylabel("test return")
         top.set_xlabel("env steps")
-        top.xaxis.set_major_formatter(lambda x, _: f"{x / 1000:g}k")
+        kilo_steps(top)
         top.tick_params(labelbottom=True)
         top.legend(fontsize=7)
         axes[1, -1].set_visible(False)
