@@ -206,8 +206,9 @@ def cmd_eval(args: argparse.Namespace) -> None:
     if args.episodes <= 0:
         raise UserError(f"--episodes {args.episodes}: must be positive")
     result = evaluate(args.run, args.episodes, log=lambda line: print(line, flush=True), policy=args.policy,
-                      video=args.video)
-    out = Path(args.out or Path(args.run) / ("eval.json" if args.policy == "agent" else f"eval-{args.policy}.json"))
+                      video=args.video, snapshot=args.snapshot)
+    name = "eval.json" if args.policy == "agent" else f"eval-{args.policy}.json"
+    out = Path(args.out or Path(args.run) / (f"eval-snapshot-{args.snapshot:08d}.json" if args.snapshot else name))
     out.write_text(json.dumps(result, indent=2))
     if args.policy != "agent" and not args.out:  # the run's return curve shows the baseline from now on
         plot_run(Path(args.run), read_metrics(Path(args.run) / "metrics.jsonl"), result["prefill_policy"])
@@ -478,6 +479,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "on the same environment and episodes: random, zero (all-zero actions), expert, mixed")
     p.add_argument("--out", help="results .json (default: <run>/eval.json, <run>/eval-<policy>.json)")
     p.add_argument("--video", help="a .gif of the episodes (and beside it a .png of eight frames of each)")
+    p.add_argument("--snapshot", type=int, metavar="STEP",
+                   help="the agent the run kept at this env step (trained with snapshots=true) instead of its last")
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("export", help="a training run's acting weights and config, a few MB, as a run directory; "

@@ -44,7 +44,8 @@ from viewimag.synthesis.base import SynthesisConfig, make_synthesizer
 
 DONE = "done.json"  # written when a run reaches its ``steps``
 WARMUP_CHUNK = 100  # world-model warm-up updates between its checkpoints (and its progress lines)
-RESUMABLE_CHANGES = ("steps", "test_episodes", "agent.device", "agent.compile")  # may differ when a run resumes
+RESUMABLE_CHANGES = ("steps", "test_episodes", "agent.device", "agent.compile", "snapshots")  # may differ on resume
+SNAPSHOTS = "snapshots"  # the run's folder of the agent's weights at each test (with ``snapshots``)
 
 
 @dataclass
@@ -66,6 +67,9 @@ class TrainConfig:
     test_episodes: int = 3
     seed: int = 0
     synthesis: SynthesisConfig = field(default_factory=SynthesisConfig)  # view-imagination's synthesizer
+    # keep the agent's weights at every test (snapshots/agent-STEP.pt, all of them: world model and actor-critic)
+    # so that a later analysis can evaluate and compare the agent of any test point (eval --snapshot STEP)
+    snapshots: bool = False
 
     def validate(self) -> None:
         self.env.validate()
@@ -363,13 +367,41 @@ def export_policy(run: str | Path, out: str | Path) -> Path:
     return out / "checkpoint.pt"
 
 
-def load_run(run: str | Path) -> tuple[TrainConfig, dict]:
-    """The config and checkpoint of a run directory (for eval and analysis)."""
+def snapshot_path(run: Path, env_steps: int) -> Path:
+    return run / SNAPSHOTS / f"agent-{env_steps:08d}.pt"
+
+
+def save_snapshot(run: Path, cfg: TrainConfig, agent: Dreamer, counters: Counters) -> Path:
+    """The agent's whole weights at this test as a policy file that ``open_run(run, snapshot=STEP)`` loads."""
+    path = snapshot_path(run, counters.env_steps)
+    path.parent.mkdir(exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    torch.save({"kind": "viewimag-policy", "config": dataclasses.asdict(cfg), "agent": agent.state_dict(),
+                "counters": dataclasses.asdict(counters), "source": {"run": str(run), "snapshot": counters.env_steps}},
+               tmp)
+    tmp.replace(path)
+    return path
+
+
+def snapshots(run: str | Path) -> list[int]:
+    """The env steps at which a run kept a snapshot of its agent."""
+    return sorted(int(p.stem.split("-")[1]) for p in (Path(run) / SNAPSHOTS).glob("agent-*.pt"))
+
+
+def load_run(run: str | Path, snapshot: int | None = None) -> tuple[TrainConfig, dict]:
+    """The config and checkpoint of a run directory (for eval and analysis); with ``snapshot``, the agent it kept
+    at that env step instead of its last checkpoint."""
     run = Path(run)
     if not (run / "config.yaml").exists() or not (run / "checkpoint.pt").exists():
         raise UserError(f"{run}: not a training run directory (no config.yaml and checkpoint.pt)")
     cfg = from_dict(TrainConfig, yaml.safe_load((run / "config.yaml").read_text()))
-    return cfg, load_checkpoint(run / "checkpoint.pt")
+    if snapshot is None:
+        return cfg, load_checkpoint(run / "checkpoint.pt")
+    path = snapshot_path(run, snapshot)
+    if not path.exists():
+        kept = ", ".join(f"{s:,}" for s in snapshots(run)) or "none (train with snapshots=true)"
+        raise UserError(f"{run}: no snapshot at env step {snapshot:,}; kept: {kept}")
+    return cfg, load_checkpoint(path, ("viewimag-policy",))
 
 
 def build_agent(cfg: TrainConfig, env: ViewEnv) -> tuple[Dreamer, Imaginer | None]:
@@ -583,6 +615,8 @@ class Run:
             if k == 0:
                 save_gif(episode_frames(episode, self.imaginer), self.dir / "videos" / f"test-{c.env_steps:08d}.gif")
         c.tests += 1
+        if self.cfg.snapshots:
+            save_snapshot(self.dir, self.cfg, self.agent, c)
         self.logger.scalars(c.env_steps, {"test/return": float(np.mean(returns)),
                                           "test/return_std": float(np.std(returns)),
                                           "test/success": float(np.mean(successes)),
@@ -660,10 +694,11 @@ def train(run_dir: str | Path, cfg: TrainConfig, log=print) -> Path:
         run.close()
 
 
-def open_run(run_dir: str | Path) -> tuple[TrainConfig, dict, ViewEnv, Dreamer, Imaginer | None]:
-    """A run's config and checkpoint, a fresh environment and the restored agent (for eval and
-    analysis); the caller closes the environment."""
-    cfg, state = load_run(run_dir)
+def open_run(run_dir: str | Path, snapshot: int | None = None,
+             ) -> tuple[TrainConfig, dict, ViewEnv, Dreamer, Imaginer | None]:
+    """A run's config and checkpoint (or its ``snapshot`` at that env step), a fresh environment and the restored
+    agent (for eval and analysis); the caller closes the environment."""
+    cfg, state = load_run(run_dir, snapshot)
     env = ViewEnv(cfg.env)
     try:
         agent, imaginer = build_agent(cfg, env)
@@ -690,14 +725,15 @@ def greedy_episode(run_dir: str | Path, seed: int):
 
 
 def evaluate(run_dir: str | Path, episodes: int, log=print, policy: str = "agent",
-             video: str | Path | None = None) -> dict:
+             video: str | Path | None = None, snapshot: int | None = None) -> dict:
     """Test return and success over ``episodes`` episodes of a run's checkpoint (deterministic
     actor) or, as its baseline on the same environment and episode seeds, of a data ``policy``
     (random, expert, mixed). ``video``: a GIF of the episodes there, one after the other, and beside it
-    a PNG of eight frames of each (a row per episode, the first four)."""
+    a PNG of eight frames of each (a row per episode, the first four). ``snapshot``: the agent the run kept at
+    that env step (``snapshots``) instead of its last."""
     if policy != "agent" and policy not in POLICIES:
         raise UserError(f"unknown policy '{policy}'; valid: agent, {', '.join(POLICIES)}")
-    cfg, state, env, agent, imaginer = open_run(run_dir)
+    cfg, state, env, agent, imaginer = open_run(run_dir, snapshot)
     try:
         rng = np.random.default_rng(cfg.seed)
         mode, prefill = ("greedy", ("random", 0.0)) if policy == "agent" else ("prefill", (policy, cfg.prefill_noise))
