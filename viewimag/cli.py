@@ -196,6 +196,19 @@ def cmd_train(args: argparse.Namespace) -> None:
     print(f"viewimag train: done; curve {out}/returns.png, logs {out}/metrics.jsonl and {out}/tb")
 
 
+def cmd_screen(args: argparse.Namespace) -> None:
+    from viewimag.config import apply_overrides
+    from viewimag.run.process import apply_thread_limit, tune_glibc_for_training
+    from viewimag.run.screen import screen
+    from viewimag.run.train import preset
+
+    tune_glibc_for_training()
+    apply_thread_limit()
+    cfg = apply_overrides(preset(args.preset), args.overrides)
+    screen(args.run or f"runs/screen/{args.preset}-seed{cfg.seed}", cfg, args.episodes,
+           log=lambda line: print(line, flush=True))
+
+
 def cmd_eval(args: argparse.Namespace) -> None:
     import json
     from pathlib import Path
@@ -471,6 +484,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run", help="run directory (default: runs/<preset>-seed<seed>); an existing one resumes")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="e.g. seed=1 steps=50000 agent.precision=bf16")
     p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("screen", help="a preset's prefill and world-model warm-up, then the model's KL and "
+                       "per-view reconstruction error on held-out prefill episodes (resumes when rerun)")
+    p.add_argument("--preset", required=True, help="a training preset (viewimag presets)")
+    p.add_argument("--run", help="screen directory (default: runs/screen/<preset>-seed<seed>)")
+    p.add_argument("--episodes", type=int, default=4, help="held-out prefill episodes scored")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="as for train")
+    p.set_defaults(func=cmd_screen)
 
     p = sub.add_parser("eval", help="test return and success of a training run's checkpoint")
     p.add_argument("--run", required=True, help="run directory of viewimag train")

@@ -47,11 +47,14 @@ class ViewpointConfig:
     # spread ((V - mean) / std over the N candidates), so that the temperature does not depend on the
     # return's scale and near-ties share the target
     target_temperature: float = 0.0
+    # Sticky viewpoints: a choice is held for this many agent steps (1: the paper, a new choice every step), so
+    # that the second view's pose changes k times less often
+    hold: int = 1
 
     def validate(self) -> None:
         if self.mode not in MODES:
             raise UserError(f"agent.viewpoint.mode={self.mode}: expected one of {', '.join(MODES)}")
-        for key in ("value_steps", "value_states", "pool_stride", "pool_episodes", "layers", "units"):
+        for key in ("value_steps", "value_states", "pool_stride", "pool_episodes", "layers", "units", "hold"):
             if getattr(self, key) <= 0:
                 raise UserError(f"agent.viewpoint.{key}={getattr(self, key)}: must be positive")
         if not 0 <= self.explore <= 1:

@@ -10,7 +10,7 @@ from torch import nn
 
 from viewimag.agent.distributions import SCALAR_HEADS, ScalarHead, symlog
 from viewimag.agent.networks import MultiViewEncoder, ViewDecoder, mlp, pose_features, preprocess
-from viewimag.agent.rssm import RSSM, State, feature, kl_loss
+from viewimag.agent.rssm import RSSM, State, feature, gaussian_kl, kl_loss
 from viewimag.errors import UserError
 
 
@@ -101,3 +101,15 @@ class WorldModel(nn.Module):
             metrics["model/proprio_loss"] = proprio_loss.mean()
         metrics["model/loss"] = loss
         return loss, post, {k: v.detach() for k, v in metrics.items()}
+
+    @torch.no_grad()
+    def scores(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Per-step measures of how well the model explains a batch of sequences (the inputs of ``loss``),
+        every step reconstructed whatever ``decode_stride``: ``kl`` (B, T), the posterior–prior KL;
+        ``image_loss`` (B, T, V), each view's summed squared error / 2 (the loss's units); ``reward_loss`` (B, T)."""
+        embed = self.embed(batch["images"], batch["c2w"], batch.get("proprio"))
+        post, prior = self.rssm.observe(embed, batch["action"])
+        feat = feature(post)
+        recon = self.decode(feat, batch["c2w"]) - preprocess(batch["images"])
+        return {"kl": gaussian_kl(post, prior).float(), "image_loss": 0.5 * (recon.float() ** 2).sum((-3, -2, -1)),
+                "reward_loss": self.reward_head.nll(self.reward(feat), batch["reward"]).float()}

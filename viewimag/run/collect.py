@@ -62,7 +62,8 @@ def episode_seed(seed: int, k: int, stream: str = "train") -> int:
 
 # Disjoint ranges of episode indices, one per use of a run's episodes: training (and collection), the
 # tests during training, eval, saliency and visibility.
-SEED_STREAMS = {"train": 0, "test": 2**31, "eval": 2 * 2**31, "saliency": 3 * 2**31, "visibility": 4 * 2**31}
+SEED_STREAMS = {"train": 0, "test": 2**31, "eval": 2 * 2**31, "saliency": 3 * 2**31, "visibility": 4 * 2**31,
+                "screen": 5 * 2**31}
 
 
 def depth_names(cfg: CollectConfig, view_names: list[str]) -> list[str]:

@@ -225,8 +225,12 @@ def run_episode(env: ViewEnv, agent: Dreamer, seed: int, mode: str, rng: np.rand
         images, c2w = obs["images"], env.cameras()[0].astype(np.float32)
         prior = None if mode == "prefill" else agent.prior(carry)
         if imaginer is not None:
-            sample = imaginer.cfg.sample_train if mode == "explore" else imaginer.cfg.sample_test
-            v, probs = imaginer.choose(prior, images[0], c2w[0], sample, rng)
+            t = len(steps["viewpoint"])
+            if t % imaginer.cfg.hold == 0:  # a new choice; else the last one is held (agent.viewpoint.hold)
+                sample = imaginer.cfg.sample_train if mode == "explore" else imaginer.cfg.sample_test
+                v, probs = imaginer.choose(prior, images[0], c2w[0], sample, rng)
+            else:
+                v, probs = steps["viewpoint"][-1], steps["viewpoint_probs"][-1]
             state = env.state()
             imagined = imaginer.imagine(images[:1], c2w[:1], real_K[:1], state[None], xml, [v], obs["proprio"][None])[0]
             images = np.concatenate([images, imagined])
@@ -647,6 +651,22 @@ class Run:
             c.next_test = c.env_steps + cfg.test_every
             plot_run(self.dir, self.logger.read(), cfg.prefill_policy)
 
+    def collect(self, mode: str, pool: bool) -> float:
+        """One more episode of ``mode`` (prefill or explore) into the replay, logged; its return."""
+        cfg, c = self.cfg, self.counters
+        episode = run_episode(self.env, self.agent, episode_seed(cfg.seed, c.episodes), mode, self.rng,
+                              self.imaginer, pool=pool, prefill=(cfg.prefill_policy, cfg.prefill_noise))
+        self.replay.add(episode)
+        self.trim_pools()
+        c.episodes += 1
+        c.env_steps += (len(episode["reward"]) - 1) * cfg.env.action_repeat
+        ret, success = summary(episode)
+        self.logger.scalars(c.env_steps, {"train/return": ret, "train/success": float(success),
+                                          "train/prefill": float(mode == "prefill"),
+                                          "train/hand_blocked": float(episode["blocked"][1:].mean())}
+                            | viewpoint_stats(episode, self.imaginer))
+        return ret
+
     def train(self) -> Path:
         cfg, c = self.cfg, self.counters
         start_time, start_steps = time.time(), c.env_steps
@@ -654,18 +674,7 @@ class Run:
         self.learn()  # what a run stopped in its warm-up had left to do before its next episode; else nothing
         while c.env_steps < cfg.steps:
             mode = "prefill" if c.env_steps < cfg.prefill else "explore"
-            episode = run_episode(self.env, self.agent, episode_seed(cfg.seed, c.episodes), mode, self.rng,
-                                  self.imaginer, pool=self.agent.viewpoint is not None,
-                                  prefill=(cfg.prefill_policy, cfg.prefill_noise))
-            self.replay.add(episode)
-            self.trim_pools()
-            c.episodes += 1
-            c.env_steps += (len(episode["reward"]) - 1) * cfg.env.action_repeat
-            ret, success = summary(episode)
-            self.logger.scalars(c.env_steps, {"train/return": ret, "train/success": float(success),
-                                              "train/prefill": float(mode == "prefill"),
-                                              "train/hand_blocked": float(episode["blocked"][1:].mean())}
-                                | viewpoint_stats(episode, self.imaginer))
+            ret = self.collect(mode, pool=self.agent.viewpoint is not None)
             self.learn()
             self.checkpoint()
             rate = (c.env_steps - start_steps) / max(time.time() - start_time, 1e-9)

@@ -1,0 +1,81 @@
+"""The world-model screen: a run's prefill and its world-model warm-up, then how well the warmed-up model explains
+held-out prefill episodes (other seeds, the same data policy): the posterior–prior KL per step and each view's
+reconstruction error. It costs the first minutes of a run instead of a whole one, and ranks changes of the world
+model before any long run (docs/view-imagination.md, "The world-model screen").
+
+A screen directory is a run directory stopped after its warm-up: rerunning the same command resumes it (the
+prefill by episode, the warm-up by chunk) and returns the saved scores once they are written."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from viewimag.agent.dreamer import Dreamer
+from viewimag.errors import UserError
+from viewimag.run.collect import episode_seed
+from viewimag.run.train import Run, TrainConfig, run_episode
+
+SCREEN = "screen.json"
+
+
+def score_episodes(agent: Dreamer, episodes: list[dict[str, np.ndarray]], length: int) -> dict[str, np.ndarray]:
+    """The world model's per-step scores (``WorldModel.scores``) on recorded episodes, each cut into consecutive
+    windows of ``length`` steps filtered from the initial state (as training batches are; the rest is dropped):
+    ``kl`` (S,), ``image_loss`` (S, V), ``reward_loss`` (S,) over the S steps of all windows."""
+    windows = [{k: e[k][s:s + length] for k in agent.batch_keys}
+               for e in episodes for s in range(0, len(e["reward"]) - length + 1, length)]
+    if not windows:
+        raise UserError(f"the held-out episodes are shorter than batch_length={length}")
+    out: dict[str, list[np.ndarray]] = {"kl": [], "image_loss": [], "reward_loss": []}
+    for w in windows:
+        batch = agent.to_device({k: v[None] for k, v in w.items()})
+        with torch.no_grad(), agent.autocast():
+            scores = agent.wm.scores(batch)
+        for k, v in scores.items():
+            out[k].append(v[0].float().cpu().numpy())
+    return {k: np.concatenate(v) for k, v in out.items()}
+
+
+def screen(run_dir: str | Path, cfg: TrainConfig, episodes: int = 4, log=print) -> dict:
+    """The screen of ``cfg`` in ``run_dir``: its prefill, its ``model_warmup`` updates, and the scores of the
+    warmed-up world model on ``episodes`` held-out prefill episodes (written to ``run_dir``/screen.json)."""
+    out = Path(run_dir) / SCREEN
+    if out.exists():
+        return json.loads(out.read_text())
+    if cfg.prefill <= 0 or cfg.model_warmup <= 0:
+        raise UserError(f"the screen needs prefill > 0 and model_warmup > 0 (got {cfg.prefill}, {cfg.model_warmup})")
+    if episodes <= 0:
+        raise UserError(f"--episodes {episodes}: must be positive")
+    cfg.steps = cfg.prefill  # a run that stops after its prefill and warm-up
+    run = Run(run_dir, cfg, log)
+    try:
+        c = run.counters
+        while c.env_steps < cfg.prefill:  # value learning's pools are not needed before behaviour learning
+            run.collect("prefill", pool=False)
+            run.checkpoint()
+            log(f"[screen] prefill: env step {c.env_steps:,}/{cfg.prefill:,}")
+        run.warm_up()
+        rng = np.random.default_rng([cfg.seed, 5])
+        held_out = [run_episode(run.env, run.agent, episode_seed(cfg.seed, k, "screen"), "prefill", rng,
+                                run.imaginer, prefill=(cfg.prefill_policy, cfg.prefill_noise))
+                    for k in range(episodes)]
+        scores = score_episodes(run.agent, held_out, cfg.batch_length)
+        views = [v.name for v in run.env.viewpoints] + (["imagined"] if cfg.imagines else [])
+        result = {
+            "kl": float(scores["kl"].mean()),
+            "image_loss": {v: float(x) for v, x in zip(views, scores["image_loss"].mean(0), strict=True)},
+            "reward_loss": float(scores["reward_loss"].mean()),
+            "kl_ci95": 1.96 * float(scores["kl"].std() / np.sqrt(len(scores["kl"]))),  # steps are correlated: a floor
+            "held_out_episodes": episodes, "held_out_steps": len(scores["kl"]),
+            "env_steps": c.env_steps, "updates": c.updates, "wall_min": round(run.wall_s / 60, 1),
+        }
+    finally:
+        run.close()
+    out.write_text(json.dumps(result, indent=2))
+    losses = ", ".join(f"{v} {x:.1f}" for v, x in result["image_loss"].items())
+    log(f"[screen] {run_dir}: KL {result['kl']:.2f} nats, image loss {losses}, reward loss {result['reward_loss']:.3f}")
+    return result
