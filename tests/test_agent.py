@@ -526,3 +526,45 @@ def test_strides_reconstruct_and_imagine_from_every_kth_step_only(monkeypatch):
         setattr(getattr(cfg, part), name, 0)
         with pytest.raises(UserError, match=f"agent.{key}=0"):
             cfg.validate()
+
+
+def test_a_replay_keeps_a_share_of_each_batch_from_its_first_episodes(tmp_path):
+    replay = EpisodeReplay(tmp_path)
+    for k in range(10):
+        replay.add({"reward": np.full(12, k, np.float32), "action": np.zeros((12, 2), np.float32)})
+    plain = replay.sample(8, 5, np.random.default_rng(3))
+    kept = replay.sample(8, 5, np.random.default_rng(3), kept=(3, 4))
+    # the same draws as without the option, then the last 4 rows redrawn among episodes 0-2
+    np.testing.assert_array_equal(kept["_episode"][:4], plain["_episode"][:4])
+    assert set(kept["_episode"][4:]) <= {0, 1, 2}
+    np.testing.assert_array_equal(kept["reward"][:, 0], kept["_episode"])  # each row is its episode's steps
+    np.testing.assert_array_equal(replay.sample(8, 5, np.random.default_rng(3), kept=(3, 0))["_episode"],
+                                  plain["_episode"])
+    draws = np.concatenate([replay.sample(8, 5, np.random.default_rng(s), kept=(3, 4))["_episode"][4:]
+                            for s in range(200)])
+    assert np.bincount(draws, minlength=3).min() > 200  # uniform over the kept episodes (800 draws / 3)
+
+
+def test_scores_are_the_loss_s_kl_and_image_terms_per_step_and_view():
+    """WorldModel.scores: the KL of torch.distributions per step, and per-view image errors that add up to the
+    loss's image term (decode_stride 1) on the same posterior samples."""
+    torch.manual_seed(0)
+    cfg = WorldModelConfig(cnn_depth=4, deter=16, stoch=4, hidden=16, reward_units=16)
+    wm = WorldModel(views=2, action_dim=2, cfg=cfg)
+    batch = _moving_square_sequences(n=3, T=6)
+    batch["images"] = torch.cat([batch["images"], batch["images"].flip(-2)], 2)  # a second view
+    batch["c2w"] = torch.cat([batch["c2w"], batch["c2w"] * 2], 2)
+    torch.manual_seed(1)
+    _, post, metrics = wm.loss(batch)
+    torch.manual_seed(1)
+    scores = wm.scores(batch)
+    torch.manual_seed(1)
+    with torch.no_grad():
+        post, prior = wm.rssm.observe(wm.embed(batch["images"], batch["c2w"]), batch["action"])
+    ref = torch.distributions.kl_divergence(torch.distributions.Normal(post.mean, post.std),
+                                            torch.distributions.Normal(prior.mean, prior.std)).sum(-1)
+    torch.testing.assert_close(scores["kl"], ref)
+    assert scores["image_loss"].shape == (3, 6, 2)
+    assert scores["image_loss"].sum(-1).mean().item() == pytest.approx(metrics["model/image_loss"].item(), rel=1e-5)
+    assert scores["reward_loss"].mean().item() == pytest.approx(metrics["model/reward_loss"].item(), rel=1e-5)
+    assert (scores["image_loss"][..., 0] != scores["image_loss"][..., 1]).all()

@@ -171,3 +171,32 @@ def test_bad_config(change, match):
     cfg = EnvConfig(**change)
     with pytest.raises(UserError, match=match):
         cfg.validate()
+
+
+def test_the_executed_action_is_the_hand_step_the_box_let_through():
+    """info['executed']: the action with its hand step as the box shortened it, averaged over the repeats. The
+    reference is the penalty's own account of the shortened part (only the z step is shortened here)."""
+    env = ViewEnv(EnvConfig(task="Lift", views="", horizon=200, controller="OSC_POSITION", hand_box=True,
+                            hand_box_penalty=0.5))
+    plain = ViewEnv(EnvConfig(task="Lift", views="", horizon=200, controller="OSC_POSITION", hand_box=True))
+    try:
+        for e in (env, plain):
+            e.reset(seed=1)
+        down = np.array([0.0, 0.0, -1.0, 1.0])  # straight into the table-side face
+        seen_blocked = False
+        for _ in range(30):
+            _, r, _, _, info = env.step(down)
+            _, r_plain, *_ = plain.step(down)
+            executed = info["executed"]
+            np.testing.assert_array_equal(executed[[0, 1, 3]], down[[0, 1, 3]])
+            if not info["blocked"]:
+                assert executed[2] == down[2]
+                continue
+            seen_blocked = True
+            shortened = (r_plain - r) / 0.5  # summed |shortening| over the action_repeat control steps
+            assert executed[2] == pytest.approx(-1.0 + shortened / env.config.action_repeat, abs=1e-5)
+            assert -1.0 < executed[2] <= 1.0
+        assert seen_blocked
+    finally:
+        env.close()
+        plain.close()

@@ -442,3 +442,89 @@ def test_a_run_stopped_in_its_warm_up_resumes_from_its_last_chunk_to_the_same_re
     a, b = (torch.load(r / "checkpoint.pt", weights_only=False) for r in (run, tmp_path / "straight"))
     assert all(torch.equal(a["agent"][k], b["agent"][k]) for k in a["agent"])
     assert a["counters"] == b["counters"]
+
+
+def test_snapshots_keep_the_agent_of_every_test_and_eval_opens_one(tmp_path):
+    """With snapshots=true each test keeps the agent's weights; the last (taken at the run's last step, after its
+    last updates) is the final checkpoint's agent, and ``load_run(run, snapshot)`` reads one back."""
+    import viewimag.run.train as train_module
+
+    cfg = apply_overrides(preset("lift-single-front-cpu"), ["steps=160", *TINY, "snapshots=true"])
+    run = train_module.train(tmp_path / "run", cfg, log=lambda *_: None)
+    assert train_module.snapshots(run) == [80, 160]
+    final = torch.load(run / "checkpoint.pt", weights_only=False)["agent"]
+    _, snap = train_module.load_run(run, 160)
+    assert snap["counters"]["env_steps"] == 160 and snap.keys() >= {"config", "agent"}
+    assert all(torch.equal(final[k], snap["agent"][k]) for k in final)
+    _, early = train_module.load_run(run, 80)
+    assert not all(torch.equal(final[k], early["agent"][k]) for k in final)
+    with pytest.raises(UserError, match="no snapshot at env step 40; kept: 80, 160"):
+        train_module.load_run(run, 40)
+    result = train_module.evaluate(run, 1, log=lambda *_: None, snapshot=80)
+    assert result["env_steps"] == 80
+
+
+def test_the_prefill_episodes_are_the_replay_s_first_until_the_prefill_s_steps(tmp_path):
+    import viewimag.run.train as train_module
+
+    cfg = apply_overrides(preset("lift-single-front-cpu"), ["steps=200", *TINY, "prefill=100", "prefill_share=0.5"])
+    train_module.train(tmp_path / "run", cfg, log=lambda *_: None)
+    run = train_module.Run(tmp_path / "run", cfg, log=lambda *_: None)
+    try:
+        # episodes of 40 control steps: 40, 80 < 100 <= 120: the prefill is the first three
+        assert len(run.replay) == 5 and run.prefill_episodes() == 3
+        sample, _ = run.draw()
+        assert set(sample["_episode"][2:]) <= {0, 1, 2}  # batch_size 4: the last 2 rows from the prefill
+    finally:
+        run.close()
+    with pytest.raises(UserError, match=r"prefill_share=1.0: a share of the batch, in \[0, 1\)"):
+        apply_overrides(preset("lift-single-front-cpu"), ["prefill_share=1.0"]).validate()
+
+
+def test_executed_actions_are_what_the_replay_stores(tmp_path, monkeypatch):
+    """replay_action=executed: the replay holds the env's executed actions (its info), the actor's raw ones
+    otherwise, in prefill and exploring episodes alike."""
+    import viewimag.run.train as train_module
+    from viewimag.envs.tasks import ViewEnv
+
+    step, seen = ViewEnv.step, {"raw": [], "executed": []}
+
+    def recording(self, action, render=True):
+        out = step(self, action, render)
+        seen["raw"].append(np.clip(action, -1, 1).astype(np.float32))
+        seen["executed"].append(out[-1]["executed"])
+        return out
+
+    monkeypatch.setattr(ViewEnv, "step", recording)
+    monkeypatch.setattr(train_module.Run, "test_phase", lambda self: None)  # the replay's episodes only
+    for kind in ("executed", "raw"):
+        seen = {"raw": [], "executed": []}
+        cfg = apply_overrides(preset("lift-single-front-cpu"), ["steps=120", *TINY, f"replay_action={kind}"])
+        train_module.train(tmp_path / kind, cfg, log=lambda *_: None)
+        files = sorted((tmp_path / kind / "episodes").glob("*.npz"))
+        stored = np.concatenate([np.load(p)["action"][1:] for p in files])
+        np.testing.assert_array_equal(stored, np.stack(seen[kind]))
+        blocked = np.concatenate([np.load(p)["blocked"][1:] for p in files])
+        assert blocked.any()  # the prefill hits the box's faces: there the two kinds differ
+        assert not np.array_equal(np.stack(seen["raw"])[blocked], np.stack(seen["executed"])[blocked])
+    with pytest.raises(UserError, match="replay_action=clipped: valid: raw, executed"):
+        apply_overrides(preset("lift-single-front-cpu"), ["replay_action=clipped"]).validate()
+
+
+def test_a_held_viewpoint_changes_only_every_k_steps(tmp_path):
+    from viewimag.run.train import Run, run_episode
+
+    cfg = apply_overrides(preset("lift-vi-random-22-cpu"), ["steps=80", *TINY, "synthesis.name=oracle",
+                                                            "agent.viewpoint.hold=3"])
+    run = Run(tmp_path / "run", cfg, log=lambda *_: None)
+    try:
+        rng = np.random.default_rng(0)
+        held = run_episode(run.env, run.agent, 0, "explore", rng, run.imaginer)["viewpoint"]
+        run.imaginer.cfg.hold = 1
+        free = run_episode(run.env, run.agent, 0, "explore", rng, run.imaginer)["viewpoint"]
+    finally:
+        run.close()
+    t = np.arange(len(held))
+    np.testing.assert_array_equal(held, held[t - t % 3])
+    assert len(set(held[::3])) > 3  # new choices at the block starts
+    assert (free[1:] != free[:-1]).mean() > 0.5  # hold 1: a new uniform choice of 22 every step

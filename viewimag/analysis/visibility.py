@@ -138,7 +138,7 @@ def run_choices(run: str | Path, episodes: int, log=print) -> dict:
         seen, chosen = [], []
         for k in range(episodes):
             episode = run_episode(env, agent, episode_seed(cfg.seed, k, "visibility"), "greedy",
-                                  np.random.default_rng(k), imaginer)
+                                  np.random.default_rng(k), imaginer, executed=cfg.executed_actions)
             seen.append(episode_visibility(env, episode, imaginer.candidates))
             chosen.append(episode["viewpoint"])
             log(f"  visibility: episode {k + 1}/{episodes}")

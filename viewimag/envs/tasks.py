@@ -389,11 +389,14 @@ class ViewEnv:
         if action.shape != (self.action_dim,):
             raise ValueError(f"action must have shape ({self.action_dim},), got {action.shape}")
         action = np.clip(action, -1.0, 1.0)
+        taken = action.copy()  # the agent's action as executed: its hand step as the hand box shortened it
+        shortened = np.zeros(3)
         if self._driven is not None:
             full = np.zeros(self._controller_dim)
             full[list(self._driven)] = action
             action = full
         reward, penalty, success, blocked = 0.0, 0.0, False, False
+        start = self._steps
         for _ in range(self.config.action_repeat):
             if self._driven is not None:
                 action = self._hold_orientation(action)
@@ -401,16 +404,20 @@ class ViewEnv:
             if executed is not action:
                 blocked = True
                 penalty += self.config.hand_box_penalty * float(np.abs(action[:3] - executed[:3]).sum())
+                shortened += action[:3] - executed[:3]
             obs, r, _, _ = self._env.step(executed)
             reward += float(r)
             self._steps += 1
+            repeats = self._steps - start
             success = success or bool(self._env._check_success())
             if self._steps >= self.config.horizon:
                 break
+        taken[:3] -= shortened / repeats  # the first three actions are the hand's position step in every space
         truncated = self._steps >= self.config.horizon
         self._needs_reset = truncated
         # blocked: the hand box shortened the hand's step (at one of its faces the action has no effect)
-        info = {"success": success, "blocked": blocked, "task_reward": reward}
+        # executed: the action with its hand step averaged over the repeats as executed (env.hand_box)
+        info = {"success": success, "blocked": blocked, "task_reward": reward, "executed": taken.astype(np.float32)}
         return self._observe(obs, render), reward - penalty, False, truncated, info
 
     def _hold_orientation(self, action: np.ndarray) -> np.ndarray:

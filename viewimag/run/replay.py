@@ -67,13 +67,20 @@ class EpisodeReplay:
                 raise UserError(f"{path}: replay episode missing or unreadable ({e})") from None
             self.names.append(name)
 
-    def sample(self, batch: int, length: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    def sample(self, batch: int, length: int, rng: np.random.Generator,
+               kept: tuple[int, int] = (0, 0)) -> dict[str, np.ndarray]:
         """``batch`` sequences of ``length`` steps: a uniform episode (of those long enough), a uniform
-        start. ``_episode`` and ``_start`` say where each sequence came from."""
+        start. ``kept`` = (k, n): the last n sequences from the first k episodes instead (the prefill's, say).
+        ``_episode`` and ``_start`` say where each sequence came from."""
         usable = [i for i, e in enumerate(self.episodes) if len(e["reward"]) >= length]
         if not usable:
             raise UserError(f"no episode in the replay buffer has {length} steps (batch_length too long?)")
         picks = np.asarray(usable)[rng.integers(len(usable), size=batch)]
+        first, n = kept
+        if n:
+            early = np.asarray([i for i in usable if i < first])
+            if len(early):
+                picks[batch - n:] = early[rng.integers(len(early), size=n)]
         # the arrays every picked episode has (a replay written by an older viewimag may lack newer ones)
         keys = [k for k in self.episodes[picks[0]] if not k.startswith(POOL)
                 and all(k in self.episodes[i] for i in picks)]

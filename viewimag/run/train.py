@@ -45,6 +45,7 @@ from viewimag.synthesis.base import SynthesisConfig, make_synthesizer
 DONE = "done.json"  # written when a run reaches its ``steps``
 WARMUP_CHUNK = 100  # world-model warm-up updates between its checkpoints (and its progress lines)
 RESUMABLE_CHANGES = ("steps", "test_episodes", "agent.device", "agent.compile", "snapshots")  # may differ on resume
+REPLAY_ACTIONS = ("raw", "executed")
 SNAPSHOTS = "snapshots"  # the run's folder of the agent's weights at each test (with ``snapshots``)
 
 
@@ -66,6 +67,12 @@ class TrainConfig:
     test_every: int = 10_000
     test_episodes: int = 3
     seed: int = 0
+    # Options beyond DreamerV1 against a policy lost once the agent's own data replaces the prefill (docs/agent.md):
+    # a share of every batch's sequences drawn from the prefill's episodes (0: uniform over the replay) ...
+    prefill_share: float = 0.0
+    # ... and the action the replay stores and the next step's prior takes: raw (the actor's, DreamerV1) or
+    # executed (its hand step as env.hand_box shortened it: what moved the hand)
+    replay_action: str = "raw"
     synthesis: SynthesisConfig = field(default_factory=SynthesisConfig)  # view-imagination's synthesizer
     # keep the agent's weights at every test (snapshots/agent-STEP.pt, all of them: world model and actor-critic)
     # so that a later analysis can evaluate and compare the agent of any test point (eval --snapshot STEP)
@@ -83,6 +90,12 @@ class TrainConfig:
         for key in ("prefill", "model_warmup"):
             if getattr(self, key) < 0:
                 raise UserError(f"{key}={getattr(self, key)}: must be >= 0")
+        if not 0 <= self.prefill_share < 1:
+            raise UserError(f"prefill_share={self.prefill_share}: a share of the batch, in [0, 1)")
+        if self.prefill_share and not self.prefill:
+            raise UserError(f"prefill_share={self.prefill_share} needs a prefill (prefill=0)")
+        if self.replay_action not in REPLAY_ACTIONS:
+            raise UserError(f"replay_action={self.replay_action}: valid: {', '.join(REPLAY_ACTIONS)}")
         if self.prefill_policy not in POLICIES:
             raise UserError(f"prefill_policy={self.prefill_policy}: valid: {', '.join(POLICIES)}")
         if self.prefill_policy != "random":
@@ -100,6 +113,10 @@ class TrainConfig:
             if self.synthesis.name == "nerf" and not self.synthesis.checkpoint:
                 raise UserError("view-imagination with the NeRF needs synthesis.checkpoint=PATH (a nerf.pt trained "
                                 f"on {self.env.task} with the candidate viewpoints), or synthesis.name=oracle")
+
+    @property
+    def executed_actions(self) -> bool:
+        return self.replay_action == "executed"
 
     @property
     def imagines(self) -> bool:
@@ -205,13 +222,14 @@ def preset(name: str) -> TrainConfig:
 # -- episodes -----------------------------------------------------------------------------------
 def run_episode(env: ViewEnv, agent: Dreamer, seed: int, mode: str, rng: np.random.Generator,
                 imaginer: Imaginer | None = None, pool: bool = False, prefill: tuple[str, float] = ("random", 0.0),
-                ) -> dict[str, np.ndarray]:
+                executed: bool = False) -> dict[str, np.ndarray]:
     """One episode of ``mode``: ``prefill`` (the data policy ``prefill`` = (name, noise): random, expert
     or mixed), ``explore`` (the actor's samples plus exploration noise) or ``greedy`` (the actor's mode).
 
     With an ``imaginer`` (view-imagination) every observation is the real view plus the view
     imagined at the chosen viewpoint, and the choice is recorded; ``pool`` adds the value-learning
-    pool (all candidates imagined at every ``pool_stride``-th step)."""
+    pool (all candidates imagined at every ``pool_stride``-th step). ``executed``: record (and carry into the next
+    prior) the action as the hand box executed it, not as the actor chose it."""
     if mode not in ("prefill", "explore", "greedy"):
         raise ValueError(f"run_episode: mode {mode!r} is not prefill, explore or greedy")
     obs, info = env.reset(seed=seed)
@@ -259,6 +277,10 @@ def run_episode(env: ViewEnv, agent: Dreamer, seed: int, mode: str, rng: np.rand
                                  proprio=torch.from_numpy(obs["proprio"][None]))
             action = a[0].float().cpu().numpy()
         obs, reward, terminated, truncated, info = env.step(action)
+        if executed:
+            action = info["executed"]
+            if policy is None:
+                carry = carry._replace(action=torch.from_numpy(action[None]).to(carry.action))
         observe(obs, action, reward, info["success"], info["blocked"], info["task_reward"])
         done = terminated or truncated
     episode = {k: np.stack(v) for k, v in steps.items()}
@@ -542,9 +564,16 @@ class Run:
         for episode in self.replay.episodes[:-self.cfg.agent.viewpoint.pool_episodes]:
             episode.pop("pool_images", None)
 
+    def prefill_episodes(self) -> int:
+        """How many of the replay's first episodes the prefill collected (episodes are stored in order)."""
+        steps = np.cumsum([(len(e["reward"]) - 1) * self.cfg.env.action_repeat for e in self.replay.episodes])
+        return int(np.searchsorted(steps, self.cfg.prefill) + 1) if len(steps) else 0
+
     def draw(self) -> tuple[dict[str, np.ndarray], dict[str, torch.Tensor]]:
         """A replay batch: the sampled arrays and their tensors on the agent's device."""
-        sample = self.replay.sample(self.cfg.batch_size, self.cfg.batch_length, self.batch_rng)
+        cfg = self.cfg
+        kept = (self.prefill_episodes(), round(cfg.prefill_share * cfg.batch_size)) if cfg.prefill_share else (0, 0)
+        sample = self.replay.sample(cfg.batch_size, cfg.batch_length, self.batch_rng, kept)
         return sample, self.agent.to_device({k: sample[k] for k in self.agent.batch_keys})
 
     def batches(self, updates: int):
@@ -611,7 +640,8 @@ class Run:
         returns, successes, blocked = [], [], []
         for k in range(self.cfg.test_episodes):
             seed = episode_seed(self.cfg.seed, c.tests * self.cfg.test_episodes + k, "test")
-            episode = run_episode(self.env, self.agent, seed, "greedy", self.rng, self.imaginer)
+            episode = run_episode(self.env, self.agent, seed, "greedy", self.rng, self.imaginer,
+                                  executed=self.cfg.executed_actions)
             ret, success = summary(episode)
             returns.append(ret)
             successes.append(success)
@@ -655,7 +685,8 @@ class Run:
         """One more episode of ``mode`` (prefill or explore) into the replay, logged; its return."""
         cfg, c = self.cfg, self.counters
         episode = run_episode(self.env, self.agent, episode_seed(cfg.seed, c.episodes), mode, self.rng,
-                              self.imaginer, pool=pool, prefill=(cfg.prefill_policy, cfg.prefill_noise))
+                              self.imaginer, pool=pool, prefill=(cfg.prefill_policy, cfg.prefill_noise),
+                              executed=cfg.executed_actions)
         self.replay.add(episode)
         self.trim_pools()
         c.episodes += 1
@@ -726,7 +757,7 @@ def greedy_episode(run_dir: str | Path, seed: int):
     cfg, state, env, agent, imaginer = open_run(run_dir)
     try:
         episode = run_episode(env, agent, episode_seed(cfg.seed, seed, "saliency"), "greedy",
-                              np.random.default_rng(seed), imaginer)
+                              np.random.default_rng(seed), imaginer, executed=cfg.executed_actions)
         extra = {"real_K": env.cameras()[1][0], "xml": env.episode_xml(), "env_steps": state["counters"]["env_steps"]}
     finally:
         env.close()
@@ -748,7 +779,8 @@ def evaluate(run_dir: str | Path, episodes: int, log=print, policy: str = "agent
         mode, prefill = ("greedy", ("random", 0.0)) if policy == "agent" else ("prefill", (policy, cfg.prefill_noise))
         returns, successes, frames = [], [], []
         for k in range(episodes):
-            episode = run_episode(env, agent, episode_seed(cfg.seed, k, "eval"), mode, rng, imaginer, prefill=prefill)
+            episode = run_episode(env, agent, episode_seed(cfg.seed, k, "eval"), mode, rng, imaginer, prefill=prefill,
+                                  executed=cfg.executed_actions)
             ret, success = summary(episode)
             returns.append(ret)
             successes.append(success)
