@@ -568,3 +568,66 @@ def test_scores_are_the_loss_s_kl_and_image_terms_per_step_and_view():
     assert scores["image_loss"].sum(-1).mean().item() == pytest.approx(metrics["model/image_loss"].item(), rel=1e-5)
     assert scores["reward_loss"].mean().item() == pytest.approx(metrics["model/reward_loss"].item(), rel=1e-5)
     assert (scores["image_loss"][..., 0] != scores["image_loss"][..., 1]).all()
+
+
+def _posed_sequences(n=8, T=8, seed=0):
+    """Two views a step: a fixed one of a still square, and one whose pose is drawn anew each step and decides
+    where its square appears: what the second view shows is unpredictable from the past, known from its pose."""
+    g = np.random.default_rng(seed)
+    images = np.zeros((n, T, 2, 64, 64, 3), np.uint8)
+    images[:, :, 0, 26:38, 26:38] = 255
+    c2w = np.broadcast_to(np.eye(4, dtype=np.float32), (n, T, 2, 4, 4)).copy()
+    slot = g.integers(4, size=(n, T))
+    for b in range(n):
+        for t in range(T):
+            x = 6 + 14 * slot[b, t]
+            images[b, t, 1, 20:32, x:x + 12] = (255, 200, 50)
+            c2w[b, t, 1, 0, 3] = slot[b, t] - 1.5
+    return {"images": torch.from_numpy(images), "c2w": torch.from_numpy(c2w),
+            "action": torch.zeros(n, T, 2), "reward": torch.zeros(n, T)}
+
+
+def test_a_prior_that_takes_the_view_s_pose_predicts_what_a_moving_view_shows():
+    """agent.model.prior_pose: trained alike on a second view whose pose changes every step, the model whose prior
+    takes that pose ends with a far smaller posterior-prior KL (held-out sequences) than DreamerV1's prior."""
+    kls = {}
+    for prior_pose in (False, True):
+        torch.manual_seed(0)
+        cfg = WorldModelConfig(cnn_depth=8, deter=32, stoch=8, hidden=64, reward_units=16, free_nats=0.0,
+                               prior_pose=prior_pose)
+        wm = WorldModel(views=2, action_dim=2, cfg=cfg)
+        opt = torch.optim.Adam(wm.parameters(), 2e-3)
+        for k in range(100):
+            loss, _, _ = wm.loss(_posed_sequences(seed=k))
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        kls[prior_pose] = wm.scores(_posed_sequences(seed=999))["kl"][:, 1:].mean().item()
+    assert kls[True] < 0.5 * kls[False], kls
+
+
+def test_the_posed_prior_takes_the_pose_and_behaviour_imagines_from_the_start_s_view(monkeypatch):
+    from viewimag.agent.dreamer import AgentConfig, Dreamer
+    from viewimag.agent.rssm import RSSM, PosedDynamics
+
+    assert RSSM(8, 2, deter=16, stoch=4, hidden=16).img_out[0].in_features == 16  # off: DreamerV1's shapes
+    rssm = RSSM(8, 2, deter=16, stoch=4, hidden=16, pose_dim=12)
+    state = rssm.initial(3, "cpu")
+    a, b = rssm.img_step(state, torch.zeros(3, 2), torch.zeros(3, 12)), rssm.img_step(state, torch.zeros(3, 2),
+                                                                                      torch.ones(3, 12))
+    assert torch.equal(a.deter, b.deter) and not torch.allclose(a.mean, b.mean)  # the pose reaches only the prior
+    torch.testing.assert_close(rssm.img_step(state, torch.zeros(3, 2)).mean, a.mean)  # none given: zeros
+
+    torch.manual_seed(0)
+    cfg = AgentConfig(model=WorldModelConfig(cnn_depth=4, deter=16, stoch=4, hidden=16, reward_units=16,
+                                             prior_pose=True),
+                      behavior=BehaviorConfig(layers=1, actor_layers=1, units=8, horizon=3, start_stride=2),
+                      device="cpu")
+    agent = Dreamer(2, 2, cfg)
+    batch = _posed_sequences(n=3, T=6)
+    seen = []
+    update = agent.ac.update
+    monkeypatch.setattr(agent.ac, "update", lambda start, dyn, *a, **k: seen.append(dyn) or update(start, dyn, *a, **k))
+    agent.update(batch)
+    assert isinstance(seen[0], PosedDynamics)
+    torch.testing.assert_close(seen[0].pose, pose_features(batch["c2w"][:, ::2, 1]).reshape(9, 12))

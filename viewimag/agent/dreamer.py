@@ -12,7 +12,7 @@ import torch
 from torch import nn
 
 from viewimag.agent.actor_critic import ActorCritic, BehaviorConfig
-from viewimag.agent.rssm import State
+from viewimag.agent.rssm import PosedDynamics, State
 from viewimag.agent.viewpoint import ViewpointConfig, ViewpointPolicy
 from viewimag.agent.world_model import WorldModel, WorldModelConfig
 from viewimag.device import autocast, check_precision, compiled, resolve_device, resolve_precision, to_floats
@@ -102,7 +102,11 @@ class Dreamer(nn.Module):
         if behavior:
             stride = self.cfg.behavior.start_stride
             start = post.map(lambda x: x[:, ::stride].reshape(-1, x.shape[-1]))
-            metrics |= self.ac.update(start, self.wm.rssm, self.wm.predict_reward, self.autocast)
+            dynamics = self.wm.rssm
+            poses = self.wm.prior_poses(batch["c2w"][:, ::stride])
+            if poses is not None:  # imagined steps are seen from their start's last view
+                dynamics = PosedDynamics(self.wm.rssm, poses.reshape(-1, poses.shape[-1]))
+            metrics |= self.ac.update(start, dynamics, self.wm.predict_reward, self.autocast)
         metrics = to_floats(metrics)  # the update's one host sync (a GPU runs ahead until here)
         t2 = time.perf_counter()
         metrics |= {"time/model_s": t1 - t0, "time/behavior_s": t2 - t1}
@@ -153,7 +157,7 @@ class Dreamer(nn.Module):
         with self.autocast():
             batch = self.to_device({k: episode[k][None] for k in self.batch_keys if k != "reward"})
             embed = self.wm.embed(batch["images"], batch["c2w"], batch.get("proprio"))
-            post, _ = self.wm.rssm.observe(embed, batch["action"])
+            post, _ = self.wm.rssm.observe(embed, batch["action"], poses=self.wm.prior_poses(batch["c2w"]))
             t = torch.tensor(steps, device=self.device)
             prev = post.map(lambda x: x[0, t - 1])
             return self.wm.rssm.img_step(prev, batch["action"][0, t])
@@ -166,9 +170,12 @@ class Dreamer(nn.Module):
             proprio = batch.get("proprio")
             embed = self.wm.embed(batch["images"][:, :context], batch["c2w"][:, :context],
                                   None if proprio is None else proprio[:, :context])
-            post, _ = self.wm.rssm.observe(embed, batch["action"][:, :context])
+            poses = self.wm.prior_poses(batch["c2w"])
+            post, _ = self.wm.rssm.observe(embed, batch["action"][:, :context],
+                                           poses=None if poses is None else poses[:, :context])
             last = post.map(lambda x: x[:, -1])
-            prior = self.wm.rssm.imagine(batch["action"][:, context:], last)
+            prior = self.wm.rssm.imagine(batch["action"][:, context:], last,
+                                         None if poses is None else poses[:, context:])
             feat = torch.cat([self.wm.rssm.feature(post), self.wm.rssm.feature(prior)], 1)
             pred = self.wm.decode(feat, batch["c2w"])
         pred = ((pred + 0.5).clamp(0, 1) * 255).round().to(torch.uint8).permute(0, 1, 2, 4, 5, 3)

@@ -51,12 +51,14 @@ def kl_loss(post: State, prior: State, free_nats: float, balance: float = 0.0) -
 
 class RSSM(nn.Module):
     def __init__(self, embed_dim: int, action_dim: int, deter: int = 200, stoch: int = 30, hidden: int = 200,
-                 min_std: float = 0.1):
+                 min_std: float = 0.1, pose_dim: int = 0):
+        """``pose_dim`` > 0: the prior also takes the pose (``pose_dim`` features) of the view the step will be
+        seen from, which is chosen before the observation; a step whose pose is not known yet passes none (zeros)."""
         super().__init__()
-        self.deter_dim, self.stoch_dim, self.min_std = deter, stoch, min_std
+        self.deter_dim, self.stoch_dim, self.min_std, self.pose_dim = deter, stoch, min_std, pose_dim
         self.img_in = nn.Linear(stoch + action_dim, hidden)
         self.gru = nn.GRUCell(hidden, deter)
-        self.img_out = nn.Sequential(nn.Linear(deter, hidden), nn.ELU(), nn.Linear(hidden, 2 * stoch))
+        self.img_out = nn.Sequential(nn.Linear(deter + pose_dim, hidden), nn.ELU(), nn.Linear(hidden, 2 * stoch))
         self.obs_out = nn.Sequential(nn.Linear(deter + embed_dim, hidden), nn.ELU(), nn.Linear(hidden, 2 * stoch))
 
     @property
@@ -75,36 +77,58 @@ class RSSM(nn.Module):
         std = F.softplus(std) + self.min_std
         return State(mean, std, mean + std * torch.randn_like(std), deter.float())
 
-    def img_step(self, state: State, action: torch.Tensor) -> State:
-        """The prior of the next step given the current state and action."""
+    def img_step(self, state: State, action: torch.Tensor, pose: torch.Tensor | None = None) -> State:
+        """The prior of the next step given the current state and action (and, for a model that takes it, the
+        pose its view will be seen from)."""
         x = F.elu(self.img_in(torch.cat([state.stoch, action], -1)))
         deter = self.gru(x.float(), state.deter.float())
-        return self._gaussian(self.img_out(deter), deter)
+        if not self.pose_dim:
+            return self._gaussian(self.img_out(deter), deter)
+        pose = deter.new_zeros(*deter.shape[:-1], self.pose_dim) if pose is None else pose.to(deter.dtype)
+        return self._gaussian(self.img_out(torch.cat([deter, pose], -1)), deter)
 
-    def obs_step(self, state: State, action: torch.Tensor, embed: torch.Tensor) -> tuple[State, State]:
+    def obs_step(self, state: State, action: torch.Tensor, embed: torch.Tensor,
+                 pose: torch.Tensor | None = None) -> tuple[State, State]:
         """(posterior, prior) of the next step once its observation's embedding is known."""
-        prior = self.img_step(state, action)
+        prior = self.img_step(state, action, pose)
         return self.posterior(prior, embed), prior
 
     def posterior(self, prior: State, embed: torch.Tensor) -> State:
         """The posterior of a step from its prior and its observation's embedding."""
         return self._gaussian(self.obs_out(torch.cat([prior.deter, embed], -1)), prior.deter)
 
-    def observe(self, embed: torch.Tensor, action: torch.Tensor, state: State | None = None) -> tuple[State, State]:
-        """Filter a batch of sequences: embed (B, T, E), action (B, T, A) (the action *before* each step)."""
+    def observe(self, embed: torch.Tensor, action: torch.Tensor, state: State | None = None,
+                poses: torch.Tensor | None = None) -> tuple[State, State]:
+        """Filter a batch of sequences: embed (B, T, E), action (B, T, A) (the action *before* each step), and
+        for a model whose prior takes it, each step's pose (B, T, pose_dim)."""
         if state is None:
             state = self.initial(embed.shape[0], embed.device)
         posts, priors = [], []
         for t in range(embed.shape[1]):
-            state, prior = self.obs_step(state, action[:, t], embed[:, t])
+            state, prior = self.obs_step(state, action[:, t], embed[:, t], None if poses is None else poses[:, t])
             posts.append(state)
             priors.append(prior)
         return State.stack(posts, 1), State.stack(priors, 1)
 
-    def imagine(self, actions: torch.Tensor, state: State) -> State:
-        """Open-loop priors for actions (B, T, A) from ``state``."""
+    def imagine(self, actions: torch.Tensor, state: State, poses: torch.Tensor | None = None) -> State:
+        """Open-loop priors for actions (B, T, A) from ``state`` (and the poses (B, T, pose_dim) the prior takes)."""
         priors = []
         for t in range(actions.shape[1]):
-            state = self.img_step(state, actions[:, t])
+            state = self.img_step(state, actions[:, t], None if poses is None else poses[:, t])
             priors.append(state)
         return State.stack(priors, 1)
+
+
+class PosedDynamics:
+    """An RSSM whose imagined steps are all seen from fixed poses (B, pose_dim), one per start state: the
+    dynamics that behaviour learning imagines through when the prior takes the view's pose (the start's view
+    held)."""
+
+    def __init__(self, rssm: RSSM, pose: torch.Tensor):
+        self.rssm, self.pose = rssm, pose
+
+    def img_step(self, state: State, action: torch.Tensor) -> State:
+        return self.rssm.img_step(state, action, self.pose)
+
+    def feature(self, state: State) -> torch.Tensor:
+        return feature(state)

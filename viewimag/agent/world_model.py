@@ -9,7 +9,7 @@ import torch
 from torch import nn
 
 from viewimag.agent.distributions import SCALAR_HEADS, ScalarHead, symlog
-from viewimag.agent.networks import MultiViewEncoder, ViewDecoder, mlp, pose_features, preprocess
+from viewimag.agent.networks import POSE_DIM, MultiViewEncoder, ViewDecoder, mlp, pose_features, preprocess
 from viewimag.agent.rssm import RSSM, State, feature, gaussian_kl, kl_loss
 from viewimag.errors import UserError
 
@@ -32,6 +32,10 @@ class WorldModelConfig:
     # Reconstruct the images of every k-th step of each sequence only (DreamerV1: 1, every step); every step is
     # still encoded and filtered. A change of the maths that saves decoder work (docs/agent.md, "Cheaper updates").
     decode_stride: int = 1
+    # The prior of a step takes the pose of the step's last view (view-imagination's imagined view): the viewpoint
+    # is chosen before the observation, like an action of the observation process (False: DreamerV1; docs/
+    # view-imagination.md, "Levers")
+    prior_pose: bool = False
 
     def validate(self) -> None:
         if self.reward_head not in SCALAR_HEADS:
@@ -55,7 +59,8 @@ class WorldModel(nn.Module):
         if proprio_dim:
             self.proprio_encoder = mlp(proprio_dim, PROPRIO_UNITS, PROPRIO_LAYERS - 1, PROPRIO_UNITS)
             embed_dim += PROPRIO_UNITS
-        self.rssm = RSSM(embed_dim, action_dim, cfg.deter, cfg.stoch, cfg.hidden, cfg.min_std)
+        self.rssm = RSSM(embed_dim, action_dim, cfg.deter, cfg.stoch, cfg.hidden, cfg.min_std,
+                         POSE_DIM if cfg.prior_pose else 0)
         if proprio_dim:
             self.proprio_decoder = mlp(self.rssm.feat_dim, proprio_dim, PROPRIO_LAYERS, PROPRIO_UNITS)
         self.decoder = ViewDecoder(self.rssm.feat_dim, cfg.cnn_depth)
@@ -72,6 +77,11 @@ class WorldModel(nn.Module):
             raise ValueError("this world model takes the proprioception (agent.proprio=true): pass it")
         return torch.cat([embed, self.proprio_encoder(symlog(proprio.float())).to(embed.dtype)], -1)
 
+    def prior_poses(self, c2w: torch.Tensor) -> torch.Tensor | None:
+        """What the prior takes of the poses c2w (..., V, 4, 4) of a step's views: the last view's features (with
+        ``prior_pose``), else None."""
+        return pose_features(c2w[..., -1, :, :]).float() if self.cfg.prior_pose else None
+
     def predict_reward(self, feat: torch.Tensor) -> torch.Tensor:
         return self.reward_head.mean(self.reward(feat))
 
@@ -84,7 +94,7 @@ class WorldModel(nn.Module):
         action (B, T, A) (the action that led to each step), reward (B, T) and, for a model that takes it,
         proprio (B, T, P)."""
         embed = self.embed(batch["images"], batch["c2w"], batch.get("proprio"))
-        post, prior = self.rssm.observe(embed, batch["action"])
+        post, prior = self.rssm.observe(embed, batch["action"], poses=self.prior_poses(batch["c2w"]))
         feat = feature(post)
         # The image's unit-variance Gaussian log-likelihood, up to constants: a sum of squared errors, averaged over
         # the reconstructed steps (all of them, or every ``decode_stride``-th).
@@ -108,7 +118,7 @@ class WorldModel(nn.Module):
         every step reconstructed whatever ``decode_stride``: ``kl`` (B, T), the posterior–prior KL;
         ``image_loss`` (B, T, V), each view's summed squared error / 2 (the loss's units); ``reward_loss`` (B, T)."""
         embed = self.embed(batch["images"], batch["c2w"], batch.get("proprio"))
-        post, prior = self.rssm.observe(embed, batch["action"])
+        post, prior = self.rssm.observe(embed, batch["action"], poses=self.prior_poses(batch["c2w"]))
         feat = feature(post)
         recon = self.decode(feat, batch["c2w"]) - preprocess(batch["images"])
         return {"kl": gaussian_kl(post, prior).float(), "image_loss": 0.5 * (recon.float() ** 2).sum((-3, -2, -1)),
