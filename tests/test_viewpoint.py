@@ -205,3 +205,78 @@ def test_candidate_values_stay_fp32_under_bf16_autocast():
     assert mixed.dtype == torch.float32 and torch.equal(mixed, fp32)
     rounded = mixed.to(torch.bfloat16).float()  # what a bf16 critic head would have returned
     assert len(set(mixed[0].tolist())) > len(set(rounded[0].tolist()))  # rounding would have made ties
+
+
+def test_value_diagnostics_by_hand():
+    from viewimag.agent.viewpoint import value_diagnostics
+
+    values = torch.tensor([[1.0, 3.0, 2.0], [0.0, 0.0, 5.0], [4.0, 1.0, 1.5]])
+    ema = values + torch.tensor([[0.5, -0.5, 0.0], [0.0, 0.0, 0.0], [0.0, 3.5, 0.0]])  # row 2's argmax moves
+    logits = torch.tensor([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [2.0, 0.0, 0.0]])  # agrees on rows 0 and 2
+    visible = torch.tensor([[False, True, False], [True, True, True], [False, False, True]])
+    d = {k: float(v) for k, v in value_diagnostics(values, ema, logits, visible).items()}
+    assert d["viewpoint/value_spread"] == pytest.approx(np.mean([np.std(r, ddof=1) for r in values.numpy()]))
+    assert d["viewpoint/value_gap"] == pytest.approx((1.0 + 5.0 + 2.5) / 3)
+    assert d["viewpoint/argmax_entropy"] == pytest.approx(np.log(3))  # argmax 1, 2, 0: each candidate once
+    assert d["viewpoint/ema_gap"] == pytest.approx((0.5 + 0.5 + 3.5) / 9)
+    assert d["viewpoint/ema_agreement"] == pytest.approx(2 / 3)
+    assert d["viewpoint/agreement"] == pytest.approx(2 / 3)
+    assert d["viewpoint/argmax_sees"] == pytest.approx(2 / 3)  # rows 0 and 1 choose a candidate that sees it
+    assert d["viewpoint/uniform_sees"] == pytest.approx(5 / 9)
+    # row 1 sees it from every candidate: left out; rows 0 and 2 by np.corrcoef
+    ref = np.mean([np.corrcoef(values[r].numpy(), visible[r].float().numpy())[0, 1] for r in (0, 2)])
+    assert d["viewpoint/value_vis_corr"] == pytest.approx(ref, rel=1e-5)
+    assert "viewpoint/argmax_sees" not in value_diagnostics(values, ema, logits)
+
+
+def test_a_target_in_return_units_keeps_a_small_tie_a_tie():
+    values = torch.tensor([[1.00, 1.01, 0.99], [0.0, 10.0, 0.0]])
+    per_state = value_target(values, 1.0)
+    absolute = value_target(values, 1.0, scale=torch.tensor(10.0))
+    assert per_state[0].max() > 0.6  # standardised per state, a 1% difference becomes a clear preference
+    assert absolute[0].max() - absolute[0].min() < 0.01  # in units of the return scale it stays a tie
+    ref = torch.softmax((values[1] - values[1].mean()) / 10.0, -1)
+    torch.testing.assert_close(absolute[1], ref)
+
+
+def test_the_kl_score_is_the_information_each_candidate_adds_to_the_prior():
+    from viewimag.agent.viewpoint import candidate_scores, target_scores
+
+    agent = _agent()
+    S, N = 4, 5
+    g = torch.Generator().manual_seed(2)
+    with torch.no_grad():
+        prior = agent.wm.rssm.img_step(agent.wm.rssm.initial(S, "cpu"), torch.rand(S, 7, generator=g))
+        enc = agent.wm.encoder
+        real = enc.embed_views(torch.randint(0, 256, (S, 64, 64, 3), dtype=torch.uint8, generator=g),
+                               pose_features(torch.eye(4).expand(S, 4, 4)))
+        cands = enc.embed_views(torch.randint(0, 256, (S, N, 64, 64, 3), dtype=torch.uint8, generator=g),
+                                pose_features(torch.randn(N, 4, 4, generator=g))[None].expand(S, N, -1))
+        scores = candidate_scores(agent, prior, real, cands)
+        for i in range(N):
+            post = agent.wm.rssm.posterior(prior, torch.cat([real, cands[:, i]], -1))
+            ref = torch.distributions.kl_divergence(torch.distributions.Normal(post.mean, post.std),
+                                                    torch.distributions.Normal(prior.mean, prior.std)).sum(-1)
+            torch.testing.assert_close(scores["kl"][:, i], ref)
+    cfg = ViewpointConfig(mode="learn", score="kl")
+    assert target_scores(scores, cfg) is scores["kl"]
+    assert target_scores(scores, ViewpointConfig(mode="learn", critic="ema")) is scores["ema"]
+    for key, bad in (("score", "entropy"), ("critic", "slow"), ("target_units", "nats")):
+        with pytest.raises(Exception, match=f"agent.viewpoint.{key}={bad}"):
+            ViewpointConfig(mode="learn", **{key: bad}).validate()
+
+
+def test_the_probe_set_is_drawn_from_pool_states_whose_window_fits_and_saves_whole(tmp_path):
+    from viewimag.run.imagine import Probe
+
+    episodes = [{"pool_t": np.array([1, 11, 21]), "pool_images": np.full((3, 2, 4, 4, 3), e, np.uint8),
+                 "pool_visible": np.array([[True, False]] * 3)} for e in range(4)] + [{"reward": np.zeros(5)}]
+    probe = Probe.choose(episodes, length=12, size=100, rng=np.random.default_rng(0))
+    assert sorted(zip(probe.episode.tolist(), probe.t.tolist(), strict=True)) == [
+        (e, t) for e in range(4) for t in (11, 21)]  # t = 1 has no 12-step window; episode 4 has no pool
+    np.testing.assert_array_equal(probe.images[:, 0, 0, 0, 0], probe.episode)  # each state's own images
+    probe.save(tmp_path)
+    back = Probe.load(tmp_path)
+    for key in ("episode", "t", "images", "visible"):
+        np.testing.assert_array_equal(getattr(back, key), getattr(probe, key))
+    assert Probe.choose(episodes, length=30, size=4, rng=np.random.default_rng(0)) is None

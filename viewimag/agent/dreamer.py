@@ -16,6 +16,7 @@ from viewimag.agent.rssm import PosedDynamics, State
 from viewimag.agent.viewpoint import ViewpointConfig, ViewpointPolicy
 from viewimag.agent.world_model import WorldModel, WorldModelConfig
 from viewimag.device import autocast, check_precision, compiled, resolve_device, resolve_precision, to_floats
+from viewimag.errors import UserError
 
 
 @dataclass
@@ -39,6 +40,11 @@ class AgentConfig:
         self.model.validate()
         self.behavior.validate()
         self.viewpoint.validate()
+        if self.viewpoint.critic == "ema" and not self.behavior.has_target:
+            raise UserError("agent.viewpoint.critic=ema needs an EMA critic (agent.behavior.target_ema > 0)")
+        if self.viewpoint.target_units == "return" and not self.behavior.return_norm:
+            raise UserError("agent.viewpoint.target_units=return needs the return scale "
+                            "(agent.behavior.return_norm=true)")
         resolve_device(self.device, "agent.device")
 
 

@@ -19,10 +19,11 @@ from torch import nn
 from torch.nn import functional as F
 
 from viewimag.agent.networks import mlp
-from viewimag.agent.rssm import State
+from viewimag.agent.rssm import State, gaussian_kl
 from viewimag.errors import UserError
 
 MODES = ("none", "random", "learn")  # baselines, vi-random-N, vi-learn-N
+SCORES = ("value", "kl")
 
 
 @dataclass
@@ -50,6 +51,14 @@ class ViewpointConfig:
     # Sticky viewpoints: a choice is held for this many agent steps (1: the paper, a new choice every step), so
     # that the second view's pose changes k times less often
     hold: int = 1
+    # What π's target scores the candidates by: the critic's value of each candidate's posterior (value, the
+    # paper) or the information the candidate's view adds, the KL of that posterior from the shared prior (kl) ...
+    score: str = "value"
+    # ... which critic scores them: the online one (the paper) or the slow EMA target (agent.behavior.target_ema)
+    critic: str = "online"
+    # ... and the units of target_temperature: the candidates' own spread per state (state) or the return scale
+    # of behaviour learning (return: a tie stays a tie, however small the values' spread)
+    target_units: str = "state"
 
     def validate(self) -> None:
         if self.mode not in MODES:
@@ -62,6 +71,9 @@ class ViewpointConfig:
         if self.explore > 0 and not self.sample_train:
             raise UserError(f"agent.viewpoint.explore={self.explore} mixes into sampled choices: it needs "
                             "agent.viewpoint.sample_train=true (collection takes π's most likely viewpoint otherwise)")
+        for key, valid in (("score", SCORES), ("critic", ("online", "ema")), ("target_units", ("state", "return"))):
+            if getattr(self, key) not in valid:
+                raise UserError(f"agent.viewpoint.{key}={getattr(self, key)}: valid: {', '.join(valid)}")
         if self.target_temperature < 0:
             raise UserError(f"agent.viewpoint.target_temperature={self.target_temperature}: must be >= 0 "
                             "(0: the paper's one-hot argmax)")
@@ -83,28 +95,48 @@ def policy_input(prior: State, real_embed: torch.Tensor) -> torch.Tensor:
     return torch.cat([prior.stoch, prior.deter, real_embed.float()], -1).detach()
 
 
-def candidate_values(agent, prior: State, real_embed: torch.Tensor, cand_embed: torch.Tensor) -> torch.Tensor:
-    """V_ψ(s_t(o_t, õ_t(v_i))) (S, N) for S states: prior (S, ·), real_embed (S, D), cand_embed (S, N, D)."""
+def candidate_scores(agent, prior: State, real_embed: torch.Tensor, cand_embed: torch.Tensor,
+                     ) -> dict[str, torch.Tensor]:
+    """For S states and N candidates (prior (S, ·), real_embed (S, D), cand_embed (S, N, D)), each (S, N): the
+    online critic's V_ψ(s_t(o_t, õ_t(v_i))) (value), the EMA critic's (ema; the online one's without an EMA
+    target), and KL(s_t(o_t, õ_t(v_i)) ‖ prior) (kl: what the candidate's view tells beyond the prior)."""
     S, N = cand_embed.shape[:2]
     embed = torch.cat([real_embed[:, None].expand(S, N, -1), cand_embed], -1).float()
     with torch.autocast(embed.device.type, enabled=False):  # fp32: candidates differ by small margins
-        post = agent.wm.rssm.posterior(prior.map(lambda x: x[:, None].expand(S, N, -1).float()), embed)
-        return agent.ac.state_value(torch.cat([post.mean, post.deter], -1))
+        shared = prior.map(lambda x: x[:, None].expand(S, N, -1).float())
+        post = agent.wm.rssm.posterior(shared, embed)
+        feat = torch.cat([post.mean, post.deter], -1)
+        return {"value": agent.ac.state_value(feat), "ema": agent.ac.state_value(feat, target=True),
+                "kl": gaussian_kl(post, shared)}
 
 
-def value_target(values: torch.Tensor, temperature: float = 0.0) -> torch.Tensor:
+def candidate_values(agent, prior: State, real_embed: torch.Tensor, cand_embed: torch.Tensor) -> torch.Tensor:
+    """V_ψ(s_t(o_t, õ_t(v_i))) (S, N) of the online critic (``candidate_scores``)."""
+    return candidate_scores(agent, prior, real_embed, cand_embed)["value"]
+
+
+def target_scores(scores: dict[str, torch.Tensor], cfg: ViewpointConfig) -> torch.Tensor:
+    """What π's target ranks the candidates by (S, N), as ``cfg`` asks (score, critic)."""
+    if cfg.score == "kl":
+        return scores["kl"]
+    return scores["ema" if cfg.critic == "ema" else "value"]
+
+
+def value_target(values: torch.Tensor, temperature: float = 0.0, scale: float | torch.Tensor | None = None,
+                 ) -> torch.Tensor:
     """π's target (S, N) from the candidates' values (S, N): the one-hot argmax (temperature 0, the paper),
-    or softmax of the standardised values over temperature."""
+    or softmax of the values relative to their mean over temperature, in units of their std per state or, given
+    ``scale``, of that one number (the return scale: absolute units)."""
     if temperature == 0:
         return F.one_hot(values.argmax(-1), values.shape[-1]).float()
-    z = (values - values.mean(-1, keepdim=True)) / values.std(-1, keepdim=True).clamp_min(1e-6)
-    return (z / temperature).softmax(-1)
+    unit = values.std(-1, keepdim=True).clamp_min(1e-6) if scale is None else scale
+    return ((values - values.mean(-1, keepdim=True)) / unit / temperature).softmax(-1)
 
 
 def value_learning_step(policy: ViewpointPolicy, s: torch.Tensor, values: torch.Tensor,
-                        temperature: float = 0.0) -> dict[str, float]:
-    """One cross-entropy step of π toward the target of the candidates' values (S, N)."""
-    target = value_target(values.float(), temperature)
+                        temperature: float = 0.0, scale: float | torch.Tensor | None = None) -> dict[str, float]:
+    """One cross-entropy step of π toward the target of the candidates' values (S, N) (``value_target``)."""
+    target = value_target(values.float(), temperature, scale)
     logits = policy(s)
     loss = F.cross_entropy(logits, target)
     policy.opt.zero_grad(set_to_none=True)
@@ -112,5 +144,42 @@ def value_learning_step(policy: ViewpointPolicy, s: torch.Tensor, values: torch.
     policy.opt.step()
     probs = logits.detach().softmax(-1)
     entropy = -(probs * probs.clamp_min(1e-12).log()).sum(-1).mean()
-    return {"viewpoint/value_loss": loss.detach(), "viewpoint/policy_entropy": entropy.detach(),
-            "viewpoint/agreement": (logits.argmax(-1) == values.argmax(-1)).float().mean()}
+    return {"viewpoint/value_loss": loss.detach(), "viewpoint/policy_entropy": entropy.detach()}
+
+
+def _entropy(probs: torch.Tensor) -> torch.Tensor:
+    return -(probs * probs.clamp_min(1e-12).log()).sum(-1)
+
+
+def value_diagnostics(values: torch.Tensor, ema_values: torch.Tensor, logits: torch.Tensor,
+                      visible: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """What value learning's target is made of, for S states of N candidates: ``values`` (S, N) of the critic that
+    scores them, ``ema_values`` (S, N) of the EMA critic on the same states (their difference is the noise floor
+    a preference must clear), π's ``logits`` (S, N) and, where known, which candidates see the target (S, N).
+
+    spread: the candidates' std per state; gap: best minus second best; argmax_entropy: the entropy of the
+    batch's argmax histogram (log N: every candidate as often); agreement: how often π's most likely candidate is
+    the argmax; ema_gap: mean |online − EMA|; ema_agreement:
+    how often the two critics' argmax agree; argmax_sees / uniform_sees: how often the argmax candidate (a
+    uniform one) sees the target; value_vis_corr: the per-state correlation across candidates of value and
+    visibility, over the states where some but not all candidates see it."""
+    S, N = values.shape
+    top2 = values.topk(2, -1).values
+    best = values.argmax(-1)
+    hist = torch.bincount(best, minlength=N).float() / S
+    out = {"viewpoint/value_spread": values.std(-1).mean(), "viewpoint/value_gap": (top2[:, 0] - top2[:, 1]).mean(),
+           "viewpoint/argmax_entropy": _entropy(hist),
+           "viewpoint/ema_gap": (values - ema_values).abs().mean(),
+           "viewpoint/ema_agreement": (ema_values.argmax(-1) == best).float().mean(),
+           "viewpoint/agreement": (logits.argmax(-1) == best).float().mean()}
+    if visible is None:
+        return out
+    vis = visible.float()
+    out["viewpoint/argmax_sees"] = vis.gather(1, best[:, None]).mean()
+    out["viewpoint/uniform_sees"] = vis.mean()
+    mixed = (vis.sum(-1) > 0) & (vis.sum(-1) < N)
+    if mixed.any():
+        v, x = values[mixed] - values[mixed].mean(-1, keepdim=True), vis[mixed] - vis[mixed].mean(-1, keepdim=True)
+        corr = (v * x).sum(-1) / (v.norm(dim=-1) * x.norm(dim=-1)).clamp_min(1e-12)
+        out["viewpoint/value_vis_corr"] = corr.mean()
+    return out

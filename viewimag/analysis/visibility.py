@@ -18,7 +18,6 @@ import numpy as np
 
 from viewimag.envs.cameras import Viewpoint
 from viewimag.envs.policies import make_policy
-from viewimag.envs.render import set_state
 from viewimag.envs.tasks import MIN_PIXELS, EnvConfig, ViewEnv, resolve_views
 from viewimag.errors import UserError
 from viewimag.run.collect import episode_seed
@@ -77,11 +76,7 @@ def summarise(vis: Visibility, sets: dict[str, list[str]]) -> dict:
 def episode_visibility(env: ViewEnv, episode: dict[str, np.ndarray], candidates: list[Viewpoint]) -> np.ndarray:
     """(T, N) bool: which candidates see the target at each step of a view-imagination episode just
     run in ``env`` (its model is still this episode's), from the simulator states it recorded."""
-    seen = []
-    for state in episode["sim_state"]:
-        set_state(env.model, env.data, state)
-        seen.append(env.target_visible(candidates))
-    return np.stack(seen)
+    return env.visible_in(episode["sim_state"], candidates)
 
 
 def choice_summary(seen: np.ndarray, chosen: np.ndarray, names: list[str]) -> dict:

@@ -18,7 +18,7 @@ import numpy as np
 
 from viewimag.envs.cameras import NAMED_CAMERAS, Viewpoint, camera_name, hemisphere, load_viewpoints
 from viewimag.envs.occluded import DoorOcclusionConfig, OcclusionConfig, door_occluded_class, lift_occluded_class
-from viewimag.envs.render import RenderConfig, ViewRenderer, get_state, state_layout
+from viewimag.envs.render import RenderConfig, ViewRenderer, get_state, set_state, state_layout
 from viewimag.errors import UserError
 
 
@@ -351,6 +351,15 @@ class ViewEnv:
         target = self.target_geoms()
         return np.array([np.isin(self.renderer.segmentation(self.data, vp), target).sum() >= min_pixels
                          for vp in viewpoints])
+
+    def visible_in(self, states: np.ndarray, viewpoints: list[Viewpoint]) -> np.ndarray:
+        """(S, V) bool: ``target_visible`` in each of the simulator states (S, ·) of the episode just run (the
+        env's model is still that episode's); the env is left in the last of them."""
+        out = []
+        for state in states:
+            set_state(self.model, self.data, state)
+            out.append(self.target_visible(viewpoints))
+        return np.stack(out) if out else np.zeros((0, len(viewpoints)), bool)
 
     def _check_occluders(self) -> None:
         """A clear error when, in a reset state, no candidate of the named sets sees the target."""

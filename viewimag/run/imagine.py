@@ -8,13 +8,22 @@ that samples it.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import torch
 
 from viewimag.agent.dreamer import Dreamer
 from viewimag.agent.networks import pose_features
 from viewimag.agent.rssm import State
-from viewimag.agent.viewpoint import candidate_values, policy_input, value_learning_step
+from viewimag.agent.viewpoint import (
+    candidate_scores,
+    candidate_values,
+    policy_input,
+    target_scores,
+    value_diagnostics,
+    value_learning_step,
+)
 from viewimag.envs.cameras import Viewpoint
 from viewimag.envs.tasks import ViewEnv
 from viewimag.synthesis import make_synthesizer
@@ -88,30 +97,44 @@ class Imaginer:
             return None
         sums: dict[str, float] = {}
         values_sum = torch.zeros(self.n)
+        scale = agent.ac.return_scale.clamp(min=1.0) if cfg.target_units == "return" else None
         for _ in range(cfg.value_steps):
             pick = torch.from_numpy(rng.permutation(len(pool["b"]))[:cfg.value_states])
             b, t = pool["b"][pick.to(pool["b"].device)], pool["t"][pick.to(pool["t"].device)]
             cand = pool["images"][pick].to(agent.device, non_blocking=True)  # only the states used go to the GPU
-            S = len(pick)
-            with torch.no_grad(), agent.autocast():
+            with torch.no_grad():
                 prev = post.map(lambda x, b=b, t=t: x[b, t - 1])
-                prior = agent.wm.rssm.img_step(prev, batch["action"][b, t])
-                e_real = agent.wm.encoder.embed_views(batch["images"][b, t, 0], pose_features(batch["c2w"][b, t, 0]))
-                poses = pose_features(self.c2w.to(agent.device))[None].expand(S, self.n, -1)
-                e_cand = agent.wm.encoder.embed_views(cand, poses)
-                values = candidate_values(agent, prior, e_real, e_cand).float()
-            metrics = value_learning_step(agent.viewpoint, policy_input(prior, e_real), values, cfg.target_temperature)
+                with agent.autocast():
+                    prior = agent.wm.rssm.img_step(prev, batch["action"][b, t])
+                s, scores = self.scores(prior, batch["images"][b, t, 0], batch["c2w"][b, t, 0], cand)
+                logits = agent.viewpoint(s)
+            visible = pool["visible"][pick] if "visible" in pool else None
+            metrics = value_diagnostics(scores["value"], scores["ema"], logits, visible)
+            metrics |= value_learning_step(agent.viewpoint, s, target_scores(scores, cfg), cfg.target_temperature,
+                                           scale)
             for k, v in metrics.items():
-                sums[k] = sums.get(k, 0.0) + v / cfg.value_steps
-            values_sum += values.mean(0).cpu() / cfg.value_steps
+                sums[k] = sums.get(k, 0.0) + float(v) / cfg.value_steps
+            values_sum += scores["value"].mean(0).cpu() / cfg.value_steps
         sums |= {f"viewpoint/value/{vp.name}": float(x) for vp, x in zip(self.candidates, values_sum, strict=True)}
         return sums
+
+    def scores(self, prior: State, real: torch.Tensor, real_c2w: torch.Tensor, cand: torch.Tensor,
+               ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """For S states: π's input s_t (S, ·) and ``candidate_scores`` (each (S, N)) of the N candidates'
+        images ``cand`` (S, N, H, W, 3), given each state's prior, real view (S, H, W, 3) and its pose (S, 4, 4)."""
+        agent = self.agent
+        with torch.no_grad(), agent.autocast():
+            e_real = agent.wm.encoder.embed_views(real.to(agent.device), pose_features(real_c2w.to(agent.device)))
+            poses = pose_features(self.c2w.to(agent.device))[None].expand(len(cand), self.n, -1)
+            e_cand = agent.wm.encoder.embed_views(cand.to(agent.device), poses)
+            scores = candidate_scores(agent, prior, e_real, e_cand)
+        return policy_input(prior, e_real), {k: v.float() for k, v in scores.items()}
 
     def pool_of_batch(self, sample: dict[str, np.ndarray], episodes: list[dict[str, np.ndarray]],
                       length: int) -> dict[str, torch.Tensor]:
         """The pool states that fall inside the sampled sequences (at position >= 1 of the sequence); their
         images stay in host memory, and value learning moves the ``value_states`` it draws."""
-        rows, steps, images = [], [], []
+        rows, steps, images, visible = [], [], [], []
         for b, (e, start) in enumerate(zip(sample["_episode"], sample["_start"], strict=True)):
             ep = episodes[e]
             if "pool_images" not in ep:
@@ -121,10 +144,14 @@ class Imaginer:
                     rows.append(b)
                     steps.append(t - start)
                     images.append(ep["pool_images"][j])
+                    visible.append(ep["pool_visible"][j] if "pool_visible" in ep else None)
         device = self.agent.device
-        return {"b": torch.tensor(rows, dtype=torch.long, device=device),
-                "t": torch.tensor(steps, dtype=torch.long, device=device),
-                "images": torch.from_numpy(np.stack(images)) if images else torch.zeros(0)}  # host: see value_learning
+        out = {"b": torch.tensor(rows, dtype=torch.long, device=device),
+               "t": torch.tensor(steps, dtype=torch.long, device=device),
+               "images": torch.from_numpy(np.stack(images)) if images else torch.zeros(0)}  # host: see value_learning
+        if images and all(v is not None for v in visible):  # which candidates see the target (recorded since)
+            out["visible"] = torch.from_numpy(np.stack(visible))
+        return out
 
 
 def inspect_viewpoints(agent: Dreamer, imaginer: Imaginer, episode: dict[str, np.ndarray], real_K: np.ndarray,
@@ -150,3 +177,66 @@ def inspect_viewpoints(agent: Dreamer, imaginer: Imaginer, episode: dict[str, np
                 probs = np.full(imaginer.n, 1 / imaginer.n)
         rows.append({"t": t, "real": real, "imagined": imagined, "values": values, "probs": probs})
     return rows
+
+
+class Probe:
+    """A fixed set of replayed pool states, chosen once after the world-model warm-up and scored again after every
+    training phase: whether the critic's preferred candidate of the same states holds from phase to phase (its
+    flips), whether π agrees with it, and whether the values follow which candidates see the target. Each state
+    is the last step of a ``length``-step window of its episode, filtered as a training batch is."""
+
+    FILE = "probe.npz"
+
+    def __init__(self, episode: np.ndarray, t: np.ndarray, images: np.ndarray, visible: np.ndarray | None):
+        self.episode, self.t, self.images, self.visible = episode, t, images, visible
+        self.last_argmax: np.ndarray | None = None  # the critic's choice at the last scoring (for the flips)
+
+    @classmethod
+    def choose(cls, episodes: list[dict[str, np.ndarray]], length: int, size: int,
+               rng: np.random.Generator) -> Probe | None:
+        """``size`` pool states drawn uniformly from those whose window fits (t >= length - 1); None if none do."""
+        where = [(e, j) for e, ep in enumerate(episodes) if "pool_images" in ep
+                 for j, t in enumerate(ep["pool_t"]) if t >= length - 1]
+        if not where:
+            return None
+        picks = [where[i] for i in rng.choice(len(where), size=min(size, len(where)), replace=False)]
+        has_vis = all("pool_visible" in episodes[e] for e, _ in picks)
+        return cls(np.array([e for e, _ in picks]), np.array([episodes[e]["pool_t"][j] for e, j in picks]),
+                   np.stack([episodes[e]["pool_images"][j] for e, j in picks]),
+                   np.stack([episodes[e]["pool_visible"][j] for e, j in picks]) if has_vis else None)
+
+    def save(self, directory: Path) -> None:
+        arrays = {"episode": self.episode, "t": self.t, "images": self.images}
+        np.savez(directory / self.FILE, **arrays, **({} if self.visible is None else {"visible": self.visible}))
+
+    @classmethod
+    def load(cls, directory: Path) -> Probe | None:
+        path = directory / cls.FILE
+        if not path.exists():
+            return None
+        with np.load(path) as f:
+            return cls(f["episode"], f["t"], f["images"], f["visible"] if "visible" in f.files else None)
+
+    def score(self, imaginer: Imaginer, episodes: list[dict[str, np.ndarray]], length: int) -> dict[str, float]:
+        """probe/* metrics of the current agent: ``value_diagnostics`` of the probe states and the share of them
+        whose best candidate changed since the last scoring."""
+        agent = imaginer.agent
+        windows = [{k: episodes[e][k][t - length + 1:t + 1] for k in agent.batch_keys}
+                   for e, t in zip(self.episode, self.t, strict=True)]
+        batch = agent.to_device({k: np.stack([w[k] for w in windows]) for k in agent.batch_keys})
+        with torch.no_grad():
+            with agent.autocast():
+                embed = agent.wm.embed(batch["images"], batch["c2w"], batch.get("proprio"))
+                post, _ = agent.wm.rssm.observe(embed, batch["action"], poses=agent.wm.prior_poses(batch["c2w"]))
+                prior = agent.wm.rssm.img_step(post.map(lambda x: x[:, -2]), batch["action"][:, -1])
+            s, scores = imaginer.scores(prior, batch["images"][:, -1, 0], batch["c2w"][:, -1, 0],
+                                        torch.from_numpy(self.images))
+            logits = agent.viewpoint(s)
+        visible = None if self.visible is None else torch.from_numpy(self.visible)
+        out = {k.replace("viewpoint/", "probe/"): float(v)
+               for k, v in value_diagnostics(scores["value"], scores["ema"], logits, visible).items()}
+        argmax = scores["value"].argmax(-1).cpu().numpy()
+        if self.last_argmax is not None:
+            out["probe/argmax_flips"] = float((argmax != self.last_argmax).mean())
+        self.last_argmax = argmax
+        return out

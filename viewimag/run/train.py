@@ -36,13 +36,14 @@ from viewimag.errors import UserError
 from viewimag.run.collect import episode_seed
 from viewimag.run.figures import filmstrip, label_frames, return_curve
 from viewimag.run.grids import CPU_GRID_BUDGET
-from viewimag.run.imagine import Imaginer
+from viewimag.run.imagine import Imaginer, Probe
 from viewimag.run.logger import RunLogger, record_start
 from viewimag.run.process import release_freed_memory, rss_mb
 from viewimag.run.replay import EpisodeReplay
 from viewimag.synthesis.base import SynthesisConfig, make_synthesizer
 
 DONE = "done.json"  # written when a run reaches its ``steps``
+PROBE_STATES = 64  # the probe set of value learning's diagnostics (run/imagine.py, Probe)
 WARMUP_CHUNK = 100  # world-model warm-up updates between its checkpoints (and its progress lines)
 RESUMABLE_CHANGES = ("steps", "test_episodes", "agent.device", "agent.compile", "snapshots")  # may differ on resume
 REPLAY_ACTIONS = ("raw", "executed")
@@ -286,6 +287,8 @@ def run_episode(env: ViewEnv, agent: Dreamer, seed: int, mode: str, rng: np.rand
     episode = {k: np.stack(v) for k, v in steps.items()}
     if pool and imaginer is not None:
         episode |= imaginer.pool(episode, real_K[0], xml)
+        # which candidates see the target at the pool's steps: what value learning's diagnostics compare with
+        episode["pool_visible"] = env.visible_in(episode["sim_state"][episode["pool_t"]], imaginer.candidates)
     return episode
 
 
@@ -527,6 +530,9 @@ class Run:
                 f"({len(self.replay)} episodes, {self.counters.updates:,} updates)")
         else:
             self.replay.restore([])
+        self.probe = Probe.load(self.dir) if self.agent.viewpoint is not None else None
+        if self.probe is not None and state is not None:
+            self.probe.last_argmax = state.get("probe_argmax")
         self.logger = RunLogger(self.dir, self.counters.env_steps if state else None,
                                 resume_rows=state.get("metrics_rows") if state else None)
         self.wall_s = state.get("wall_s", 0.0) if state else 0.0  # seconds in the training loop, resumes included
@@ -554,6 +560,7 @@ class Run:
             "episodes": list(self.replay.names),
             "wall_s": self.wall_s,
             "metrics_rows": self.logger.rows,  # the warm-up's checkpoints share an env step: cut by row on resume
+            "probe_argmax": None if self.probe is None else self.probe.last_argmax,
         }
         tmp = self.ckpt.with_suffix(".tmp")
         torch.save(state, tmp)
@@ -603,6 +610,16 @@ class Run:
             metrics["time/value_s"] = time.perf_counter() - t0
         return metrics
 
+    def score_probe(self) -> dict[str, float]:
+        """The probe set's metrics (``Probe``), choosing and saving the set at the first behaviour phase."""
+        if self.probe is None:
+            rng = np.random.default_rng([self.cfg.seed, 2])  # its own stream: the run's others are untouched
+            self.probe = Probe.choose(self.replay.episodes, self.cfg.batch_length, PROBE_STATES, rng)
+            if self.probe is None:
+                return {}
+            self.probe.save(self.dir)
+        return self.probe.score(self.imaginer, self.replay.episodes, self.cfg.batch_length)
+
     def memory(self) -> dict[str, float]:
         """The process's resident memory and the replay's share of it: the rest should stay flat. Freed memory
         is released first (tens of milliseconds, every 100 updates or fewer), so that RSS counts live data."""
@@ -618,6 +635,8 @@ class Run:
                 counts[k] += 1
         self.counters.updates += updates
         means = {k: v / counts[k] for k, v in sums.items()}
+        if behavior and self.agent.viewpoint is not None:
+            means |= self.score_probe()
         self.logger.scalars(self.counters.env_steps, means | {"train/updates": self.counters.updates,
                                                               **self.memory()})
         if means.get("behavior/value_max", 0.0) > means.get("behavior/value_bound", math.inf):
