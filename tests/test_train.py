@@ -528,3 +528,19 @@ def test_a_held_viewpoint_changes_only_every_k_steps(tmp_path):
     np.testing.assert_array_equal(held, held[t - t % 3])
     assert len(set(held[::3])) > 3  # new choices at the block starts
     assert (free[1:] != free[:-1]).mean() > 0.5  # hold 1: a new uniform choice of 22 every step
+
+
+def test_the_snapshot_report_scores_every_snapshot_on_the_same_episodes(tmp_path):
+    import viewimag.run.train as train_module
+    from viewimag.analysis.snapshots import discounted_returns, report
+
+    np.testing.assert_allclose(discounted_returns(np.array([1.0, 0.0, 2.0]), 0.5), [1.5, 1.0, 2.0])
+    cfg = apply_overrides(preset("lift-single-front-cpu"), ["steps=160", *TINY, "snapshots=true"])
+    run = train_module.train(tmp_path / "run", cfg, log=lambda *_: None)
+    report(run, tmp_path / "out", episodes=2, log=lambda *_: None)
+    result = json.loads((tmp_path / "out" / "snapshots.json").read_text())
+    assert [r["env_steps"] for r in result["rows"]] == [80, 160] and (tmp_path / "out" / "snapshots.png").exists()
+    for row in result["rows"]:  # the greedy returns are eval's on the same seeds
+        ref = train_module.evaluate(run, 2, log=lambda *_: None, snapshot=row["env_steps"])
+        assert row["return_mean"] == pytest.approx(ref["return_mean"])
+        assert row["prefill_share"] == min(1.0, 80 / row["env_steps"])

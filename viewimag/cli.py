@@ -209,6 +209,14 @@ def cmd_screen(args: argparse.Namespace) -> None:
            log=lambda line: print(line, flush=True))
 
 
+def cmd_snapshots(args: argparse.Namespace) -> None:
+    from viewimag.analysis.snapshots import report
+
+    if args.episodes <= 0:
+        raise UserError(f"--episodes {args.episodes}: must be positive")
+    print(report(args.run, args.out, args.episodes, log=lambda line: print(line, flush=True)))
+
+
 def cmd_eval(args: argparse.Namespace) -> None:
     import json
     from pathlib import Path
@@ -492,6 +500,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=4, help="held-out prefill episodes scored")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="as for train")
     p.set_defaults(func=cmd_screen)
+
+    p = sub.add_parser("snapshots", help="a run's snapshots side by side: greedy return, world model, critic and "
+                       "imagined reward on fixed data (why an early policy is lost)")
+    p.add_argument("--run", required=True, help="run directory trained with snapshots=true")
+    p.add_argument("--out", required=True, help="directory for snapshots.json, .md and .png")
+    p.add_argument("--episodes", type=int, default=8, help="greedy eval episodes per snapshot")
+    p.set_defaults(func=cmd_snapshots)
 
     p = sub.add_parser("eval", help="test return and success of a training run's checkpoint")
     p.add_argument("--run", required=True, help="run directory of viewimag train")
