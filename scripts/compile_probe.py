@@ -19,8 +19,8 @@ import torch
 from viewimag.agent.dreamer import Dreamer
 from viewimag.benchmarks.agent import random_batch
 from viewimag.device import compiled
+from viewimag.run.presets import preset
 from viewimag.run.process import tune_glibc_for_training
-from viewimag.run.train import preset
 
 
 def main() -> None:

@@ -16,8 +16,8 @@ import numpy as np
 import torch
 
 from viewimag.agent.actor_critic import lambda_return
+from viewimag.run.checkpoint import load_checkpoint, open_run
 from viewimag.run.replay import EpisodeReplay
-from viewimag.run.train import load_checkpoint, open_run
 
 
 def held_out(agent, replay, rng, cfg):

@@ -465,7 +465,8 @@ def test_paper_presets_have_dreamerv1_s_networks_and_saved_cpu_runs_load_as_they
     from viewimag.agent.dreamer import Dreamer
     from viewimag.config import check_unchanged, from_dict
     from viewimag.errors import UserError
-    from viewimag.run.train import RESUMABLE_CHANGES, TrainConfig, preset
+    from viewimag.run.checkpoint import RESUMABLE_CHANGES
+    from viewimag.run.presets import TrainConfig, preset
 
     def hidden(net: torch.nn.Sequential) -> list[int]:
         return [m.out_features for m in net if isinstance(m, torch.nn.Linear)][:-1]

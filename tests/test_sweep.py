@@ -47,8 +47,8 @@ def test_local_sweep_runs_skips_finished_and_survives_a_failed_run(tmp_path):
 
 def test_named_cpu_grids_carry_their_budget():
     from viewimag.run.grids import CPU_GRID_OVERRIDES
+    from viewimag.run.presets import preset
     from viewimag.run.sweep import load_grid
-    from viewimag.run.train import preset
 
     grid = load_grid("fig1-door-cpu", ["seed=3"])
     middle, right = load_grid("fig1-middle-cpu", []).presets, load_grid("fig1-right-cpu", []).presets

@@ -16,7 +16,7 @@ import torch
 from tests.test_cli import viewimag
 from viewimag.config import apply_overrides
 from viewimag.errors import UserError
-from viewimag.run.train import preset
+from viewimag.run.presets import preset
 
 TINY = ["env.horizon=40", "prefill=80", "train_every=40", "train_steps=2", "batch_size=4", "batch_length=10",
         "test_every=80", "test_episodes=1", "agent.precision=fp32", "agent.device=cpu",
@@ -104,7 +104,7 @@ def test_sigkill_then_same_command_resumes_to_the_same_result(straight_run, tmp_
 
 
 def test_eval_reports_return_and_success(straight_run, tmp_path):
-    from viewimag.run.train import eval_baselines
+    from viewimag.run.figures import eval_baselines
 
     out = tmp_path / "eval.json"
     r = viewimag("eval", "--run", str(straight_run), "--episodes", "2", "--out", str(out))
@@ -129,7 +129,7 @@ def test_eval_reports_return_and_success(straight_run, tmp_path):
 
 
 def test_an_exported_policy_acts_as_its_run_in_a_few_files_and_cannot_be_trained_on(straight_run, tmp_path):
-    from viewimag.run.train import TRAINING_ONLY, load_checkpoint
+    from viewimag.run.checkpoint import TRAINING_ONLY, load_checkpoint
 
     policy = tmp_path / "policy"
     r = viewimag("export", "--run", str(straight_run), "--out", str(policy))
@@ -197,7 +197,8 @@ def test_a_run_resumes_when_its_config_lacks_keys_added_since_at_their_defaults(
     import yaml
 
     from viewimag.errors import UserError
-    from viewimag.run.train import check_resumable, preset
+    from viewimag.run.checkpoint import check_resumable
+    from viewimag.run.presets import preset
 
     cfg = preset("lift-single-front-cpu")
     saved = dataclasses.asdict(cfg)
@@ -210,8 +211,9 @@ def test_a_run_resumes_when_its_config_lacks_keys_added_since_at_their_defaults(
 
 
 def test_training_warns_when_the_critic_exceeds_the_imagined_reward_bound(tmp_path):
+    from viewimag.run.checkpoint import Counters
     from viewimag.run.replay import EpisodeReplay
-    from viewimag.run.train import Counters, Run
+    from viewimag.run.train import Run
 
     class Logger:
         def scalars(self, step, values):
@@ -266,9 +268,9 @@ def test_memory_stays_flat_over_many_updates(tmp_path, preset, extra):
     """RSS after 330 updates within 5% of RSS after 30 (training phases on the prefill of a tiny run): a
     tensor kept alive per update (a batch, a graph) would grow it by more."""
     from viewimag.config import apply_overrides
+    from viewimag.run.presets import preset as named
     from viewimag.run.process import rss_mb
     from viewimag.run.train import Run
-    from viewimag.run.train import preset as named
 
     cfg = apply_overrides(named(preset), ["steps=80", *TINY, *extra])
     run = Run(tmp_path / "run", cfg, log=lambda *_: None)
@@ -307,7 +309,7 @@ import torch
 from viewimag.agent.dreamer import Dreamer
 from viewimag.benchmarks.agent import random_batch
 from viewimag.config import apply_overrides
-from viewimag.run.train import preset
+from viewimag.run.presets import preset
 torch.set_num_threads(1)
 cfg = apply_overrides(preset("lift-single-front-cpu"), ["agent.precision=fp32", "agent.compile=false",
     "agent.model.cnn_depth=8", "agent.model.deter=32", "agent.model.hidden=32", "agent.behavior.units=32",
@@ -371,7 +373,7 @@ def test_glibc_tuned_for_training_reuses_blocks_above_any_mmap_threshold():
 def test_a_run_directory_takes_one_trainer_at_a_time(tmp_path):
     import os
 
-    from viewimag.run.train import lock_run
+    from viewimag.run.checkpoint import lock_run
 
     held = lock_run(tmp_path)
     with pytest.raises(UserError, match=f"another viewimag train is running in this directory \\(pid {os.getpid()}\\)"):
@@ -382,8 +384,9 @@ def test_a_run_directory_takes_one_trainer_at_a_time(tmp_path):
 
 def test_a_run_holds_its_directory_until_closed_and_a_failed_open_lets_go(tmp_path):
     from viewimag.config import apply_overrides
-    from viewimag.run.train import Run, lock_run
-    from viewimag.run.train import preset as named
+    from viewimag.run.checkpoint import lock_run
+    from viewimag.run.presets import preset as named
+    from viewimag.run.train import Run
 
     cfg = apply_overrides(named("lift-single-front-cpu"), ["steps=80", *TINY])
     run = Run(tmp_path / "run", cfg, log=lambda *_: None)
@@ -448,19 +451,21 @@ def test_snapshots_keep_the_agent_of_every_test_and_eval_opens_one(tmp_path):
     """With snapshots=true each test keeps the agent's weights; the last (taken at the run's last step, after its
     last updates) is the final checkpoint's agent, and ``load_run(run, snapshot)`` reads one back."""
     import viewimag.run.train as train_module
+    from viewimag.run.checkpoint import load_run, snapshots
+    from viewimag.run.evaluate import evaluate
 
     cfg = apply_overrides(preset("lift-single-front-cpu"), ["steps=160", *TINY, "snapshots=true"])
     run = train_module.train(tmp_path / "run", cfg, log=lambda *_: None)
-    assert train_module.snapshots(run) == [80, 160]
+    assert snapshots(run) == [80, 160]
     final = torch.load(run / "checkpoint.pt", weights_only=False)["agent"]
-    _, snap = train_module.load_run(run, 160)
+    _, snap = load_run(run, 160)
     assert snap["counters"]["env_steps"] == 160 and snap.keys() >= {"config", "agent"}
     assert all(torch.equal(final[k], snap["agent"][k]) for k in final)
-    _, early = train_module.load_run(run, 80)
+    _, early = load_run(run, 80)
     assert not all(torch.equal(final[k], early["agent"][k]) for k in final)
     with pytest.raises(UserError, match="no snapshot at env step 40; kept: 80, 160"):
-        train_module.load_run(run, 40)
-    result = train_module.evaluate(run, 1, log=lambda *_: None, snapshot=80)
+        load_run(run, 40)
+    result = evaluate(run, 1, log=lambda *_: None, snapshot=80)
     assert result["env_steps"] == 80
 
 
@@ -512,7 +517,8 @@ def test_executed_actions_are_what_the_replay_stores(tmp_path, monkeypatch):
 
 
 def test_a_held_viewpoint_changes_only_every_k_steps(tmp_path):
-    from viewimag.run.train import Run, run_episode
+    from viewimag.run.episode import run_episode
+    from viewimag.run.train import Run
 
     cfg = apply_overrides(preset("lift-vi-random-22-cpu"), ["steps=80", *TINY, "synthesis.name=oracle",
                                                             "agent.viewpoint.hold=3"])
@@ -533,6 +539,7 @@ def test_a_held_viewpoint_changes_only_every_k_steps(tmp_path):
 def test_the_snapshot_report_scores_every_snapshot_on_the_same_episodes(tmp_path):
     import viewimag.run.train as train_module
     from viewimag.analysis.snapshots import discounted_returns, report
+    from viewimag.run.evaluate import evaluate
 
     np.testing.assert_allclose(discounted_returns(np.array([1.0, 0.0, 2.0]), 0.5), [1.5, 1.0, 2.0])
     cfg = apply_overrides(preset("lift-single-front-cpu"), ["steps=160", *TINY, "snapshots=true"])
@@ -541,6 +548,30 @@ def test_the_snapshot_report_scores_every_snapshot_on_the_same_episodes(tmp_path
     result = json.loads((tmp_path / "out" / "snapshots.json").read_text())
     assert [r["env_steps"] for r in result["rows"]] == [80, 160] and (tmp_path / "out" / "snapshots.png").exists()
     for row in result["rows"]:  # the greedy returns are eval's on the same seeds
-        ref = train_module.evaluate(run, 2, log=lambda *_: None, snapshot=row["env_steps"])
+        ref = evaluate(run, 2, log=lambda *_: None, snapshot=row["env_steps"])
         assert row["return_mean"] == pytest.approx(ref["return_mean"])
         assert row["prefill_share"] == min(1.0, 80 / row["env_steps"])
+
+
+def test_a_run_written_before_train_py_s_split_resumes_as_it_would_have_gone_on(tmp_path):
+    """tests/data/run-before-the-split (commit 65d1501, before the loop, presets, episodes and checkpoints moved to
+    their own files) resumed to 280 env steps with today's code ends with the metrics that code's straight run
+    logged: bit-identical on the machine that wrote it, and to float tolerance on another CPU."""
+    import platform
+    import shutil
+    from pathlib import Path
+
+    data = Path(__file__).parent / "data" / "run-before-the-split"
+    run = tmp_path / "run"
+    shutil.copytree(data, run)
+    env = dict(os.environ, OMP_NUM_THREADS="1", VIEWIMAG_THREADS="1")  # as the data was written: one thread
+    r = subprocess.run([sys.executable, "-m", "viewimag.cli", "train", "--preset", "lift-single-front-cpu", "--run",
+                        str(run), f"steps={STEPS}", *TINY], capture_output=True, text=True, timeout=600, env=env)
+    assert r.returncode == 0, r.stderr
+    straight = [json.loads(line) for line in (data / "straight.jsonl").read_text().splitlines()]
+    resumed = _metrics(run)
+    assert [sorted(m) for m in resumed] == [sorted(m) for m in straight]
+    if "AMD EPYC" in (Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else platform.processor()):
+        assert resumed == straight
+    for a, b in zip(resumed, straight, strict=True):
+        assert a == pytest.approx(b, rel=1e-4, abs=1e-6)

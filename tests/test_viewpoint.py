@@ -18,8 +18,8 @@ from viewimag.agent.viewpoint import (
 )
 from viewimag.agent.world_model import WorldModelConfig
 from viewimag.envs.tasks import resolve_views
+from viewimag.run.episode import run_episode
 from viewimag.run.imagine import Imaginer
-from viewimag.run.train import run_episode
 from viewimag.synthesis.base import SynthesisConfig, Synthesizer, register
 
 

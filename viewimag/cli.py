@@ -181,8 +181,9 @@ def cmd_smoke(args: argparse.Namespace) -> None:
 
 def cmd_train(args: argparse.Namespace) -> None:
     from viewimag.config import apply_overrides
+    from viewimag.run.presets import preset
     from viewimag.run.process import apply_thread_limit, tune_glibc_for_training
-    from viewimag.run.train import preset, train
+    from viewimag.run.train import train
 
     tune_glibc_for_training()
     apply_thread_limit()
@@ -198,9 +199,9 @@ def cmd_train(args: argparse.Namespace) -> None:
 
 def cmd_screen(args: argparse.Namespace) -> None:
     from viewimag.config import apply_overrides
+    from viewimag.run.presets import preset
     from viewimag.run.process import apply_thread_limit, tune_glibc_for_training
     from viewimag.run.screen import screen
-    from viewimag.run.train import preset
 
     tune_glibc_for_training()
     apply_thread_limit()
@@ -221,8 +222,9 @@ def cmd_eval(args: argparse.Namespace) -> None:
     import json
     from pathlib import Path
 
+    from viewimag.run.evaluate import evaluate
+    from viewimag.run.figures import plot_run
     from viewimag.run.logger import read_metrics
-    from viewimag.run.train import evaluate, plot_run
 
     if args.episodes <= 0:
         raise UserError(f"--episodes {args.episodes}: must be positive")
@@ -252,7 +254,7 @@ def cmd_export(args: argparse.Namespace) -> None:
         path = export_half(args.nerf, args.out)
         print(f"{path} ({path.stat().st_size / 1e6:.1f} MB, fp16 weights): train takes synthesis.checkpoint={path}")
         return
-    from viewimag.run.train import export_policy
+    from viewimag.run.checkpoint import export_policy
 
     path = export_policy(args.run, args.out)
     print(f"{path} ({path.stat().st_size / 1e6:.1f} MB): eval, viewpoints and saliency take --run {args.out}")
@@ -266,8 +268,8 @@ def cmd_viewpoints(args: argparse.Namespace) -> None:
     import numpy as np
 
     from viewimag.analysis.viewpoints import viewpoint_figure
+    from viewimag.run.checkpoint import greedy_episode
     from viewimag.run.imagine import inspect_viewpoints
-    from viewimag.run.train import greedy_episode
 
     if args.states <= 0:
         raise UserError(f"--states {args.states}: must be positive")

@@ -83,7 +83,7 @@ def run_panel(run: str | Path, seed: int, states: int) -> dict:
     """One run's panel of :func:`saliency_figure`: both maps of ``states`` steps, evenly spaced, of a greedy
     episode of its agent (the analysis episode ``seed``)."""
     from viewimag.envs.tasks import resolve_views
-    from viewimag.run.train import greedy_episode
+    from viewimag.run.checkpoint import greedy_episode
 
     agent, imaginer, cfg, episode, _ = greedy_episode(run, seed)
     T = len(episode["reward"])

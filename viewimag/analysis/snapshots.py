@@ -23,9 +23,10 @@ import torch
 
 from viewimag.errors import UserError
 from viewimag.plotting import pyplot, save
+from viewimag.run.checkpoint import open_run, snapshots
 from viewimag.run.collect import episode_seed
+from viewimag.run.episode import run_episode, summary
 from viewimag.run.screen import score_episodes
-from viewimag.run.train import open_run, run_episode, snapshots, summary
 
 PREFILL_EPISODES = 8  # the prefill's last episodes, scored by every snapshot's world model
 

@@ -124,7 +124,8 @@ def visibility_table(env_cfg: EnvConfig, sets: list[str], policies: list[str], e
 def run_choices(run: str | Path, episodes: int, log=print) -> dict:
     """:func:`choice_summary` of a view-imagination run's chosen viewpoints over ``episodes`` greedy test
     episodes of its checkpoint, with the run, its env steps and the target's name."""
-    from viewimag.run.train import open_run, run_episode
+    from viewimag.run.checkpoint import open_run
+    from viewimag.run.episode import run_episode
 
     cfg, state, env, agent, imaginer = open_run(run)
     try:

@@ -17,8 +17,8 @@ from viewimag.config import apply_overrides
 from viewimag.device import cpu_name, native_bf16, resolve_device, resolve_precision
 from viewimag.envs.tasks import ViewEnv
 from viewimag.run.grids import GRID_OVERRIDES, GRIDS
+from viewimag.run.presets import preset
 from viewimag.run.process import allocator
-from viewimag.run.train import preset
 
 
 def random_batch(batch: int, length: int, views: int, action_dim: int, size: int = 64) -> dict[str, torch.Tensor]:

@@ -16,8 +16,10 @@ from viewimag.benchmarks.agent import random_batch, time_updates, update_flops
 from viewimag.device import cpu_name, resolve_device, resolve_precision
 from viewimag.envs.tasks import EnvConfig, ViewEnv
 from viewimag.errors import UserError
+from viewimag.run.checkpoint import build_agent
+from viewimag.run.episode import run_episode
+from viewimag.run.presets import preset
 from viewimag.run.process import allocator
-from viewimag.run.train import build_agent, preset, run_episode
 from viewimag.synthesis.base import SynthesisConfig
 
 

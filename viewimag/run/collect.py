@@ -76,7 +76,7 @@ def depth_names(cfg: CollectConfig, view_names: list[str]) -> list[str]:
     return names
 
 
-def run_episode(env: ViewEnv, policy_name: str, seed: int, noise: float = 0.0,
+def record_episode(env: ViewEnv, policy_name: str, seed: int, noise: float = 0.0,
                 depth_views: list[int] = (), every: int = 1) -> ds.Episode:
     """One episode; ``depth_views``: indices of the viewpoints whose depth is recorded too. With
     ``every`` k > 1 only the observations of agent steps 0, k, 2k, ... are rendered and recorded
@@ -156,7 +156,8 @@ def _init_worker(env_cfg: EnvConfig, cfg: CollectConfig, staging: str, threads: 
 def _collect_one(k: int) -> tuple[int, int, float, bool, float]:
     start = time.perf_counter()
     cfg = _worker["cfg"]
-    episode = run_episode(_worker["env"], cfg.policy, episode_seed(cfg.seed, k), cfg.noise, _worker["depth"], cfg.every)
+    episode = record_episode(_worker["env"], cfg.policy, episode_seed(cfg.seed, k), cfg.noise, _worker["depth"],
+                             cfg.every)
     ds.write_episode_file(_worker["staging"] / f"{ds.episode_key(k)}.h5", k, episode, _worker["attrs"])
     return k, len(episode.actions), float(episode.rewards.sum()), bool(episode.success.any()), \
         time.perf_counter() - start

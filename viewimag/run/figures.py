@@ -3,6 +3,7 @@ filmstrip, captioned episode frames, and a NeRF run's held-out curve."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -93,3 +94,17 @@ def label_frames(frames: np.ndarray, labels: list[str], scale: int = 2) -> np.nd
         ImageDraw.Draw(canvas).text((3, img.height + 1), label, fill="black")
         out.append(np.asarray(canvas))
     return np.stack(out)
+
+
+def eval_baselines(run_dir: Path) -> dict[str, float]:
+    """{label: mean return} of the baseline policies evaluated on a run (``eval --policy P``)."""
+    out = {}
+    for path in sorted(run_dir.glob("eval-*.json")):
+        r = json.loads(path.read_text())
+        out[f"{r['policy']} policy, test episodes ({r['episodes']})"] = r["return_mean"]
+    return out
+
+
+def plot_run(run_dir: Path, metrics: list[dict], prefill_policy: str) -> Path:
+    """The run's returns.png, with the baselines evaluated on it."""
+    return return_curve(metrics, run_dir / "returns.png", str(run_dir), prefill_policy, eval_baselines(run_dir))

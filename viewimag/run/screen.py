@@ -17,7 +17,9 @@ import torch
 from viewimag.agent.dreamer import Dreamer
 from viewimag.errors import UserError
 from viewimag.run.collect import episode_seed
-from viewimag.run.train import Run, TrainConfig, run_episode
+from viewimag.run.episode import run_episode
+from viewimag.run.presets import TrainConfig
+from viewimag.run.train import Run
 
 SCREEN = "screen.json"
 

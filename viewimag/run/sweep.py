@@ -20,8 +20,9 @@ import yaml
 
 from viewimag.config import apply_overrides
 from viewimag.errors import UserError
+from viewimag.run.checkpoint import DONE, check_imagination
 from viewimag.run.grids import GRID_OVERRIDES, GRIDS, built_in_panels
-from viewimag.run.train import DONE, check_imagination, preset
+from viewimag.run.presets import preset
 
 
 @dataclass

@@ -1,0 +1,47 @@
+"""Evaluating a run's agent (or a baseline policy on its environment) over test episodes."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from viewimag.envs.policies import POLICIES
+from viewimag.errors import UserError
+from viewimag.run.checkpoint import open_run
+from viewimag.run.collect import episode_seed
+from viewimag.run.episode import episode_frames, run_episode, save_episodes, summary
+
+
+def evaluate(run_dir: str | Path, episodes: int, log=print, policy: str = "agent",
+             video: str | Path | None = None, snapshot: int | None = None) -> dict:
+    """Test return and success over ``episodes`` episodes of a run's checkpoint (deterministic
+    actor) or, as its baseline on the same environment and episode seeds, of a data ``policy``
+    (random, expert, mixed). ``video``: a GIF of the episodes there, one after the other, and beside it
+    a PNG of eight frames of each (a row per episode, the first four). ``snapshot``: the agent the run kept at
+    that env step (``snapshots``) instead of its last."""
+    if policy != "agent" and policy not in POLICIES:
+        raise UserError(f"unknown policy '{policy}'; valid: agent, {', '.join(POLICIES)}")
+    cfg, state, env, agent, imaginer = open_run(run_dir, snapshot)
+    try:
+        rng = np.random.default_rng(cfg.seed)
+        mode, prefill = ("greedy", ("random", 0.0)) if policy == "agent" else ("prefill", (policy, cfg.prefill_noise))
+        returns, successes, frames = [], [], []
+        for k in range(episodes):
+            episode = run_episode(env, agent, episode_seed(cfg.seed, k, "eval"), mode, rng, imaginer, prefill=prefill,
+                                  executed=cfg.executed_actions)
+            ret, success = summary(episode)
+            returns.append(ret)
+            successes.append(success)
+            log(f"[eval] episode {k + 1}/{episodes}: return {ret:.1f}, success {success}")
+            if video:
+                frames.append(episode_frames(episode, imaginer))
+    finally:
+        env.close()
+    if video:
+        save_episodes(frames, returns, successes, Path(video),
+                      f"{run_dir}: {policy} at env step {state['counters']['env_steps']:,}")
+    return {"run": str(run_dir), "policy": policy, "prefill_policy": cfg.prefill_policy,
+            "env_steps": state["counters"]["env_steps"], "episodes": episodes,
+            "return_mean": float(np.mean(returns)), "return_std": float(np.std(returns)),
+            "success_rate": float(np.mean(successes)), "returns": returns}

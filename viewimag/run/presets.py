@@ -1,0 +1,186 @@
+"""Training configurations: ``TrainConfig`` (the environment, the agent and the loop's budget) and the named
+presets, the paper's (DreamerV1 as published) and the CPU-scale ones (``-cpu``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from viewimag.agent.dreamer import AgentConfig
+from viewimag.config import apply_overrides
+from viewimag.envs.policies import POLICIES, expert_class
+from viewimag.envs.tasks import EnvConfig, resolve_views
+from viewimag.errors import UserError
+from viewimag.run.grids import CPU_GRID_BUDGET
+from viewimag.synthesis.base import SynthesisConfig
+
+REPLAY_ACTIONS = ("raw", "executed")
+
+
+@dataclass
+class TrainConfig:
+    env: EnvConfig = field(default_factory=EnvConfig)
+    agent: AgentConfig = field(default_factory=AgentConfig)
+    steps: int = 1_000_000  # environment steps of the run
+    prefill: int = 5000  # environment steps of prefill episodes before training starts
+    prefill_policy: str = "random"  # random (DreamerV1), expert or mixed (scripted, see envs/policies.py)
+    prefill_noise: float = 0.1  # action noise of the expert and mixed prefill policies
+    train_every: int = 1000
+    train_steps: int = 100
+    # world-model-only updates on the prefill data before the first actor-critic update: behaviour
+    # learned in a young model's imagination follows its errors (0: DreamerV1)
+    model_warmup: int = 0
+    batch_size: int = 50
+    batch_length: int = 50
+    test_every: int = 10_000
+    test_episodes: int = 3
+    seed: int = 0
+    # Options beyond DreamerV1 against a policy lost once the agent's own data replaces the prefill (docs/agent.md):
+    # a share of every batch's sequences drawn from the prefill's episodes (0: uniform over the replay) ...
+    prefill_share: float = 0.0
+    # ... and the action the replay stores and the next step's prior takes: raw (the actor's, DreamerV1) or
+    # executed (its hand step as env.hand_box shortened it: what moved the hand)
+    replay_action: str = "raw"
+    synthesis: SynthesisConfig = field(default_factory=SynthesisConfig)  # view-imagination's synthesizer
+    # keep the agent's weights at every test (snapshots/agent-STEP.pt, all of them: world model and actor-critic)
+    # so that a later analysis can evaluate and compare the agent of any test point (eval --snapshot STEP)
+    snapshots: bool = False
+
+    def validate(self) -> None:
+        self.env.validate()
+        self.agent.validate()
+        if self.prefill > self.steps:
+            raise UserError(f"prefill={self.prefill} > steps={self.steps}: the run would end before training")
+        for key in ("steps", "train_every", "train_steps", "batch_size", "batch_length", "test_every",
+                    "test_episodes"):
+            if getattr(self, key) <= 0:
+                raise UserError(f"{key}={getattr(self, key)}: must be positive")
+        for key in ("prefill", "model_warmup"):
+            if getattr(self, key) < 0:
+                raise UserError(f"{key}={getattr(self, key)}: must be >= 0")
+        if not 0 <= self.prefill_share < 1:
+            raise UserError(f"prefill_share={self.prefill_share}: a share of the batch, in [0, 1)")
+        if self.prefill_share and not self.prefill:
+            raise UserError(f"prefill_share={self.prefill_share} needs a prefill (prefill=0)")
+        if self.replay_action not in REPLAY_ACTIONS:
+            raise UserError(f"replay_action={self.replay_action}: valid: {', '.join(REPLAY_ACTIONS)}")
+        if self.prefill_policy not in POLICIES:
+            raise UserError(f"prefill_policy={self.prefill_policy}: valid: {', '.join(POLICIES)}")
+        if self.prefill_policy != "random":
+            expert_class(self.env.task)
+        if self.batch_length > self.env.horizon // self.env.action_repeat + 1:
+            raise UserError(f"batch_length={self.batch_length} is longer than an episode "
+                            f"({self.env.horizon // self.env.action_repeat + 1} steps)")
+        if self.imagines and self.agent.proprio:
+            raise UserError("agent.proprio=true with view-imagination is not supported: the viewpoint policy and "
+                            "value learning embed views alone")
+        if self.imagines:
+            if len(resolve_views(self.env.views, self.env.task)) != 1:
+                raise UserError(f"env.views={self.env.views}: view-imagination takes one real view (e.g. front)")
+            resolve_views(self.agent.viewpoint.candidates, self.env.task)
+            if self.synthesis.name == "nerf" and not self.synthesis.checkpoint:
+                raise UserError("view-imagination with the NeRF needs synthesis.checkpoint=PATH (a nerf.pt trained "
+                                f"on {self.env.task} with the candidate viewpoints), or synthesis.name=oracle")
+
+    @property
+    def executed_actions(self) -> bool:
+        return self.replay_action == "executed"
+
+    @property
+    def imagines(self) -> bool:
+        return self.agent.viewpoint.mode != "none"
+
+
+BASELINE_VIEWS = {"single-front": "front", "single-side": "side", "single-bird": "bird",
+                  "multi-front-side": "front,side"}
+# What the CPU presets change from the paper's DreamerV1 (everything else is the published value).
+# Smaller networks and batches, and what DreamerV1 needs to learn within a CPU budget (README,
+# "Learning at CPU scale"): measured there, DreamerV1 as published collapses onto one saturated
+# action within a few hundred updates; these together let it learn Lift from the front view.
+CPU_CHANGES = {
+    "batch_size": 16, "batch_length": 32,  # 50 x 50 -> 16 x 32 sequences per update
+    "agent.model.cnn_depth": 16,  # encoder/decoder channels 32 -> 16
+    "agent.behavior.units": 200, "agent.model.reward_units": 200,  # MLP widths 400 -> 200
+    "agent.behavior.layers": 4,  # the critic's hidden layers 3 -> 4, as the actor's (what fig1-lift-cpu learned with)
+    "agent.precision": "auto",  # bf16 on CPUs with bf16 units (docs/benchmarks.md), else fp32
+    "agent.compile": True,  # the world model's loss under torch.compile: the same maths, faster (docs/benchmarks.md)
+    # a cheaper update, another maths: imagine from and reconstruct every fourth replayed step (docs/agent.md)
+    "agent.behavior.start_stride": 4, "agent.model.decode_stride": 4,
+    "steps": 200_000,
+    "test_every": 5000,  # a denser curve
+    "env.hand_box": True,  # the hand stays around the table, where the data is
+    "prefill": 10_000, "prefill_policy": "mixed",  # scripted-expert episodes with noise and random actions
+    "model_warmup": 1000,  # world-model-only updates before behaviour learning
+    "agent.model.free_nats": 1.0, "agent.model.kl_balance": 0.8,  # DreamerV2's KL: the prior learns
+    "agent.behavior.return_norm": True, "agent.behavior.actor_entropy": 3e-4,  # DreamerV3's actor objective
+    # DreamerV3's behaviour learning against collapse (docs/agent.md): a bounded-std Normal on a tanh
+    # mean, symlog two-hot reward and critic heads zero at initialisation, an EMA critic as target and
+    # regulariser, LayerNorm and SiLU in actor and critic
+    "agent.behavior.actor_dist": "bounded_normal", "agent.behavior.min_std": 0.1, "agent.behavior.max_std": 1.0,
+    "agent.behavior.critic": "twohot", "agent.model.reward_head": "twohot",
+    "agent.behavior.target_ema": 0.02, "agent.behavior.value_reg": 1.0,
+    "agent.behavior.norm": True, "agent.behavior.act": "silu",
+    "agent.behavior.value_lr": 3e-4,  # the two-hot critic trails its λ-returns at DreamerV1's 8e-5 (docs/agent.md)
+}
+# Lift's CPU presets also control the hand's position only (4 actions, no rotation; the Lift expert
+# works so) in episodes of 200 control steps. Door keeps OSC_POSE: turning the lever needs rotation.
+LIFT_CPU_CHANGES = {"env.controller": "OSC_POSITION", "env.horizon": 200}
+
+
+# View-imagination: the real front view plus one imagined view; what the name says of the viewpoint.
+VI_VARIANTS = {f"vi-{mode}-{n}": (mode, str(n)) for mode in ("learn", "random") for n in (22, 3)}
+# vi-learn-22 imagining with the oracle (the simulator renders the chosen viewpoint: a real second camera),
+# the upper bound beside the NeRF arm.
+ORACLE_VARIANTS = {"vi-learn-22-oracle": "vi-learn-22"}
+CPU_VI_CHANGES = {"agent.viewpoint.value_states": 16}  # states per value-learning step 32 -> 16
+
+
+# The CPU-scale protocol on LiftOccluded: Lift's CPU presets (their mixed prefill is the
+# same for every run of a comparison) at that budget. N = 22: the smallest set in which some candidate
+# sees the cube in >= 95% of states. Its fixed multi-view baseline is the front view plus v22_06, the
+# candidate that sees the cube in the most states (results/cpu-occluded/visibility.md).
+OCCLUDED_VIEWS = {"single-front": "front", "multi-front-best": "front,v22_06"}
+OCCLUDED_VI = ("vi-random-22", "vi-learn-22")
+
+
+def _preset(task: str, name: str, cpu: bool) -> TrainConfig:
+    if name in ORACLE_VARIANTS:
+        cfg = _preset(task, ORACLE_VARIANTS[name], cpu)
+        cfg.synthesis.name = "oracle"
+        return cfg
+    if name in VI_VARIANTS:
+        cfg = TrainConfig(env=EnvConfig(task=task, views="front"))
+        cfg.agent.viewpoint.mode, cfg.agent.viewpoint.candidates = VI_VARIANTS[name]
+    else:
+        cfg = TrainConfig(env=EnvConfig(task=task, views=(BASELINE_VIEWS | OCCLUDED_VIEWS)[name]))
+    if cpu:
+        changes = CPU_CHANGES | (CPU_VI_CHANGES if name in VI_VARIANTS else {})
+        changes |= LIFT_CPU_CHANGES if task.startswith("Lift") else {}
+        changes |= CPU_GRID_BUDGET if task == "LiftOccluded" else {}
+        apply_overrides(cfg, [f"{k}={v}" for k, v in changes.items()])
+    return cfg
+
+
+PRESETS = {f"{task.lower()}-{name}{'-cpu' if cpu else ''}": (task, name, cpu)
+           for task in ("Lift", "Door") for name in (*BASELINE_VIEWS, *VI_VARIANTS, *ORACLE_VARIANTS)
+           for cpu in (False, True)}
+PRESETS |= {f"liftoccluded-{name}-cpu": ("LiftOccluded", name, True) for name in (*OCCLUDED_VIEWS, *OCCLUDED_VI)}
+
+
+def describe(name: str) -> str:
+    """One line on what a preset runs."""
+    task, variant, cpu = PRESETS[name]
+    if variant in VI_VARIANTS | ORACLE_VARIANTS:
+        mode, n = VI_VARIANTS[ORACLE_VARIANTS.get(variant, variant)]
+        seen = f"the front view + one imagined view, {'learned' if mode == 'learn' else 'uniform'} viewpoint of {n}"
+        seen += ", rendered by the simulator (oracle: an upper bound)" if variant in ORACLE_VARIANTS else ""
+    else:
+        seen = f"real views {(BASELINE_VIEWS | OCCLUDED_VIEWS)[variant]}"
+    size = "CPU size, DreamerV3 behaviour learning (README: what -cpu changes)" if cpu else "DreamerV1 as published"
+    return f"{task}, {seen}; {size}"
+
+
+def preset(name: str) -> TrainConfig:
+    if name not in PRESETS:
+        raise UserError(f"unknown preset '{name}'; valid: {', '.join(PRESETS)} (viewimag presets describes each)")
+    return _preset(*PRESETS[name])
+
