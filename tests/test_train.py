@@ -575,3 +575,19 @@ def test_a_run_written_before_train_py_s_split_resumes_as_it_would_have_gone_on(
         assert resumed == straight
     for a, b in zip(resumed, straight, strict=True):
         assert a == pytest.approx(b, rel=1e-4, abs=1e-6)
+
+
+def test_view_imagination_s_candidates_are_resolved_once_and_kept(monkeypatch):
+    import viewimag.run.presets as presets_module
+
+    calls = []
+    resolve = presets_module.resolve_views
+    monkeypatch.setattr(presets_module, "resolve_views", lambda *a: calls.append(a) or resolve(*a))
+    cfg = preset("lift-vi-learn-22-oracle-cpu")
+    cfg.validate()
+    first = cfg.candidates()
+    assert cfg.candidates() is first and len(first) == 22
+    assert [c for c in calls if c[0] == "22"] == [("22", "Lift")]  # validate's, kept since
+    cfg.agent.viewpoint.candidates = "3"
+    assert len(cfg.candidates()) == 3  # a changed set is resolved anew
+    assert preset("lift-single-front-cpu").candidates() == []

@@ -16,7 +16,7 @@ import yaml
 
 from viewimag.agent.dreamer import Dreamer
 from viewimag.config import check_unchanged, from_dict
-from viewimag.envs.tasks import ViewEnv, resolve_views
+from viewimag.envs.tasks import ViewEnv
 from viewimag.errors import UserError
 from viewimag.run.collect import episode_seed
 from viewimag.run.episode import run_episode
@@ -125,7 +125,7 @@ def load_run(run: str | Path, snapshot: int | None = None) -> tuple[TrainConfig,
 def build_agent(cfg: TrainConfig, env: ViewEnv) -> tuple[Dreamer, Imaginer | None]:
     """The agent for a config, and its imaginer for view-imagination runs."""
     views = len(env.viewpoints) + (1 if cfg.imagines else 0)
-    candidates = resolve_views(cfg.agent.viewpoint.candidates, cfg.env.task) if cfg.imagines else []
+    candidates = cfg.candidates()
     agent = Dreamer(views, env.action_dim, cfg.agent, len(candidates), env.proprio_dim)
     return agent, Imaginer(env, agent, candidates, cfg.synthesis) if cfg.imagines else None
 
@@ -134,7 +134,7 @@ def check_imagination(cfg: TrainConfig) -> None:
     """A UserError, before anything runs, where the config's synthesizer cannot imagine its candidates
     (a NeRF of another task or not trained on them); the run's Imaginer checks the same."""
     if cfg.imagines:
-        candidates = resolve_views(cfg.agent.viewpoint.candidates, cfg.env.task)
+        candidates = cfg.candidates()
         make_synthesizer(cfg.synthesis).check(cfg.env.task, candidates)
 
 

@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 
 from viewimag.agent.dreamer import AgentConfig
 from viewimag.config import apply_overrides
+from viewimag.envs.cameras import Viewpoint
 from viewimag.envs.policies import POLICIES, expert_class
 from viewimag.envs.tasks import EnvConfig, resolve_views
 from viewimag.errors import UserError
@@ -76,7 +77,7 @@ class TrainConfig:
         if self.imagines:
             if len(resolve_views(self.env.views, self.env.task)) != 1:
                 raise UserError(f"env.views={self.env.views}: view-imagination takes one real view (e.g. front)")
-            resolve_views(self.agent.viewpoint.candidates, self.env.task)
+            self.candidates()
             if self.synthesis.name == "nerf" and not self.synthesis.checkpoint:
                 raise UserError("view-imagination with the NeRF needs synthesis.checkpoint=PATH (a nerf.pt trained "
                                 f"on {self.env.task} with the candidate viewpoints), or synthesis.name=oracle")
@@ -88,6 +89,14 @@ class TrainConfig:
     @property
     def imagines(self) -> bool:
         return self.agent.viewpoint.mode != "none"
+
+    def candidates(self) -> list[Viewpoint]:
+        """View-imagination's candidate viewpoints ([] for the baselines), resolved once and kept while the task
+        and the candidate set stay the same."""
+        key = (self.imagines, self.agent.viewpoint.candidates, self.env.task)
+        if getattr(self, "_candidates", (None,))[0] != key:
+            self._candidates = (key, resolve_views(key[1], key[2]) if self.imagines else [])
+        return self._candidates[1]
 
 
 BASELINE_VIEWS = {"single-front": "front", "single-side": "side", "single-bird": "bird",
