@@ -33,13 +33,11 @@ $(DEMO)/lift_eval.h5: | setup
 $(DEMO)/nerf/nerf.pt: $(DEMO)/lift.h5 $(DEMO)/lift_eval.h5
 	$(VENV)/viewimag train-nerf --data $< --eval-data $(DEMO)/lift_eval.h5 --out $(DEMO)/nerf --resume iterations=300
 
-# 2,000 env steps, 1,000 of them mixed prefill, 175 updates (100 of world-model warm-up): the pipeline
-# end to end, not an agent that learns (that takes the learn-cpu budget); eager, since compiling takes longer
-# than these updates.
+# The tiny budget (viewimag presets): 400 env steps of 40-step episodes, the pipeline end to end, not an agent
+# that learns (that takes the learn-cpu budget).
 $(DEMO)/vi/returns.png: $(DEMO)/nerf/nerf.pt
-	$(VENV)/viewimag train --preset lift-vi-learn-3-cpu --run $(DEMO)/vi synthesis.checkpoint=$< \
-		steps=2000 prefill=1000 model_warmup=100 env.horizon=100 train_every=500 train_steps=25 agent.compile=false \
-		test_every=1000 test_episodes=1
+	$(VENV)/viewimag train --preset lift-vi-learn-3-cpu --budget tiny --run $(DEMO)/vi synthesis.checkpoint=$< \
+		steps=400
 
 # The CPU-scale protocol on LiftOccluded, at the learn-cpu budget (30,000 steps a run; what a run costs:
 # docs/experiments.md, "What a run costs"), every step resuming or skipped when done): the visibility table,

@@ -2,5 +2,6 @@
 # 100 updates, no regulariser) instead of DreamerV3's EMA target and regulariser; one seed.
 name: ablate-lift-hard-target
 presets: [lift-single-front-cpu]
-overrides: [steps=30000, test_episodes=8, agent.behavior.value_lr=0.0003, agent.behavior.target_ema=0,
+budget: learn-cpu
+overrides: [agent.behavior.value_lr=0.0003, agent.behavior.target_ema=0,
             agent.behavior.value_reg=0, agent.behavior.target_every=100]

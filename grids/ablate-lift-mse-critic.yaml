@@ -2,5 +2,6 @@
 # reward head instead of DreamerV3's symlog two-hot ones; one seed.
 name: ablate-lift-mse-critic
 presets: [lift-single-front-cpu]
-overrides: [steps=30000, test_episodes=8, agent.behavior.value_lr=0.0003, agent.behavior.critic=mse,
+budget: learn-cpu
+overrides: [agent.behavior.value_lr=0.0003, agent.behavior.critic=mse,
             agent.model.reward_head=mse]

@@ -2,5 +2,6 @@
 # LayerNorm) instead of LayerNorm + SiLU; one seed.
 name: ablate-lift-no-norm
 presets: [lift-single-front-cpu]
-overrides: [steps=30000, test_episodes=8, agent.behavior.value_lr=0.0003, agent.behavior.norm=false,
+budget: learn-cpu
+overrides: [agent.behavior.value_lr=0.0003, agent.behavior.norm=false,
             agent.behavior.act=elu]

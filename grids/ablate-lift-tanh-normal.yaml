@@ -2,5 +2,6 @@
 # Gaussian, init std 5, mean scale 5, min std 1e-4) instead of the bounded-std Normal; one seed.
 name: ablate-lift-tanh-normal
 presets: [lift-single-front-cpu]
-overrides: [steps=30000, test_episodes=8, agent.behavior.value_lr=0.0003, agent.behavior.actor_dist=tanh_normal,
+budget: learn-cpu
+overrides: [agent.behavior.value_lr=0.0003, agent.behavior.actor_dist=tanh_normal,
             agent.behavior.min_std=0.0001]

@@ -5,4 +5,5 @@
 # this arm's has a 95% Fieller interval that holds 1 and a point estimate of at least 0.8.
 name: cheap-update-lift-stride1
 presets: [lift-single-front-cpu]
-overrides: [steps=30000, test_episodes=8, agent.behavior.start_stride=1, agent.model.decode_stride=1]
+budget: learn-cpu
+overrides: [agent.behavior.start_stride=1, agent.model.decode_stride=1]

@@ -4,4 +4,5 @@
 # warm-up (2026-12-24) for grid cheap-update-lift-stride4 (docs/agent.md, "Cheaper updates").
 name: cheap-update-lift-stride2
 presets: [lift-single-front-cpu]
-overrides: [steps=30000, test_episodes=8, agent.behavior.start_stride=2, agent.model.decode_stride=2]
+budget: learn-cpu
+overrides: [agent.behavior.start_stride=2, agent.model.decode_stride=2]

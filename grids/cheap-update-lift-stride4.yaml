@@ -4,4 +4,5 @@
 # (docs/agent.md, "Cheaper updates").
 name: cheap-update-lift-stride4
 presets: [lift-single-front-cpu]
-overrides: [steps=30000, test_episodes=8, agent.behavior.start_stride=4, agent.model.decode_stride=4]
+budget: learn-cpu
+overrides: [agent.behavior.start_stride=4, agent.model.decode_stride=4]

@@ -2,4 +2,5 @@
 # box (env.hand_box_penalty: -0.02 x the shortened step; the task reward is kept as task_reward); one seed.
 name: door-hand-box-penalty
 presets: [door-single-front-cpu]
-overrides: [steps=30000, test_episodes=8, agent.behavior.value_lr=0.0003, env.hand_box_penalty=0.02]
+budget: learn-cpu
+overrides: [agent.behavior.value_lr=0.0003, env.hand_box_penalty=0.02]

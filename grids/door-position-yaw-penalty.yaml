@@ -2,5 +2,6 @@
 # pointing at the door) and env.hand_box_penalty=0.02; one seed.
 name: door-position-yaw-penalty
 presets: [door-single-front-cpu]
-overrides: [steps=30000, test_episodes=8, agent.behavior.value_lr=0.0003, env.actions=position_yaw,
+budget: learn-cpu
+overrides: [agent.behavior.value_lr=0.0003, env.actions=position_yaw,
             env.hand_box_penalty=0.02]

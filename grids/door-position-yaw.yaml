@@ -2,4 +2,5 @@
 # gripper (5 actions), the environment holds the hand pointing at the door; one seed.
 name: door-position-yaw
 presets: [door-single-front-cpu]
-overrides: [steps=30000, test_episodes=8, agent.behavior.value_lr=0.0003, env.actions=position_yaw]
+budget: learn-cpu
+overrides: [agent.behavior.value_lr=0.0003, env.actions=position_yaw]

@@ -9,7 +9,8 @@
 name: fig1-lift-cpu
 presets: [lift-single-front-cpu, lift-multi-front-side-cpu, lift-vi-learn-22-oracle-cpu, lift-vi-random-22-cpu,
           lift-vi-learn-22-cpu, lift-single-side-cpu, lift-single-bird-cpu, lift-vi-learn-3-cpu]
-overrides: [steps=30000, test_episodes=8, synthesis.checkpoint=models/nerf-lift/nerf.pt]
+budget: learn-cpu
+overrides: [synthesis.checkpoint=models/nerf-lift/nerf.pt]
 preset_overrides:
   lift-vi-learn-3-cpu: ["agent.viewpoint.candidates=v22_00,v22_14,v22_15"]
 panels:

@@ -2,4 +2,5 @@
 # lambda-returns by 30% after 1,500 updates at 8e-5 (scripts/critic_lr_probe.py, docs/agent.md).
 name: learn-cpu-value-lr
 presets: [lift-single-front-cpu, door-single-front-cpu]
-overrides: [steps=30000, test_episodes=8, agent.behavior.value_lr=0.0003]
+budget: learn-cpu
+overrides: [agent.behavior.value_lr=0.0003]

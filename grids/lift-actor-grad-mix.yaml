@@ -2,4 +2,5 @@
 # advantage) and the rest from dynamics backpropagation (DreamerV1: all backpropagation); one seed.
 name: lift-actor-grad-mix
 presets: [lift-single-front-cpu]
-overrides: [steps=30000, test_episodes=8, agent.behavior.value_lr=0.0003, agent.behavior.actor_grad_mix=0.1]
+budget: learn-cpu
+overrides: [agent.behavior.value_lr=0.0003, agent.behavior.actor_grad_mix=0.1]

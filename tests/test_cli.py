@@ -1,14 +1,9 @@
 """The command line: bad input gets one line, exit code 2, and nothing written."""
 
-import subprocess
-import sys
 
 import pytest
 
-
-def viewimag(*args, timeout=300):
-    return subprocess.run([sys.executable, "-m", "viewimag.cli", *args], capture_output=True, text=True,
-                          timeout=timeout)
+from tests.helpers import viewimag
 
 
 @pytest.mark.parametrize("args,says", [
@@ -73,12 +68,13 @@ def test_help_lists_subcommands():
 
 
 def test_presets_lists_every_preset_with_a_line_each():
-    from viewimag.run import train, train_nerf
+    from viewimag.run import presets as train
 
     r = viewimag("presets")
     assert r.returncode == 0
     lines = {line.split()[0]: line for line in r.stdout.splitlines() if line.startswith("  ")}
-    assert set(lines) == set(train.PRESETS) | set(train_nerf.PRESETS)
+    assert set(lines) == set(train.PRESETS) | set(train.NERF_PRESETS) | set(train.BUDGETS)
+    assert "steps=30000, test_episodes=8" in lines["learn-cpu"]
     assert "Lift, the front view + one imagined view, learned viewpoint of 22" in lines["lift-vi-learn-22-cpu"]
     assert "DreamerV1 as published" in lines["door-multi-front-side"]
     assert "rendered by the simulator (oracle" in lines["lift-vi-learn-22-oracle-cpu"]

@@ -5,7 +5,7 @@ import json
 
 import pytest
 
-from tests.test_cli import viewimag
+from tests.helpers import viewimag
 from viewimag.analysis.memory import processes, report
 from viewimag.errors import UserError
 

@@ -13,8 +13,7 @@ import numpy as np
 import pytest
 import yaml
 
-from tests.test_cli import viewimag
-from tests.test_train import TINY
+from tests.helpers import TINY, viewimag
 from viewimag.analysis.visibility import Visibility, choice_summary, episode_visibility, summarise
 from viewimag.envs.cameras import free_c2w
 from viewimag.envs.occluded import DoorOcclusionConfig, OcclusionConfig

@@ -10,14 +10,13 @@ import subprocess
 import imageio.v2 as imageio
 import numpy as np
 
-from tests.test_cli import viewimag
-from tests.test_results import _plant
+from tests.helpers import plant, viewimag
 
 
 def test_report_renders_every_figure_in_headless_chromium(tmp_path):
     chromium = shutil.which("chromium") or shutil.which("chromium-browser")
     assert chromium, "Debian's chromium is missing: scripts/setup.sh installs it"
-    _plant(tmp_path / "m", "fig1-middle-cpu", {"door-single-front-cpu": [[1, 2], [2, 3]],
+    plant(tmp_path / "m", "fig1-middle-cpu", {"door-single-front-cpu": [[1, 2], [2, 3]],
                                                 "door-vi-learn-3-cpu": [[2, 4], [3, 5]]})
     vi = tmp_path / "m" / "door-vi-learn-3-cpu" / "seed0"
     with open(vi / "metrics.jsonl", "a") as f:

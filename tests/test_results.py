@@ -8,7 +8,7 @@ import pytest
 import yaml
 from scipy import stats
 
-from tests.test_cli import viewimag
+from tests.helpers import plant, viewimag
 from viewimag.analysis.claims import (
     against_paper,
     bootstrap_ratio,
@@ -22,22 +22,8 @@ from viewimag.analysis.results import draw, load_sweep, mean_band, table, write_
 from viewimag.analysis.results import panels as panels_of
 
 
-def _plant(out, grid, curves):
-    """curves: {preset: [returns per seed]} at test steps 1000, 2000, ..."""
-    out.mkdir(parents=True)
-    (out / "sweep.json").write_text(json.dumps({"grid": grid, "presets": list(curves)}))
-    for name, seeds in curves.items():
-        for s, returns in enumerate(seeds):
-            run = out / name / f"seed{s}"
-            run.mkdir(parents=True)
-            lines = [{"step": 1000 * (i + 1), "test/return": r, "test/success": float(r > 50)}
-                     for i, r in enumerate(returns)]
-            lines.insert(1, {"step": 1500, "train/return": -99.0})  # ignored: not a test
-            (run / "metrics.jsonl").write_text("".join(json.dumps(m) + "\n" for m in lines))
-
-
 def test_band_is_the_t_interval_over_seeds(tmp_path):
-    _plant(tmp_path / "s", "fig1-middle-cpu", {"door-single-front-cpu": [[1, 2, 3], [3, 4, 7], [2, 3, 5]]})
+    plant(tmp_path / "s", "fig1-middle-cpu", {"door-single-front-cpu": [[1, 2, 3], [3, 4, 7], [2, 3, 5]]})
     runs = load_sweep(tmp_path / "s")["curves"]["door-single-front-cpu"]
     steps, mean, half = mean_band(runs)
     assert steps.tolist() == [1000, 2000, 3000] and mean.tolist() == [2, 3, 5]
@@ -52,7 +38,7 @@ def _synthesis(out, preset, name):
 
 
 def test_table_reports_final_with_its_t_interval_best_and_success(tmp_path):
-    _plant(tmp_path / "m", "fig1-middle-cpu", {"door-single-front-cpu": [[10, 20], [10, 20]],
+    plant(tmp_path / "m", "fig1-middle-cpu", {"door-single-front-cpu": [[10, 20], [10, 20]],
                                                 "door-vi-learn-22-cpu": [[30, 60], [40, 64], [20, 50]]})
     learn = table([load_sweep(tmp_path / "m")])["runs"]["door-vi-learn-22-cpu"]
     assert learn["final_return"] == pytest.approx(58) and learn["best_return"] == pytest.approx(58)
@@ -131,15 +117,15 @@ def test_verdicts_at_three_seeds_keep_their_error_rate_where_the_bootstrap_does_
 
 
 def test_claims_score_every_claim_whose_arms_ran_and_keep_the_oracle_apart(tmp_path):
-    _plant(tmp_path / "r", "fig1-lift-cpu", {"lift-single-front-cpu": [[0, 10], [0, 12], [0, 14]],
+    plant(tmp_path / "r", "fig1-lift-cpu", {"lift-single-front-cpu": [[0, 10], [0, 12], [0, 14]],
                                              "lift-multi-front-side-cpu": [[0, 22], [0, 26], [0, 24]]})
-    _plant(tmp_path / "n", "fig1-lift-nerf-cpu", {"lift-vi-learn-22-cpu": [[20, 60], [20, 60], [20, 60]],
+    plant(tmp_path / "n", "fig1-lift-nerf-cpu", {"lift-vi-learn-22-cpu": [[20, 60], [20, 60], [20, 60]],
                                                   "lift-vi-random-22-cpu": [[0, 1], [0, 2], [0, 3]]})
-    _plant(tmp_path / "o", "fig1-lift-oracle-cpu", {"lift-vi-learn-22-oracle-cpu": [[0, 80]] * 3})
+    plant(tmp_path / "o", "fig1-lift-oracle-cpu", {"lift-vi-learn-22-oracle-cpu": [[0, 80]] * 3})
     _synthesis(tmp_path / "n", "lift-vi-learn-22-cpu", "nerf")
     _synthesis(tmp_path / "n", "lift-vi-random-22-cpu", "nerf")
     _synthesis(tmp_path / "o", "lift-vi-learn-22-oracle-cpu", "oracle")
-    _plant(tmp_path / "x", "fig1-lift-x", {"lift-vi-learn-22-cpu": [[0, 5]]})  # the same preset in a 2nd sweep
+    plant(tmp_path / "x", "fig1-lift-x", {"lift-vi-learn-22-cpu": [[0, 5]]})  # the same preset in a 2nd sweep
     rows = {r["claim"]: r for r in claims([load_sweep(tmp_path / d) for d in "rnox"])}
     assert "22 candidates beat 3" not in rows  # no vi-learn-3 arm
     single = rows["vi-learn-22 beats single-view"]
@@ -168,7 +154,7 @@ def test_claims_score_every_claim_whose_arms_ran_and_keep_the_oracle_apart(tmp_p
 
 def test_claims_compare_the_seeds_that_reached_the_furthest_common_step(tmp_path):
     # vi-learn's seed 1 is still running (2 test points): the claim compares at 3,000 steps without it
-    _plant(tmp_path / "h", "fig1-lift-h", {"lift-single-front-cpu": [[0, 10, 20], [0, 12, 22]],
+    plant(tmp_path / "h", "fig1-lift-h", {"lift-single-front-cpu": [[0, 10, 20], [0, 12, 22]],
                                            "lift-vi-learn-22-cpu": [[0, 40, 50], [0, 30]]})
     row = next(r for r in claims([load_sweep(tmp_path / "h")]) if r["worse"] == "lift-single-front-cpu")
     assert row["env_steps"] == 3000 and row["seeds"] == [1, 2] and row["final"]["ratio"] == pytest.approx(50 / 21)
@@ -187,22 +173,22 @@ def test_claims_compare_the_seeds_that_reached_the_furthest_common_step(tmp_path
 
 
 def test_claims_prefer_one_sweeps_pair_and_take_the_occluded_fixed_multi_view(tmp_path):
-    _plant(tmp_path / "a", "cpu-a", {"lift-single-front-cpu": [[0, 10]], "lift-vi-learn-22-cpu": [[0, 20]]})
-    _plant(tmp_path / "b", "cpu-b", {"lift-single-front-cpu": [[0, 40]], "lift-vi-learn-22-cpu": [[0, 30]]})
+    plant(tmp_path / "a", "cpu-a", {"lift-single-front-cpu": [[0, 10]], "lift-vi-learn-22-cpu": [[0, 20]]})
+    plant(tmp_path / "b", "cpu-b", {"lift-single-front-cpu": [[0, 40]], "lift-vi-learn-22-cpu": [[0, 30]]})
     rows = [r for r in claims([load_sweep(tmp_path / d) for d in "ab"]) if r["worse"].startswith("lift-single")]
     assert [r["final"]["ratio"] for r in rows] == [pytest.approx(2.0)]  # a's pair, never a's vi-learn over b's single
-    _plant(tmp_path / "o", "cpu-occluded", {"liftoccluded-multi-front-best-cpu": [[0, 10]],
+    plant(tmp_path / "o", "cpu-occluded", {"liftoccluded-multi-front-best-cpu": [[0, 10]],
                                             "liftoccluded-vi-learn-22-cpu": [[0, 30]]})
     row = next(r for r in claims([load_sweep(tmp_path / "o")]) if r["claim"] == "vi-learn-22 beats fixed multi-view")
     assert row["task"] == "liftoccluded" and row["final"]["ratio"] == pytest.approx(3.0)
     # two sweeps of one grid keep apart: labelled with their directories
-    _plant(tmp_path / "c", "cpu-a", {"lift-single-front-cpu": [[0, 50]]})
+    plant(tmp_path / "c", "cpu-a", {"lift-single-front-cpu": [[0, 50]]})
     labels = set(table([load_sweep(tmp_path / d) for d in "ac"])["runs"])
     assert labels == {f"lift-single-front-cpu [{tmp_path / d}]" for d in "ac"} | {"lift-vi-learn-22-cpu"}
 
 
 def test_viewpoint_choices_pool_the_steps_of_all_seeds(tmp_path):
-    _plant(tmp_path / "o", "cpu-occluded", {"liftoccluded-vi-learn-22-cpu": [[5, 40], [5, 20]],
+    plant(tmp_path / "o", "cpu-occluded", {"liftoccluded-vi-learn-22-cpu": [[5, 40], [5, 20]],
                                             "liftoccluded-single-front-cpu": [[5, 10]]})
     run = tmp_path / "o" / "liftoccluded-vi-learn-22-cpu"
     for seed, (steps, sees) in enumerate([(100, 0.9), (300, 0.5)]):
@@ -217,7 +203,7 @@ def test_viewpoint_choices_pool_the_steps_of_all_seeds(tmp_path):
 
 
 def test_plot_command_writes_png_pdf_and_tables(tmp_path):
-    _plant(tmp_path / "m", "fig1-middle-cpu", {"door-single-front-cpu": [[1, 2], [2, 3]],
+    plant(tmp_path / "m", "fig1-middle-cpu", {"door-single-front-cpu": [[1, 2], [2, 3]],
                                                 "door-vi-learn-3-cpu": [[2, 4], [3, 5]]})
     r = viewimag("plot", "--runs", str(tmp_path / "m"))
     assert r.returncode == 0, r.stderr
@@ -229,20 +215,20 @@ def test_plot_command_writes_png_pdf_and_tables(tmp_path):
 
 
 def test_a_combined_sweep_draws_one_panel_per_paper_panel(tmp_path):
-    _plant(tmp_path / "d", "fig1-door-cpu", {"door-single-front-cpu": [[1, 2]], "door-vi-learn-22-cpu": [[3, 4]],
+    plant(tmp_path / "d", "fig1-door-cpu", {"door-single-front-cpu": [[1, 2]], "door-vi-learn-22-cpu": [[3, 4]],
                                               "door-vi-random-3-cpu": [[5, 6]]})
     panels = panels_of(load_sweep(tmp_path / "d"))
     # middle: single, multi, learn-22, learn-3; right: learn-22, learn-3, random-22, random-3
     assert [p["grid"] for p in panels] == ["fig1-middle-cpu", "fig1-right-cpu"]
     assert sorted(panels[0]["curves"]) == ["door-single-front-cpu", "door-vi-learn-22-cpu"]
     assert sorted(panels[1]["curves"]) == ["door-vi-learn-22-cpu", "door-vi-random-3-cpu"]
-    _plant(tmp_path / "m", "fig1-middle-cpu", {"door-single-front-cpu": [[1, 2]]})
+    plant(tmp_path / "m", "fig1-middle-cpu", {"door-single-front-cpu": [[1, 2]]})
     assert [p["grid"] for p in panels_of(load_sweep(tmp_path / "m"))] == ["fig1-middle-cpu"]  # a sweep of one panel
 
 
 def test_the_panels_share_one_return_axis(tmp_path):
     # the middle panel's runs return ~1, the right panel's ~100: one shared axis must cover both
-    _plant(tmp_path / "d", "fig1-door-cpu", {"door-single-front-cpu": [[1, 2], [1, 3]],
+    plant(tmp_path / "d", "fig1-door-cpu", {"door-single-front-cpu": [[1, 2], [1, 3]],
                                               "door-vi-random-3-cpu": [[90, 100], [95, 110]]})
     fig = draw(panels_of(load_sweep(tmp_path / "d")))
     middle, right = fig.axes[:2]

@@ -4,7 +4,7 @@ provably ignores getting none."""
 import numpy as np
 import torch
 
-from tests.test_viewpoint import _agent
+from tests.helpers import small_agent
 from viewimag.analysis.saliency import ActorOutput, saliency_maps
 
 
@@ -18,7 +18,7 @@ def _inputs(S=2):
 def test_gradient_saliency_matches_finite_differences():
     from captum.attr import Saliency
 
-    agent = _agent()
+    agent = small_agent()
     images, c2w = _inputs()
     prior = agent.wm.rssm.initial(2, "cpu").map(lambda x: x + 0.3)
     f = ActorOutput(agent, prior, torch.from_numpy(c2w))
@@ -35,7 +35,7 @@ def test_gradient_saliency_matches_finite_differences():
 
 
 def test_a_view_the_actor_ignores_has_no_saliency():
-    agent = _agent()
+    agent = small_agent()
     with torch.no_grad():  # the posterior reads nothing of the second (imagined) view's embedding
         obs_in = agent.wm.rssm.obs_out[0]
         view_dim = agent.wm.encoder.view_dim

@@ -3,7 +3,7 @@ rot before a GPU is lent: every step passes, and the table names each of them.""
 
 import pytest
 
-from tests.test_cli import viewimag
+from tests.helpers import viewimag
 
 
 @pytest.mark.slow

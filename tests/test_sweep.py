@@ -14,8 +14,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from tests.test_cli import viewimag
-from tests.test_train import TINY
+from tests.helpers import TINY, viewimag
 from viewimag.errors import UserError
 
 SWEEP_TINY = [*TINY, "steps=80", "test_every=80"]  # 2 random episodes, pretraining, one test
@@ -47,6 +46,7 @@ def test_local_sweep_runs_skips_finished_and_survives_a_failed_run(tmp_path):
 
 def test_named_cpu_grids_carry_their_budget():
     from viewimag.run.grids import CPU_GRID_OVERRIDES
+
     from viewimag.run.presets import preset
     from viewimag.run.sweep import load_grid
 

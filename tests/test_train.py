@@ -4,36 +4,21 @@ killed with SIGKILL resumes to exactly the same result as one never interrupted.
 import dataclasses
 import json
 import os
-import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
 import torch
 
-from tests.test_cli import viewimag
+from tests.helpers import STEPS, TINY, kill_then_resume, metrics, viewimag
 from viewimag.config import apply_overrides
 from viewimag.errors import UserError
 from viewimag.run.presets import preset
 
-TINY = ["env.horizon=40", "prefill=80", "train_every=40", "train_steps=2", "batch_size=4", "batch_length=10",
-        "test_every=80", "test_episodes=1", "agent.precision=fp32", "agent.device=cpu",
-        "agent.model.cnn_depth=4", "agent.model.deter=16", "agent.model.stoch=4", "agent.model.hidden=16",
-        "agent.model.reward_units=16", "agent.behavior.units=16", "agent.behavior.layers=2",
-        "agent.behavior.actor_layers=2", "agent.behavior.horizon=5", "model_warmup=2", "agent.compile=false"]
-STEPS = 280  # 7 episodes of 20 agent steps (40 control steps)
-
 
 def _train_args(run, *extra):
     return ["train", "--preset", "lift-single-front-cpu", "--run", str(run), f"steps={STEPS}", *TINY, *extra]
-
-
-def _metrics(run):
-    """A run's metrics without what differs between processes: wall times and memory."""
-    lines = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
-    return [{k: v for k, v in m.items() if not k.startswith(("time/", "system/"))} for m in lines]
 
 
 @pytest.fixture(scope="module")
@@ -58,9 +43,9 @@ def test_run_trains_tests_and_writes_its_artifacts(straight_run):
     assert sorted(p.name for p in (run / "videos").iterdir()) == ["test-00000080.gif", "test-00000160.gif",
                                                                   "test-00000240.gif"]
     assert list((run / "tb").glob("events.out.tfevents.*"))
-    metrics = _metrics(run)
-    assert sum("test/return" in m for m in metrics) == 3
-    trained = [m for m in metrics if "model/loss" in m]
+    logged = metrics(run)
+    assert sum("test/return" in m for m in logged) == 3
+    trained = [m for m in logged if "model/loss" in m]
     # 2 world-model warm-up updates and pretraining after the prefill, then 2 updates per 40 env steps
     assert [m["train/updates"] for m in trained] == [2, 4, 6, 8, 10, 12, 14]
     assert "behavior/actor_loss" not in trained[0] and "behavior/actor_loss" in trained[1]
@@ -72,31 +57,6 @@ def test_run_trains_tests_and_writes_its_artifacts(straight_run):
     on_disk = sum(a.nbytes for f in sorted((run / "episodes").glob("episode-*.npz")) for a in np.load(f).values())
     assert logged[-1]["system/replay_mb"] == pytest.approx(on_disk / 2 ** 20)
     assert 0 < logged[0]["system/replay_mb"] < logged[-1]["system/replay_mb"] < logged[-1]["system/rss_mb"]
-
-
-def kill_then_resume(args, run, reference=None):
-    """Start ``viewimag args``, SIGKILL it mid-run, repeat the command: it must finish, and end as
-    ``reference`` when one is given."""
-    cmd = [sys.executable, "-m", "viewimag.cli", *args]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
-    deadline = time.time() + 300
-    while time.time() < deadline:  # kill it once it has trained and checkpointed, mid-run
-        if (run / "checkpoint.pt").exists() and len(list((run / "episodes").glob("*.npz"))) >= 4:
-            break
-        time.sleep(0.05)
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
-    r = viewimag(*args, timeout=600)
-    assert r.returncode == 0, r.stderr
-    assert "resumed" in r.stdout
-    a = torch.load(run / "checkpoint.pt", weights_only=False)
-    assert f"steps={a['counters']['env_steps']}" in args
-    if reference is None:
-        return
-    assert _metrics(run) == _metrics(reference)
-    b = torch.load(reference / "checkpoint.pt", weights_only=False)
-    assert all(torch.equal(a["agent"][k], b["agent"][k]) for k in a["agent"])
-    assert a["optim"].keys() == b["optim"].keys()
 
 
 def test_sigkill_then_same_command_resumes_to_the_same_result(straight_run, tmp_path):
@@ -434,14 +394,14 @@ def test_a_run_stopped_in_its_warm_up_resumes_from_its_last_chunk_to_the_same_re
         assert (state["counters"]["updates"], state["counters"]["trained_until"]) == (updates_at_stop, -1)
         assert not calls[-1]  # stopped in a world-model-only update, or after them all
         rows_at_stop.append(state["metrics_rows"])
-    assert len(_metrics(run)) > state["metrics_rows"]  # the pretraining's row, logged after the checkpoint
+    assert len(metrics(run)) > state["metrics_rows"]  # the pretraining's row, logged after the checkpoint
     said = []
     train_module.train(run, cfg, log=said.append)
     assert "resumed" in said[0] and "5 updates" in said[0]
     # each start says where its process's rows begin (the memory report splits by them)
     starts = [json.loads(line) for line in (run / "provenance.jsonl").read_text().splitlines()]
     assert [(s["updates"], s["metrics_rows"]) for s in starts] == [(0, 0), (4, rows_at_stop[0]), (5, rows_at_stop[1])]
-    assert _metrics(run) == _metrics(tmp_path / "straight")
+    assert metrics(run) == metrics(tmp_path / "straight")
     a, b = (torch.load(r / "checkpoint.pt", weights_only=False) for r in (run, tmp_path / "straight"))
     assert all(torch.equal(a["agent"][k], b["agent"][k]) for k in a["agent"])
     assert a["counters"] == b["counters"]
@@ -565,11 +525,12 @@ def test_a_run_written_before_train_py_s_split_resumes_as_it_would_have_gone_on(
     run = tmp_path / "run"
     shutil.copytree(data, run)
     env = dict(os.environ, OMP_NUM_THREADS="1", VIEWIMAG_THREADS="1")  # as the data was written: one thread
+    written = [o for o in TINY if not o.startswith("agent.viewpoint.")]  # the tiny size it was written at
     r = subprocess.run([sys.executable, "-m", "viewimag.cli", "train", "--preset", "lift-single-front-cpu", "--run",
-                        str(run), f"steps={STEPS}", *TINY], capture_output=True, text=True, timeout=600, env=env)
+                        str(run), f"steps={STEPS}", *written], capture_output=True, text=True, timeout=600, env=env)
     assert r.returncode == 0, r.stderr
     straight = [json.loads(line) for line in (data / "straight.jsonl").read_text().splitlines()]
-    resumed = _metrics(run)
+    resumed = metrics(run)
     assert [sorted(m) for m in resumed] == [sorted(m) for m in straight]
     if "AMD EPYC" in (Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else platform.processor()):
         assert resumed == straight
@@ -591,3 +552,32 @@ def test_view_imagination_s_candidates_are_resolved_once_and_kept(monkeypatch):
     cfg.agent.viewpoint.candidates = "3"
     assert len(cfg.candidates()) == 3  # a changed set is resolved anew
     assert preset("lift-single-front-cpu").candidates() == []
+
+
+def test_presets_applied_as_typed_settings_equal_their_key_value_text():
+    """The presets set their changes as typed values (config.apply_settings); the same changes given as key=value
+    text, as they were applied before, build the same config for every preset."""
+    from viewimag.config import apply_settings, flat
+    from viewimag.run import presets
+
+    for name, (task, variant, cpu) in presets.PRESETS.items():
+        if not cpu:
+            continue
+        base = presets._preset(task, variant, False)
+        variant = presets.ORACLE_VARIANTS.get(variant, variant)
+        changes = presets.CPU_CHANGES | (presets.CPU_VI_CHANGES if variant in presets.VI_VARIANTS else {})
+        changes |= presets.LIFT_CPU_CHANGES if task.startswith("Lift") else {}
+        changes |= presets.CPU_GRID_BUDGET if task == "LiftOccluded" else {}
+        text = apply_overrides(base, [f"{k}={v}" for k, v in changes.items()])
+        assert flat(presets.preset(name)) == flat(text), name
+    cfg = presets.preset("lift-single-front-cpu", "tiny")
+    assert (cfg.steps, cfg.env.horizon, cfg.agent.model.deter) == (200_000, 40, 16)  # the budget over the preset
+    with pytest.raises(UserError, match="unknown budget 'huge'; valid: learn-cpu, cpu-grid, tiny"):
+        presets.preset("lift-single-front-cpu", "huge")
+    for bad, says in (({"steps": "many"}, "steps='many': expected a value of type int"),
+                      ({"agent.compile": 1}, "agent.compile=1: expected a value of type bool"),
+                      ({"steps": True}, "steps=True: expected a value of type int"),
+                      ({"agent.lr": 1.0}, "unknown config key 'agent.lr'")):
+        with pytest.raises(UserError, match=says):
+            apply_settings(presets.preset("lift-single-front-cpu"), bad)
+    assert apply_settings(presets.preset("lift-single-front-cpu"), {"agent.model.lr": 1}).agent.model.lr == 1.0

@@ -9,10 +9,9 @@ import pytest
 import torch
 import yaml
 
-from tests.test_cli import viewimag
-from tests.test_train import TINY, kill_then_resume
+from tests.helpers import TINY, kill_then_resume, viewimag
 
-VI_TINY = [*TINY, "agent.viewpoint.pool_stride=3", "agent.viewpoint.value_states=8", "agent.viewpoint.units=16"]
+VI_TINY = TINY  # the tiny budget sizes the viewpoint policy and its pools too
 STEPS = 240
 
 

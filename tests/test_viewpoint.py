@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from viewimag.agent.dreamer import AgentConfig, Dreamer
+from tests.helpers import small_agent
 from viewimag.agent.networks import pose_features
 from viewimag.agent.rssm import State
 from viewimag.agent.viewpoint import (
@@ -16,23 +16,14 @@ from viewimag.agent.viewpoint import (
     value_learning_step,
     value_target,
 )
-from viewimag.agent.world_model import WorldModelConfig
 from viewimag.envs.tasks import resolve_views
 from viewimag.run.episode import run_episode
 from viewimag.run.imagine import Imaginer
 from viewimag.synthesis.base import SynthesisConfig, Synthesizer, register
 
 
-def _agent(mode="learn", candidates=5):
-    cfg = AgentConfig(model=WorldModelConfig(cnn_depth=4, deter=16, stoch=4, hidden=16, reward_units=16),
-                      viewpoint=ViewpointConfig(mode=mode, units=32), device="cpu")
-    cfg.behavior.units, cfg.behavior.layers, cfg.behavior.actor_layers = 16, 2, 2
-    torch.manual_seed(0)
-    return Dreamer(2, 7, cfg, candidates)
-
-
 def test_value_target_is_the_brute_force_argmax_of_the_critic():
-    agent = _agent()
+    agent = small_agent()
     S, N = 6, 5
     g = torch.Generator().manual_seed(1)
     prev = agent.wm.rssm.initial(S, "cpu").map(lambda x: x + torch.randn(x.shape, generator=g))
@@ -123,7 +114,7 @@ class ColourSynthesizer(Synthesizer):
 
 
 def _imaginer(env, mode, n="22"):
-    agent = _agent(mode, len(resolve_views(n, "Lift")))
+    agent = small_agent(mode, len(resolve_views(n, "Lift")))
     return agent, Imaginer(env, agent, resolve_views(n, "Lift"), SynthesisConfig("test-colour"))
 
 
@@ -186,13 +177,13 @@ def test_value_learning_uses_pool_states_inside_the_batch(lift_env):
 def test_a_nerf_for_another_task_or_candidate_set_is_refused(tmp_path, lift_env):
     from viewimag.errors import UserError
 
-    agent = _agent("learn", 3)
+    agent = small_agent("learn", 3)
     with pytest.raises(UserError, match="no such NeRF checkpoint"):
         Imaginer(lift_env, agent, resolve_views("3", "Lift"), SynthesisConfig("nerf", str(tmp_path / "x.pt")))
 
 
 def test_candidate_values_stay_fp32_under_bf16_autocast():
-    agent = _agent()
+    agent = small_agent()
     S, N = 4, 22
     g = torch.Generator().manual_seed(2)
     prior = agent.wm.rssm.initial(S, "cpu").map(lambda x: x + torch.randn(x.shape, generator=g))
@@ -242,7 +233,7 @@ def test_a_target_in_return_units_keeps_a_small_tie_a_tie():
 def test_the_kl_score_is_the_information_each_candidate_adds_to_the_prior():
     from viewimag.agent.viewpoint import candidate_scores, target_scores
 
-    agent = _agent()
+    agent = small_agent()
     S, N = 4, 5
     g = torch.Generator().manual_seed(2)
     with torch.no_grad():

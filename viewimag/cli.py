@@ -73,9 +73,10 @@ def cmd_views(args: argparse.Namespace) -> None:
 
 def cmd_train_nerf(args: argparse.Namespace) -> None:
     from viewimag.config import apply_overrides
-    from viewimag.run.train_nerf import preset, train_nerf
+    from viewimag.run.presets import nerf_preset
+    from viewimag.run.train_nerf import train_nerf
 
-    cfg = apply_overrides(preset(args.preset), args.overrides)
+    cfg = apply_overrides(nerf_preset(args.preset), args.overrides)
     train_nerf(args.data, args.out, cfg, resume=args.resume, eval_data=args.eval_data,
                log=lambda line: print(line, flush=True))
 
@@ -163,14 +164,17 @@ def cmd_memory(args: argparse.Namespace) -> None:
 
 
 def cmd_presets(args: argparse.Namespace) -> None:
-    from viewimag.run import train, train_nerf
+    from viewimag.run import presets
 
-    print("train --preset NAME (key=value overrides on top)")
-    for name in train.PRESETS:
-        print(f"  {name:<34} {train.describe(name)}")
+    print("train --preset NAME [--budget NAME] (key=value overrides on top)")
+    for name in presets.PRESETS:
+        print(f"  {name:<34} {presets.describe(name)}")
+    print("\ntrain --budget NAME (sweep grids: budget: NAME), applied over the preset")
+    for name, settings in presets.BUDGETS.items():
+        print(f"  {name:<34} {', '.join(f'{k}={v}' for k, v in settings.items())}")
     print("\ntrain-nerf --preset NAME")
-    for name in train_nerf.PRESETS:
-        print(f"  {name:<34} {train_nerf.DESCRIPTIONS[name]}")
+    for name in presets.NERF_PRESETS:
+        print(f"  {name:<34} {presets.NERF_DESCRIPTIONS[name]}")
 
 
 def cmd_smoke(args: argparse.Namespace) -> None:
@@ -179,15 +183,21 @@ def cmd_smoke(args: argparse.Namespace) -> None:
     smoke.main(args)
 
 
-def cmd_train(args: argparse.Namespace) -> None:
+def _train_config(args: argparse.Namespace):
+    """The preset, its budget and the overrides of a train or screen command line, in the process train runs in."""
     from viewimag.config import apply_overrides
     from viewimag.run.presets import preset
     from viewimag.run.process import apply_thread_limit, tune_glibc_for_training
-    from viewimag.run.train import train
 
     tune_glibc_for_training()
     apply_thread_limit()
-    cfg = apply_overrides(preset(args.preset), args.overrides)
+    return apply_overrides(preset(args.preset, args.budget), args.overrides)
+
+
+def cmd_train(args: argparse.Namespace) -> None:
+    from viewimag.run.train import train
+
+    cfg = _train_config(args)
     run = args.run or f"runs/{args.preset}-seed{cfg.seed}"
     try:
         out = train(run, cfg, log=lambda line: print(line, flush=True))
@@ -198,14 +208,9 @@ def cmd_train(args: argparse.Namespace) -> None:
 
 
 def cmd_screen(args: argparse.Namespace) -> None:
-    from viewimag.config import apply_overrides
-    from viewimag.run.presets import preset
-    from viewimag.run.process import apply_thread_limit, tune_glibc_for_training
     from viewimag.run.screen import screen
 
-    tune_glibc_for_training()
-    apply_thread_limit()
-    cfg = apply_overrides(preset(args.preset), args.overrides)
+    cfg = _train_config(args)
     screen(args.run or f"runs/screen/{args.preset}-seed{cfg.seed}", cfg, args.episodes,
            log=lambda line: print(line, flush=True))
 
@@ -492,6 +497,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("train", help="train a DreamerV1 agent (the single- and multi-view baselines)")
     p.add_argument("--preset", required=True, help="e.g. lift-single-front-cpu, door-multi-front-side")
     p.add_argument("--run", help="run directory (default: runs/<preset>-seed<seed>); an existing one resumes")
+    p.add_argument("--budget", help="a named budget over the preset (viewimag presets lists them), e.g. tiny")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="e.g. seed=1 steps=50000 agent.precision=bf16")
     p.set_defaults(func=cmd_train)
 
@@ -500,6 +506,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", required=True, help="a training preset (viewimag presets)")
     p.add_argument("--run", help="screen directory (default: runs/screen/<preset>-seed<seed>)")
     p.add_argument("--episodes", type=int, default=4, help="held-out prefill episodes scored")
+    p.add_argument("--budget", help="a named budget over the preset, as for train")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="as for train")
     p.set_defaults(func=cmd_screen)
 

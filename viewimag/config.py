@@ -96,6 +96,27 @@ def apply_overrides(obj, overrides: list[str]):
     return obj
 
 
+def apply_settings(obj, settings: dict):
+    """Apply typed settings ``{"model.hidden": 32, ...}`` (a preset's or a budget's) to a config dataclass, checking
+    keys and types as ``apply_overrides`` does for text."""
+    known = {name: kind for name, kind, _ in _fields(type(obj))}
+    for key, value in settings.items():
+        if key not in known:
+            raise UserError(f"unknown config key '{key}'; valid: {', '.join(sorted(known))}")
+        kind = known[key]
+        if typing.get_origin(kind) is tuple and isinstance(value, list | tuple):
+            value = tuple(tuple(v) if isinstance(v, list) else v for v in value)
+        elif kind is float and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        elif isinstance(kind, type) and not isinstance(value, kind) or kind is int and isinstance(value, bool):
+            raise UserError(f"{key}={value!r}: expected a value of type {getattr(kind, '__name__', kind)}")
+        target, *path = [obj, *key.split(".")]
+        for part in path[:-1]:
+            target = getattr(target, part)
+        setattr(target, path[-1], value)
+    return obj
+
+
 def flat(obj, prefix: str = "") -> dict:
     """``{"agent.model.lr": 0.0006, ...}`` of a config dataclass or of its ``asdict`` form."""
     items = dataclasses.asdict(obj) if dataclasses.is_dataclass(obj) else obj

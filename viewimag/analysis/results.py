@@ -12,8 +12,8 @@ import yaml
 
 from viewimag.errors import UserError
 from viewimag.plotting import pyplot, save
-from viewimag.run.grids import built_in_panels
 from viewimag.run.logger import read_metrics
+from viewimag.run.presets import built_in_panels
 
 # The columns of viewimag visibility --run (choice_visibility.json) that the table shows.
 CHOICE_COLUMNS = {"chosen_sees": "chosen viewpoint", "oracle_sees": "some candidate (oracle)",

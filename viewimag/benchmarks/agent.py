@@ -16,8 +16,7 @@ from viewimag.agent.dreamer import Dreamer
 from viewimag.config import apply_overrides
 from viewimag.device import cpu_name, native_bf16, resolve_device, resolve_precision
 from viewimag.envs.tasks import ViewEnv
-from viewimag.run.grids import GRID_OVERRIDES, GRIDS
-from viewimag.run.presets import preset
+from viewimag.run.presets import GRID_BUDGETS, GRIDS, preset
 from viewimag.run.process import allocator
 
 
@@ -131,7 +130,7 @@ def paper_grid_budget(seconds_per_update: float, env_steps_per_s: float, seeds: 
 def cpu_run_projection(seconds_per_update: float, env_steps_per_s: float) -> dict[str, float]:
     """Minutes of one run of grid learn-cpu's Lift preset at these rates: its updates (warm-up, the first
     training call, then ``train_steps`` per ``train_every``) and its acting, test episodes included."""
-    cfg = apply_overrides(preset(GRIDS["learn-cpu"][0]), GRID_OVERRIDES["learn-cpu"])
+    cfg = preset(GRIDS["learn-cpu"][0], GRID_BUDGETS["learn-cpu"])
     updates = cfg.model_warmup + cfg.train_steps + (cfg.steps - cfg.prefill) // cfg.train_every * cfg.train_steps
     tested = (cfg.steps // cfg.test_every + 1) * cfg.test_episodes * cfg.env.horizon
     return {"steps": cfg.steps, "updates": updates, "update_min": updates * seconds_per_update / 60,

@@ -28,13 +28,6 @@ from viewimag.errors import UserError
 TINY_NERF = ["batch_states=4", "rays_per_view=64", "log_every=5", "image_every=1000000", "eval_states=2",
              "model.latent_dim=64", "model.encoder_depth=8", "model.plane_res=16", "model.plane_channels=8",
              "model.hidden=32", "model.workspace_samples=16", "model.room_samples=16", "model.room_res=[48,56,28]"]
-# The tiny vi-learn-3 agent, as train overrides (episodes of 20 agent steps, a checkpoint after each).
-TINY_AGENT = ["env.horizon=40", "prefill=80", "train_every=40", "train_steps=2", "batch_size=4", "batch_length=10",
-              "test_every=80", "test_episodes=1", "agent.model.cnn_depth=4", "agent.model.deter=16",
-              "agent.model.stoch=4", "agent.model.hidden=16", "agent.model.reward_units=16",
-              "agent.behavior.units=16", "agent.behavior.layers=2", "agent.behavior.actor_layers=2",
-              "agent.behavior.horizon=5", "model_warmup=2", "agent.viewpoint.value_states=4",
-              "agent.viewpoint.pool_stride=5"]
 
 
 def viewimag(*args: str) -> list[str]:
@@ -205,8 +198,8 @@ def smoke(out: Path, device_name: str = "auto", log=print) -> Check:
         return f"N = 22: update {update} s, value learning {value} s ({added})"
 
     def agent_resume() -> str:
-        base = ["train", "--preset", "lift-vi-learn-3-cpu", "--run", str(vi),
-                f"synthesis.checkpoint={nerf_dir}/nerf.pt", *TINY_AGENT]
+        base = ["train", "--preset", "lift-vi-learn-3-cpu", "--budget", "tiny", "--run", str(vi),
+                f"synthesis.checkpoint={nerf_dir}/nerf.pt"]
         if not (vi / "done.json").exists():
             def trained() -> bool:  # a checkpoint written after the first updates
                 metrics = vi / "metrics.jsonl"

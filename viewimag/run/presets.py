@@ -3,18 +3,40 @@ presets, the paper's (DreamerV1 as published) and the CPU-scale ones (``-cpu``).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 from viewimag.agent.dreamer import AgentConfig
-from viewimag.config import apply_overrides
+from viewimag.config import apply_settings
 from viewimag.envs.cameras import Viewpoint
 from viewimag.envs.policies import POLICIES, expert_class
 from viewimag.envs.tasks import EnvConfig, resolve_views
 from viewimag.errors import UserError
-from viewimag.run.grids import CPU_GRID_BUDGET
+from viewimag.run.train_nerf import NerfTrainConfig
 from viewimag.synthesis.base import SynthesisConfig
+from viewimag.synthesis.nerf import NerfConfig
 
 REPLAY_ACTIONS = ("raw", "executed")
+
+# Named budgets: what a run spends, applied over any preset (viewimag train --budget NAME, a grid's budget: NAME).
+# learn-cpu: the CPU budget at which the single-view agents learn (docs/agent.md): 30,000 env steps with the
+# presets' own prefill (10,000 mixed) and world-model warm-up (1,000 updates), 8 test episodes per point (the
+# paper: 1M steps). Budgets never cut prefill or warm-up: runs without them collapsed.
+LEARN_CPU_BUDGET = {"steps": 30_000, "test_episodes": 8}
+# The CPU comparison grids (cpu-occluded, fig1-*-cpu) run at that budget, imagining with the oracle unless a grid
+# file names a NeRF.
+CPU_GRID_BUDGET = LEARN_CPU_BUDGET | {"synthesis.name": "oracle"}
+# tiny: the pipeline end to end in seconds, far too small to learn (episodes of 20 agent steps, a checkpoint after
+# each): what the tests, the smoke check and the demo's agent run.
+TINY_BUDGET = {
+    "env.horizon": 40, "prefill": 80, "train_every": 40, "train_steps": 2, "batch_size": 4, "batch_length": 10,
+    "test_every": 80, "test_episodes": 1, "model_warmup": 2, "agent.compile": False,
+    "agent.model.cnn_depth": 4, "agent.model.deter": 16, "agent.model.stoch": 4, "agent.model.hidden": 16,
+    "agent.model.reward_units": 16, "agent.behavior.units": 16, "agent.behavior.layers": 2,
+    "agent.behavior.actor_layers": 2, "agent.behavior.horizon": 5,
+    "agent.viewpoint.pool_stride": 3, "agent.viewpoint.value_states": 8, "agent.viewpoint.units": 16,
+}
+BUDGETS = {"learn-cpu": LEARN_CPU_BUDGET, "cpu-grid": CPU_GRID_BUDGET, "tiny": TINY_BUDGET}
 
 
 @dataclass
@@ -165,7 +187,7 @@ def _preset(task: str, name: str, cpu: bool) -> TrainConfig:
         changes = CPU_CHANGES | (CPU_VI_CHANGES if name in VI_VARIANTS else {})
         changes |= LIFT_CPU_CHANGES if task.startswith("Lift") else {}
         changes |= CPU_GRID_BUDGET if task == "LiftOccluded" else {}
-        apply_overrides(cfg, [f"{k}={v}" for k, v in changes.items()])
+        apply_settings(cfg, changes)
     return cfg
 
 
@@ -188,8 +210,66 @@ def describe(name: str) -> str:
     return f"{task}, {seen}; {size}"
 
 
-def preset(name: str) -> TrainConfig:
+def preset(name: str, budget_name: str | None = None) -> TrainConfig:
+    """A named preset's config, with a named budget (``BUDGETS``) applied over it."""
     if name not in PRESETS:
         raise UserError(f"unknown preset '{name}'; valid: {', '.join(PRESETS)} (viewimag presets describes each)")
-    return _preset(*PRESETS[name])
+    cfg = _preset(*PRESETS[name])
+    return apply_settings(cfg, budget(budget_name)) if budget_name else cfg
 
+
+def budget(name: str) -> dict:
+    if name not in BUDGETS:
+        raise UserError(f"unknown budget '{name}'; valid: {', '.join(BUDGETS)}")
+    return dict(BUDGETS[name])
+
+
+# -- the NeRF's presets (viewimag train-nerf --preset NAME) ----------------------------------------
+NERF_PRESETS = {
+    # The paper's encoder plus the step's proprioception (model.proprio; model.proprio=false gives the paper's
+    # encoder alone): on held-out Door, from the front view, the only configuration measured to clear the +3 dB
+    # moving-pixel goal on all 22 viewpoints (docs/view-synthesis.md; results/nerf-door80e5-11k-proprio*/).
+    "cpu": NerfTrainConfig(model=NerfConfig(proprio=True)),
+    # The paper-size model for a GPU, with the paper's encoder (not yet run): finer tri-planes, a wider MLP, more
+    # samples and rays.
+    "paper-gpu": NerfTrainConfig(
+        iterations=100_000, batch_states=32, target_views=8, rays_per_view=256, lr=5e-4, lr_final=5e-5,
+        model=NerfConfig(latent_dim=512, plane_res=64, plane_channels=32, hidden=256, workspace_samples=64,
+                         room_samples=48, room_res=(192, 224, 112)),
+    ),
+}
+NERF_DESCRIPTIONS = {"cpu": "the paper's encoder + the step's proprioception, CPU size (about 1 h on 2 AMX cores)",
+                     "paper-gpu": "the paper's encoder at the paper's size, for a GPU"}
+
+
+def nerf_preset(name: str) -> NerfTrainConfig:
+    if name not in NERF_PRESETS:
+        raise UserError(f"unknown preset '{name}'; valid: {', '.join(NERF_PRESETS)} (viewimag presets describes each)")
+    return dataclasses.replace(NERF_PRESETS[name], model=dataclasses.replace(NERF_PRESETS[name].model))
+
+
+# -- grids: the named (preset x seed) runs of viewimag sweep --grid NAME (grids/*.yaml add more) ---------
+# The paper's Figure 1 panels; "-cpu" grids use the CPU presets of the same runs.
+GRIDS: dict[str, list[str]] = {
+    "fig1-left": ["lift-single-front", "lift-single-side", "lift-single-bird"],
+    "fig1-middle": ["door-single-front", "door-multi-front-side", "door-vi-learn-22", "door-vi-learn-3"],
+    "fig1-right": ["door-vi-learn-22", "door-vi-learn-3", "door-vi-random-22", "door-vi-random-3"],
+}
+GRIDS |= {f"{name}-cpu": [f"{p}-cpu" for p in presets] for name, presets in list(GRIDS.items())}
+# Figure 1 middle and right share two runs: one sweep of the union draws both panels.
+GRIDS["fig1-door-cpu"] = list(dict.fromkeys(GRIDS["fig1-middle-cpu"] + GRIDS["fig1-right-cpu"]))
+PANELS = {"fig1-door-cpu": ["fig1-middle-cpu", "fig1-right-cpu"]}
+# The single-view agents learning at the CPU budget.
+GRIDS["learn-cpu"] = ["lift-single-front-cpu", "door-single-front-cpu"]
+# The LiftOccluded protocol (vi-learn-22 with the oracle; the NeRF run adds
+# synthesis.name=nerf synthesis.checkpoint=PATH as grid overrides in a grid file, grids/).
+GRIDS["cpu-occluded"] = [f"liftoccluded-{p}-cpu" for p in
+                         ("single-front", "multi-front-best", "vi-random-22", "vi-learn-22")]
+# The budget each named grid's runs take (none: the presets' own).
+GRID_BUDGETS = {"fig1-middle-cpu": "cpu-grid", "fig1-right-cpu": "cpu-grid", "fig1-door-cpu": "cpu-grid",
+                "learn-cpu": "learn-cpu"}
+
+
+def built_in_panels(grid: str) -> dict[str, list[str]]:
+    """{title: presets} of the Figure 1 panels a named grid draws (none: one panel)."""
+    return {name: list(GRIDS[name]) for name in PANELS.get(grid, [])}

@@ -21,8 +21,7 @@ import yaml
 from viewimag.config import apply_overrides
 from viewimag.errors import UserError
 from viewimag.run.checkpoint import DONE, check_imagination
-from viewimag.run.grids import GRID_OVERRIDES, GRIDS, built_in_panels
-from viewimag.run.presets import preset
+from viewimag.run.presets import GRID_BUDGETS, GRIDS, budget, built_in_panels, preset
 
 
 @dataclass
@@ -35,24 +34,31 @@ class Grid:
     # key=value for the runs of one preset, after ``overrides`` (an arm that needs a setting the others must not get)
     preset_overrides: dict[str, list[str]] = field(default_factory=dict)
     command_line: list[str] = field(default_factory=list)  # key=value for every run, last of all
+    budget: str | None = None  # a named budget (presets.BUDGETS) every run takes before ``overrides``
 
     def overrides_for(self, name: str) -> list[str]:
         return [*self.overrides, *self.preset_overrides.get(name, []), *self.command_line]
 
+    def config(self, name: str):
+        """The resolved config of the grid's runs of preset ``name`` (before their seed)."""
+        return apply_overrides(preset(name, self.budget), self.overrides_for(name))
+
 
 def load_grid(spec: str, overrides: list[str]) -> Grid:
-    """A named grid, or a YAML file ``{name: ..., presets: [...], overrides: [...], panels: {title: [...]},
-    preset_overrides: {preset: [...]}}`` (all but ``name`` and ``presets`` optional). ``overrides`` (the
-    command line's) apply to every run, last: after the grid's own and its ``preset_overrides``."""
+    """A named grid, or a YAML file ``{name: ..., presets: [...], budget: NAME, overrides: [...], panels: {title:
+    [...]}, preset_overrides: {preset: [...]}}`` (all but ``name`` and ``presets`` optional). ``overrides`` (the
+    command line's) apply to every run, last: after the grid's budget, its own overrides and its
+    ``preset_overrides``."""
     if spec in GRIDS:
-        grid = Grid(spec, list(GRIDS[spec]), list(GRID_OVERRIDES.get(spec, [])), built_in_panels(spec))
+        grid = Grid(spec, list(GRIDS[spec]), [], built_in_panels(spec), budget=GRID_BUDGETS.get(spec))
     elif spec.endswith((".yaml", ".yml")) and Path(spec).is_file():
         try:
             data = yaml.safe_load(Path(spec).read_text())
             grid = Grid(str(data["name"]), [str(p) for p in data["presets"]],
                         [str(o) for o in data.get("overrides", [])],
                         {str(k): [str(p) for p in v] for k, v in (data.get("panels") or {}).items()},
-                        {str(k): [str(o) for o in v] for k, v in (data.get("preset_overrides") or {}).items()})
+                        {str(k): [str(o) for o in v] for k, v in (data.get("preset_overrides") or {}).items()},
+                        budget=str(data["budget"]) if data.get("budget") else None)
         except (yaml.YAMLError, KeyError, TypeError, AttributeError) as e:
             raise UserError(f"{spec}: not a grid file with name, presets and overrides ({e})") from None
         named = [(f"panel '{title}' draws", presets) for title, presets in grid.panels.items()]
@@ -62,9 +68,10 @@ def load_grid(spec: str, overrides: list[str]) -> Grid:
     else:
         raise UserError(f"unknown grid '{spec}'; valid: {', '.join(GRIDS)} or a .yaml file")
     grid.command_line = list(overrides)
+    if grid.budget:
+        budget(grid.budget)  # a clear error for an unknown name
     for name in grid.presets:  # every run's config must resolve before anything starts
-        cfg = apply_overrides(preset(name), grid.overrides_for(name))
-        cfg.validate()
+        grid.config(name).validate()
     return grid
 
 
@@ -78,9 +85,9 @@ class Trial:
     def log(self) -> Path:
         return self.run.parent / f"{self.run.name}.log"
 
-    def command(self, overrides: list[str]) -> list[str]:
+    def command(self, overrides: list[str], budget_name: str | None = None) -> list[str]:
         return [sys.executable, "-m", "viewimag.cli", "train", "--preset", self.preset, "--run", str(self.run),
-                f"seed={self.seed}", *overrides]
+                *(["--budget", budget_name] if budget_name else []), f"seed={self.seed}", *overrides]
 
     def done(self, steps: int) -> bool:
         path = self.run / DONE
@@ -114,7 +121,7 @@ def trials(grid: Grid, seeds: int, out: Path, only: list[str] | None = None) -> 
 
 def budgets(grid: Grid) -> dict[str, int]:
     """The env steps at which each preset's run of the grid is done."""
-    return {p: apply_overrides(preset(p), grid.overrides_for(p)).steps for p in grid.presets}
+    return {p: grid.config(p).steps for p in grid.presets}
 
 
 def plan(grid: Grid, seeds: int, out: Path, only: list[str] | None = None) -> list[str]:
@@ -259,12 +266,12 @@ def sweep(grid: Grid, seeds: int, out: Path, backend, log=print, poll: float = 3
     todo = [t for t in chosen if not t.done(steps[t.preset])]
     skipped = len(chosen) - len(todo)
     for name in dict.fromkeys(t.preset for t in todo):  # a synthesizer that cannot imagine a run's views fails now
-        check_imagination(apply_overrides(preset(name), grid.overrides_for(name)))
+        check_imagination(grid.config(name))
     log(f"[sweep] {grid.name}: {len(todo)} runs to do, {skipped} already done -> {out}")
     running: dict[Future, Trial] = {}
     for t in todo:
         t.run.parent.mkdir(parents=True, exist_ok=True)
-        running[backend.submit(t.command(grid.overrides_for(t.preset)), str(t.log))] = t
+        running[backend.submit(t.command(grid.overrides_for(t.preset), grid.budget), str(t.log))] = t
     state: dict[str, list[Trial]] = {"done": [], "failed": []}
     start = time.time()
     while running:

@@ -79,31 +79,6 @@ class NerfTrainConfig:
     model: NerfConfig = field(default_factory=NerfConfig)
 
 
-PRESETS = {
-    # The paper's encoder plus the step's proprioception (model.proprio; model.proprio=false gives the paper's
-    # encoder alone): on held-out Door, from the front view, the only configuration measured to clear the +3 dB
-    # moving-pixel goal on all 22 viewpoints (docs/view-synthesis.md; results/nerf-door80e5-11k-proprio*/).
-    "cpu": NerfTrainConfig(model=NerfConfig(proprio=True)),
-    # The paper-size model for a GPU, with the paper's encoder (not yet run): finer tri-planes, a wider MLP, more
-    # samples and rays.
-    "paper-gpu": NerfTrainConfig(
-        iterations=100_000, batch_states=32, target_views=8, rays_per_view=256, lr=5e-4, lr_final=5e-5,
-        model=NerfConfig(latent_dim=512, plane_res=64, plane_channels=32, hidden=256, workspace_samples=64,
-                         room_samples=48, room_res=(192, 224, 112)),
-    ),
-}
-
-
-DESCRIPTIONS = {"cpu": "the paper's encoder + the step's proprioception, CPU size (about 1 h on 2 AMX cores)",
-                "paper-gpu": "the paper's encoder at the paper's size, for a GPU"}
-
-
-def preset(name: str) -> NerfTrainConfig:
-    if name not in PRESETS:
-        raise UserError(f"unknown preset '{name}'; valid: {', '.join(PRESETS)} (viewimag presets describes each)")
-    return dataclasses.replace(PRESETS[name], model=dataclasses.replace(PRESETS[name].model))
-
-
 class StepData:
     """All time steps of a dataset in memory: images (N, V, H, W, 3) uint8, cameras per view, the
     proprioception (N, P), and the recorded depth images (N, D, H, W) of the dataset's depth viewpoints
