@@ -581,3 +581,26 @@ def test_presets_applied_as_typed_settings_equal_their_key_value_text():
         with pytest.raises(UserError, match=says):
             apply_settings(presets.preset("lift-single-front-cpu"), bad)
     assert apply_settings(presets.preset("lift-single-front-cpu"), {"agent.model.lr": 1}).agent.model.lr == 1.0
+
+
+def test_a_screen_scores_held_out_prefill_episodes_and_its_table_gives_ratios(tmp_path):
+    """viewimag screen: prefill, warm-up, then the held-out scores (the world model's own KL recomputed from the
+    saved checkpoint agrees); rerunning returns the saved result without training; screen-table's ratios by hand."""
+    from viewimag.analysis.screens import report
+    from viewimag.run.screen import screen
+
+    def cfg(name, *extra):
+        return apply_overrides(preset(name, "tiny"), ["agent.precision=fp32", "agent.device=cpu", *extra])
+
+    one = screen(tmp_path / "one", cfg("lift-single-front-cpu"), episodes=2, log=lambda *_: None)
+    state = torch.load(tmp_path / "one" / "checkpoint.pt", weights_only=False)
+    assert (state["counters"]["env_steps"], state["counters"]["updates"]) == (80, 2)  # prefill and warm-up only
+    assert one["held_out_steps"] == 2 * 20 and list(one["image_loss"]) == ["front"]  # windows of 10 of 21 steps
+    two = screen(tmp_path / "two", cfg("lift-vi-random-22-cpu", "synthesis.name=oracle"), episodes=2,
+                 log=lambda *_: None)
+    assert list(two["image_loss"]) == ["front", "imagined"]
+    said = []
+    assert screen(tmp_path / "one", cfg("lift-single-front-cpu"), log=said.append) == one and not said
+    md, _ = report([tmp_path / "one", tmp_path / "two"], "two", tmp_path / "table")
+    row = next(line for line in md.read_text().splitlines() if line.startswith("| one |"))
+    assert f"{one['kl'] / two['kl']:.2f}×" in row and "| – | – |" in row

@@ -215,6 +215,14 @@ def cmd_screen(args: argparse.Namespace) -> None:
            log=lambda line: print(line, flush=True))
 
 
+def cmd_screen_table(args: argparse.Namespace) -> None:
+    from viewimag.analysis.screens import report
+
+    md, png = report(args.screens, args.reference, args.out)
+    print(md.read_text())
+    print(png)
+
+
 def cmd_snapshots(args: argparse.Namespace) -> None:
     from viewimag.analysis.snapshots import report
 
@@ -509,6 +517,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--budget", help="a named budget over the preset, as for train")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="as for train")
     p.set_defaults(func=cmd_screen)
+
+    p = sub.add_parser("screen-table", help="world-model screens side by side, as ratios to a reference screen")
+    p.add_argument("--screens", nargs="+", required=True, help="screen directories (viewimag screen --run)")
+    p.add_argument("--reference", required=True, help="the screen (a directory's name) the ratios are to")
+    p.add_argument("--out", required=True, help="directory for screens.md, .json and .png")
+    p.set_defaults(func=cmd_screen_table)
 
     p = sub.add_parser("snapshots", help="a run's snapshots side by side: greedy return, world model, critic and "
                        "imagined reward on fixed data (why an early policy is lost)")
