@@ -169,6 +169,9 @@ def cmd_presets(args: argparse.Namespace) -> None:
     print("train --preset NAME [--budget NAME] (key=value overrides on top)")
     for name in presets.PRESETS:
         print(f"  {name:<34} {presets.describe(name)}")
+    print("\nwhat the -cpu presets change from the paper's DreamerV1 (Lift view-imagination; why: docs/agent.md)")
+    for key, paper, cpu in presets.cpu_changes():
+        print(f"  {key:<34} {paper!s:>10} -> {cpu}")
     print("\ntrain --budget NAME (sweep grids: budget: NAME), applied over the preset")
     for name, settings in presets.BUDGETS.items():
         print(f"  {name:<34} {', '.join(f'{k}={v}' for k, v in settings.items())}")

@@ -218,6 +218,14 @@ def preset(name: str, budget_name: str | None = None) -> TrainConfig:
     return apply_settings(cfg, budget(budget_name)) if budget_name else cfg
 
 
+def cpu_changes(task: str = "Lift", variant: str = "vi-learn-22") -> list[tuple[str, object, object]]:
+    """(key, the paper's value, the -cpu preset's) of every setting the -cpu presets change, read off the configs."""
+    from viewimag.config import flat
+
+    paper, cpu = flat(_preset(task, variant, False)), flat(_preset(task, variant, True))
+    return [(k, paper[k], cpu[k]) for k in paper if paper[k] != cpu[k]]
+
+
 def budget(name: str) -> dict:
     if name not in BUDGETS:
         raise UserError(f"unknown budget '{name}'; valid: {', '.join(BUDGETS)}")
