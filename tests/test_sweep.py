@@ -44,17 +44,23 @@ def test_local_sweep_runs_skips_finished_and_survives_a_failed_run(tmp_path):
     assert "1 runs to do, 1 already done" in r.stdout and "2 done, 0 running, 0 queued, 0 failed" in r.stdout
 
 
-def test_named_cpu_grids_carry_their_budget():
-    from viewimag.run.grids import CPU_GRID_OVERRIDES
-
+def test_named_cpu_grids_carry_their_budget(tmp_path):
     from viewimag.run.presets import preset
-    from viewimag.run.sweep import load_grid
+    from viewimag.run.sweep import load_grid, trials
 
     grid = load_grid("fig1-door-cpu", ["seed=3"])
     middle, right = load_grid("fig1-middle-cpu", []).presets, load_grid("fig1-right-cpu", []).presets
     assert grid.presets == list(dict.fromkeys(middle + right)) and len(grid.presets) == 6
-    assert grid.overrides_for("door-vi-learn-3-cpu") == [*CPU_GRID_OVERRIDES, "seed=3"]  # the command line's last
+    assert grid.budget == "cpu-grid" and grid.overrides_for("door-vi-learn-3-cpu") == ["seed=3"]
+    cfg = grid.config("door-vi-learn-3-cpu")
+    assert (cfg.steps, cfg.test_episodes, cfg.synthesis.name, cfg.seed) == (30_000, 8, "oracle", 3)
+    command = trials(grid, 1, tmp_path)[0].command(grid.overrides_for(grid.presets[0]), grid.budget)
+    assert command[command.index("--budget") + 1] == "cpu-grid"  # each run is told its budget
     assert preset("door-single-front-cpu").steps == 200_000  # the preset itself keeps its size
+    path = tmp_path / "g.yaml"
+    path.write_text(yaml.safe_dump({"name": "g", "presets": ["lift-single-front-cpu"], "budget": "huge"}))
+    with pytest.raises(UserError, match="unknown budget 'huge'"):
+        load_grid(str(path), [])
 
 
 def test_a_grid_file_keeps_its_overrides_and_the_command_lines(tmp_path):
