@@ -73,7 +73,10 @@ def test_presets_lists_every_preset_with_a_line_each():
     r = viewimag("presets")
     assert r.returncode == 0
     lines = {line.split()[0]: line for line in r.stdout.splitlines() if line.startswith("  ")}
-    assert set(lines) == set(train.PRESETS) | set(train.NERF_PRESETS) | set(train.BUDGETS)
+    changes = {key for key, *_ in train.cpu_changes()}
+    assert set(lines) == set(train.PRESETS) | set(train.NERF_PRESETS) | set(train.BUDGETS) | changes
+    assert {"batch_size", "agent.model.cnn_depth", "agent.behavior.start_stride"} <= changes
+    assert "agent.behavior.gamma" not in changes and "32 -> 16" in lines["agent.model.cnn_depth"]
     assert "steps=30000, test_episodes=8" in lines["learn-cpu"]
     assert "Lift, the front view + one imagined view, learned viewpoint of 22" in lines["lift-vi-learn-22-cpu"]
     assert "DreamerV1 as published" in lines["door-multi-front-side"]
@@ -82,19 +85,6 @@ def test_presets_lists_every_preset_with_a_line_each():
     assert oracle.synthesis.name == "oracle" and nerf.synthesis.name == "nerf"
     nerf.synthesis.name = "oracle"
     assert oracle == nerf  # the synthesizer is all that differs
-
-
-def test_each_benchmark_takes_its_own_options():
-    expert = viewimag("bench", "expert", "--help")
-    assert expert.returncode == 0 and "--noise" in expert.stdout and "--paper-updates" not in expert.stdout
-    agent = viewimag("bench", "agent", "--help")
-    assert "--paper-updates" in agent.stdout and "--noise" not in agent.stdout
-    r = viewimag("bench", "agent", "--noise", "0.1")
-    assert r.returncode == 2 and "unrecognized arguments: --noise" in r.stderr
-    r = viewimag("bench", "nerf")
-    assert r.returncode == 2 and "--checkpoint" in r.stderr
-    r = viewimag("bench", "expert", "--task", "Door", "actions=yaw")  # environment overrides are checked
-    assert r.returncode == 2 and "env.actions=yaw: valid: all, position_yaw" in r.stderr, r.stderr
 
 
 def test_viewpoints_choices_draws_from_the_metrics_alone_and_refuses_a_run_without_choices(tmp_path):

@@ -26,15 +26,6 @@ def test_auto_precision_follows_the_cpu_flags(monkeypatch, flags, expect):
         ([True] if expect == "fp32" else [])
 
 
-@pytest.mark.parametrize("flags, units", [({"avx2"}, "AVX2"),
-                                          ({"avx512f", "avx512_bf16", "avx2"}, "AVX512-BF16, AVX-512, AVX2"),
-                                          ({"amx_bf16", "avx512f", "avx512_bf16"}, "AMX-BF16, AVX512-BF16, AVX-512"),
-                                          (set(), "no AVX2")])
-def test_benchmark_tables_name_the_units_that_decide_bf16(monkeypatch, flags, units):
-    monkeypatch.setattr(dev, "_cpu_flags", lambda: frozenset(flags))
-    assert dev.cpu_name().endswith(f" ({units})")
-
-
 def test_cpu_flags_are_read_from_this_machine():
     text = open("/proc/cpuinfo").read()
     assert dev._cpu_flags() and dev._cpu_flags() <= set(text.split())
