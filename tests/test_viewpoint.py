@@ -271,3 +271,17 @@ def test_the_probe_set_is_drawn_from_pool_states_whose_window_fits_and_saves_who
     for key in ("episode", "t", "images", "visible"):
         np.testing.assert_array_equal(getattr(back, key), getattr(probe, key))
     assert Probe.choose(episodes, length=30, size=4, rng=np.random.default_rng(0)) is None
+
+
+def test_the_signal_summary_averages_the_last_phases_and_the_figure_needs_diagnostics(tmp_path):
+    from viewimag.analysis.viewpoints import signal_figure, signal_summary
+
+    metrics = [{"step": s, "viewpoint/value_spread": v, "viewpoint/value_gap": v / 2, "probe/value_spread": 1.0,
+                "probe/argmax_flips": f} for s, v, f in ((100, 1.0, 0.9), (200, 2.0, 0.5), (300, 3.0, 0.4),
+                                                         (400, 4.0, 0.3))]
+    s = signal_summary(metrics + [{"step": 450, "train/return": 1.0}], last=3)
+    assert s["viewpoint/value_spread"] == pytest.approx(3.0) and s["viewpoint/value_gap"] == pytest.approx(1.5)
+    assert s["probe/argmax_flips"] == pytest.approx(0.4)
+    assert signal_figure(metrics, 22, tmp_path / "s.png").stat().st_size > 10_000
+    with pytest.raises(ValueError, match="no value-learning diagnostics"):
+        signal_figure([{"step": 1, "train/return": 0.0}], 22, tmp_path / "t.png")

@@ -279,6 +279,8 @@ def cmd_export(args: argparse.Namespace) -> None:
 def cmd_viewpoints(args: argparse.Namespace) -> None:
     if args.choices:
         return _choices(args)
+    if args.signal:
+        return _signal(args)
     from pathlib import Path
 
     import numpy as np
@@ -298,6 +300,33 @@ def cmd_viewpoints(args: argparse.Namespace) -> None:
     out = args.out or Path(args.run) / "viewpoints.png"
     title = f"{args.run}: critic value of every candidate viewpoint (env step {extra['env_steps']:,})"
     print(viewpoint_figure(rows, [v.name for v in imaginer.candidates], out, title))
+
+
+def _signal(args: argparse.Namespace) -> None:
+    """Value learning's diagnostics over a run, from its metrics.jsonl and config alone."""
+    import json
+    from pathlib import Path
+
+    import yaml
+
+    from viewimag.analysis.viewpoints import signal_figure, signal_summary
+    from viewimag.envs.tasks import resolve_views
+    from viewimag.run.logger import read_metrics
+
+    run = Path(args.run)
+    if not (run / "metrics.jsonl").exists() or not (run / "config.yaml").exists():
+        raise UserError(f"{run}: not a training run directory (no metrics.jsonl and config.yaml)")
+    cfg = yaml.safe_load((run / "config.yaml").read_text())
+    metrics = read_metrics(run / "metrics.jsonl")
+    n = len(resolve_views(cfg["agent"]["viewpoint"]["candidates"], cfg["env"]["task"]))
+    try:
+        png = signal_figure(metrics, n, args.out or run / "value_signal.png", str(run))
+    except ValueError as e:
+        raise UserError(f"{run}: {e}") from None
+    summary = signal_summary(metrics)
+    (png.with_suffix(".json")).write_text(json.dumps(summary, indent=1))
+    print("\n".join(f"{k:<28} {v:.3f}" for k, v in summary.items()))
+    print(png)
 
 
 def _choices(args: argparse.Namespace) -> None:
@@ -559,6 +588,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--choices", action="store_true",
                    help="instead: the share of each viewpoint chosen per phase of training and the policy's entropy "
                         "and agreement with the critic, from metrics.jsonl (no checkpoint needed; <run>/choices.png)")
+    p.add_argument("--signal", action="store_true",
+                   help="instead: value learning's diagnostics over training (spread, gap, noise floor, argmax, "
+                        "probe flips, visibility), from metrics.jsonl (<run>/value_signal.png and .json)")
     p.add_argument("--out", help=".png or .pdf (default: <run>/viewpoints.png, or <run>/choices.png)")
     p.set_defaults(func=cmd_viewpoints)
 

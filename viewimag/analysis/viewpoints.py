@@ -93,3 +93,69 @@ def choices_figure(metrics: list[dict], title: str = ""):
         fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     return fig
+
+
+SIGNAL_KEYS = ("value_spread", "value_gap", "ema_gap", "argmax_entropy", "agreement", "ema_agreement",
+               "argmax_sees", "uniform_sees", "value_vis_corr")
+
+
+def signal_rows(metrics: list[dict], prefix: str) -> list[dict]:
+    """The training phases' rows that carry value learning's diagnostics (``prefix``: viewpoint or probe)."""
+    return [m for m in metrics if f"{prefix}/value_spread" in m]
+
+
+def signal_summary(metrics: list[dict], last: int = 3) -> dict[str, float]:
+    """The diagnostics averaged over the last ``last`` phases, for the batch (viewpoint/) and the probe set."""
+    out = {}
+    for prefix in ("viewpoint", "probe"):
+        rows = signal_rows(metrics, prefix)[-last:]
+        for key in (*SIGNAL_KEYS, "argmax_flips"):
+            values = [m[f"{prefix}/{key}"] for m in rows if f"{prefix}/{key}" in m]
+            if values:
+                out[f"{prefix}/{key}"] = float(np.mean(values))
+    return out
+
+
+def signal_figure(metrics: list[dict], candidates: int, out: str | Path, title: str = "") -> Path:
+    """Whether value learning's target is signal, over a run: the candidates' spread and best-minus-second gap
+    against the online-vs-EMA critic gap (the noise floor); the argmax's entropy against log N and π's agreement
+    with it; the probe set's flips; how often the argmax sees the target against a uniform choice."""
+    batch, probe = signal_rows(metrics, "viewpoint"), signal_rows(metrics, "probe")
+    if not batch:
+        raise ValueError("no value-learning diagnostics in these metrics (a vi-learn run logs them)")
+    plt = pyplot()
+    fig, ax = plt.subplots(1, 4, figsize=(17, 3.6))
+
+    def line(a, rows, key, **kw):
+        rows = [m for m in rows if key in m]
+        a.plot([m["step"] for m in rows], [m[key] for m in rows], **kw)
+
+    line(ax[0], batch, "viewpoint/value_spread", label="spread (std over candidates)")
+    line(ax[0], batch, "viewpoint/value_gap", label="best − second")
+    line(ax[0], batch, "viewpoint/ema_gap", ls="--", color="k", label="|online − EMA| (noise floor)")
+    ax[0].set_title("candidate values (return units)", fontsize=9)
+    line(ax[1], batch, "viewpoint/argmax_entropy", label="argmax entropy (batch)")
+    ax[1].axhline(np.log(candidates), color="gray", ls=":", label="log N (every candidate alike)")
+    b = ax[1].twinx()
+    line(b, batch, "viewpoint/agreement", color="tab:red", label="π = argmax")
+    line(b, batch, "viewpoint/ema_agreement", color="tab:purple", label="EMA argmax = argmax")
+    b.axhline(1 / candidates, color="tab:red", ls=":", lw=1)
+    b.set_ylim(0, 1)
+    b.legend(fontsize=7, loc="upper right")
+    ax[1].set_title("is there a best candidate? (red dotted: chance)", fontsize=9)
+    line(ax[2], probe, "probe/argmax_flips", marker=".", label="probe: argmax changed since last phase")
+    line(ax[2], probe, "probe/agreement", marker=".", label="probe: π = argmax")
+    ax[2].axhline(1 - 1 / candidates, color="gray", ls=":", label="flips of a random argmax")
+    ax[2].set_ylim(0, 1)
+    ax[2].set_title("a fixed probe set of states", fontsize=9)
+    line(ax[3], batch, "viewpoint/argmax_sees", label="argmax's view sees the target")
+    line(ax[3], batch, "viewpoint/uniform_sees", ls="--", label="a uniform view sees it")
+    line(ax[3], batch, "viewpoint/value_vis_corr", label="corr(value, visibility) per state")
+    ax[3].set_title("does value follow visibility?", fontsize=9)
+    for a in ax:
+        a.set_xlabel("env steps")
+        a.legend(fontsize=7, loc="upper left")
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    return save(fig, out)
