@@ -632,3 +632,19 @@ def test_the_posed_prior_takes_the_pose_and_behaviour_imagines_from_the_start_s_
     agent.update(batch)
     assert isinstance(seen[0], PosedDynamics)
     torch.testing.assert_close(seen[0].pose, pose_features(batch["c2w"][:, ::2, 1]).reshape(9, 12))
+
+
+def test_view_masking_hides_the_later_views_slots_at_a_share_of_the_steps():
+    torch.manual_seed(0)
+    cfg = WorldModelConfig(cnn_depth=4, deter=16, stoch=4, hidden=16, reward_units=16, view_dropout=0.3)
+    wm = WorldModel(views=3, action_dim=2, cfg=cfg)
+    D = wm.encoder.view_dim
+    embed = torch.rand(40, 50, 3 * D) + 0.1
+    masked = wm.mask_views(embed)
+    torch.testing.assert_close(masked[..., :D], embed[..., :D])  # the first view is never hidden
+    hidden = (masked[..., D:] == 0).all(-1)
+    assert ((masked[..., D:] == 0).any(-1) == hidden).all()  # a step hides both later views or neither
+    assert hidden.float().mean().item() == pytest.approx(0.3, abs=0.03)
+    torch.testing.assert_close(masked[~hidden], embed[~hidden])
+    with pytest.raises(Exception, match=r"agent.model.view_dropout=1.0: a probability, in \[0, 1\)"):
+        WorldModelConfig(view_dropout=1.0).validate()

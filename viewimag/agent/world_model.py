@@ -36,10 +36,16 @@ class WorldModelConfig:
     # is chosen before the observation, like an action of the observation process (False: DreamerV1; docs/
     # view-imagination.md, "Levers")
     prior_pose: bool = False
+    # View masking while training the world model (MV-MWM): each step's views after the first are hidden from the
+    # posterior with this probability (their embedding slots zeroed) and still reconstructed, so that the state
+    # holds what the first view shows and the others only add to it (0: off, DreamerV1)
+    view_dropout: float = 0.0
 
     def validate(self) -> None:
         if self.reward_head not in SCALAR_HEADS:
             raise UserError(f"agent.model.reward_head={self.reward_head}: valid: {', '.join(SCALAR_HEADS)}")
+        if not 0 <= self.view_dropout < 1:
+            raise UserError(f"agent.model.view_dropout={self.view_dropout}: a probability, in [0, 1)")
         if self.decode_stride < 1:
             raise UserError(f"agent.model.decode_stride={self.decode_stride}: must be >= 1")
 
@@ -82,6 +88,15 @@ class WorldModel(nn.Module):
         ``prior_pose``), else None."""
         return pose_features(c2w[..., -1, :, :]).float() if self.cfg.prior_pose else None
 
+    def mask_views(self, embed: torch.Tensor) -> torch.Tensor:
+        """The embedding (B, T, E) with the slots of the views after the first zeroed at a ``view_dropout`` share of
+        the steps (one draw per step for all of them)."""
+        D, V = self.encoder.view_dim, self.encoder.views
+        hide = torch.rand(embed.shape[:2], device=embed.device) < self.cfg.view_dropout
+        keep = torch.ones(*embed.shape[:2], embed.shape[-1], device=embed.device, dtype=embed.dtype)
+        keep[..., D:V * D] = (~hide).to(embed.dtype)[..., None]
+        return embed * keep
+
     def predict_reward(self, feat: torch.Tensor) -> torch.Tensor:
         return self.reward_head.mean(self.reward(feat))
 
@@ -94,6 +109,8 @@ class WorldModel(nn.Module):
         action (B, T, A) (the action that led to each step), reward (B, T) and, for a model that takes it,
         proprio (B, T, P)."""
         embed = self.embed(batch["images"], batch["c2w"], batch.get("proprio"))
+        if self.cfg.view_dropout and self.encoder.views > 1:
+            embed = self.mask_views(embed)
         post, prior = self.rssm.observe(embed, batch["action"], poses=self.prior_poses(batch["c2w"]))
         feat = feature(post)
         # The image's unit-variance Gaussian log-likelihood, up to constants: a sum of squared errors, averaged over
