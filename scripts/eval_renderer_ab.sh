@@ -1,10 +1,11 @@
 #!/bin/sh
 # Door renderer check: one checkpoint scored by eval-nerf with today's renderer (40 samples, coarse pass at 1/2 of the
 # threshold) and with the renderer of commit 17796e5 (48 samples, coarse at 1/8), one thread each, in parallel.
-# Run from anywhere; writes eval.* and eval_renderer_before.* beside this script.
+# Run from anywhere; writes eval.* and eval_renderer_before.* into $RESULTS (relative to the repository root).
 set -eu
-ROOT=$(cd "$(dirname "$0")/../.." && pwd)
-OUT=$ROOT/results/nerf-door80e5-6k-proprio-rerun
+RESULTS=results/nerf-door80e5-6k-proprio-rerun
+ROOT=$(cd "$(dirname "$0")/.." && pwd)
+OUT=$ROOT/$RESULTS
 CK=$ROOT/runs/nerf-door80e5-6k-proprio/nerf.pt DATA=$ROOT/data/door_eval.h5
 OLD=$(mktemp -d)/old
 git -C "$ROOT" worktree add --detach "$OLD" 17796e5 >/dev/null
