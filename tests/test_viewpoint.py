@@ -210,6 +210,8 @@ def test_value_diagnostics_by_hand():
     assert d["viewpoint/value_gap"] == pytest.approx((1.0 + 5.0 + 2.5) / 3)
     assert d["viewpoint/argmax_entropy"] == pytest.approx(np.log(3))  # argmax 1, 2, 0: each candidate once
     assert d["viewpoint/ema_gap"] == pytest.approx((0.5 + 0.5 + 3.5) / 9)
+    # centred per state: row 0's shifts sum to 0 (unchanged), row 2's 3.5 on one candidate is 3.5·(2/3, 1/3, 1/3)
+    assert d["viewpoint/ema_gap_centred"] == pytest.approx((0.5 + 0.5 + 3.5 * (2 / 3 + 1 / 3 + 1 / 3)) / 9)
     assert d["viewpoint/ema_agreement"] == pytest.approx(2 / 3)
     assert d["viewpoint/agreement"] == pytest.approx(2 / 3)
     assert d["viewpoint/argmax_sees"] == pytest.approx(2 / 3)  # rows 0 and 1 choose a candidate that sees it

@@ -159,7 +159,8 @@ def value_diagnostics(values: torch.Tensor, ema_values: torch.Tensor, logits: to
 
     spread: the candidates' std per state; gap: best minus second best; argmax_entropy: the entropy of the
     batch's argmax histogram (log N: every candidate as often); agreement: how often π's most likely candidate is
-    the argmax; ema_gap: mean |online − EMA|; ema_agreement:
+    the argmax; ema_gap: mean |online − EMA|, and ema_gap_centred the same of the values relative to each state's
+    mean over candidates (what an argmax sees: a shift common to all candidates cancels); ema_agreement:
     how often the two critics' argmax agree; argmax_sees / uniform_sees: how often the argmax candidate (a
     uniform one) sees the target; value_vis_corr: the per-state correlation across candidates of value and
     visibility, over the states where some but not all candidates see it."""
@@ -170,6 +171,8 @@ def value_diagnostics(values: torch.Tensor, ema_values: torch.Tensor, logits: to
     out = {"viewpoint/value_spread": values.std(-1).mean(), "viewpoint/value_gap": (top2[:, 0] - top2[:, 1]).mean(),
            "viewpoint/argmax_entropy": _entropy(hist),
            "viewpoint/ema_gap": (values - ema_values).abs().mean(),
+           "viewpoint/ema_gap_centred": ((values - values.mean(-1, keepdim=True))
+                                         - (ema_values - ema_values.mean(-1, keepdim=True))).abs().mean(),
            "viewpoint/ema_agreement": (ema_values.argmax(-1) == best).float().mean(),
            "viewpoint/agreement": (logits.argmax(-1) == best).float().mean()}
     if visible is None:

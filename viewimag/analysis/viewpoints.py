@@ -95,8 +95,8 @@ def choices_figure(metrics: list[dict], title: str = ""):
     return fig
 
 
-SIGNAL_KEYS = ("value_spread", "value_gap", "ema_gap", "argmax_entropy", "agreement", "ema_agreement",
-               "argmax_sees", "uniform_sees", "value_vis_corr")
+SIGNAL_KEYS = ("value_spread", "value_gap", "ema_gap", "ema_gap_centred", "argmax_entropy", "agreement",
+               "ema_agreement", "argmax_sees", "uniform_sees", "value_vis_corr")
 
 
 def signal_rows(metrics: list[dict], prefix: str) -> list[dict]:
@@ -132,7 +132,9 @@ def signal_figure(metrics: list[dict], candidates: int, out: str | Path, title: 
 
     line(ax[0], batch, "viewpoint/value_spread", label="spread (std over candidates)")
     line(ax[0], batch, "viewpoint/value_gap", label="best − second")
-    line(ax[0], batch, "viewpoint/ema_gap", ls="--", color="k", label="|online − EMA| (noise floor)")
+    line(ax[0], batch, "viewpoint/ema_gap", ls="--", color="k", label="|online − EMA|")
+    line(ax[0], batch, "viewpoint/ema_gap_centred", ls=":", color="k",
+         label="the same, each state centred (noise floor)")
     ax[0].set_title("candidate values (return units)", fontsize=9)
     line(ax[1], batch, "viewpoint/argmax_entropy", label="argmax entropy (batch)")
     ax[1].axhline(np.log(candidates), color="gray", ls=":", label="log N (every candidate alike)")
