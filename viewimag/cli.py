@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 
 from viewimag.errors import UserError
@@ -463,21 +464,14 @@ def _choice_visibility(args: argparse.Namespace) -> None:
 
 
 def cmd_bench(args: argparse.Namespace) -> None:
-    from viewimag.benchmarks import agent as bench_agent
-    from viewimag.benchmarks import env as bench_env
-    from viewimag.benchmarks import expert as bench_expert
-    from viewimag.benchmarks import nerf as bench_nerf
-    from viewimag.benchmarks import vi as bench_vi
-
     if args.what in TRAINING_BENCHES:
         from viewimag.run.process import tune_glibc_for_training
 
         tune_glibc_for_training()
-    {"env": bench_env.main, "nerf": bench_nerf.main, "agent": bench_agent.main, "vi": bench_vi.main,
-     "expert": bench_expert.main}[args.what](args)
+    importlib.import_module(f"viewimag.benchmarks.{args.what}").main(args)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(argv: list[str] = ()) -> argparse.ArgumentParser:
     parser = _Parser(prog="viewimag", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
@@ -666,40 +660,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_smoke)
 
     p = sub.add_parser("bench", help="benchmarks that print a table against a baseline run alongside")
-    benches = p.add_subparsers(dest="what", required=True, metavar="{env,nerf,agent,vi,expert}")
-    b = benches.add_parser("env", help="environment steps/s, serial and in parallel collection")
-    b.add_argument("--steps", type=int, default=100, help="environment steps per measurement")
-    b.add_argument("--episodes", type=int, default=4, help="episodes per parallel-collection measurement")
-    b = benches.add_parser("nerf", help="our renderer against the naive one: time, PSNR, peak memory")
-    b.add_argument("--checkpoint", required=True, help="nerf.pt of a train-nerf run")
-    b.add_argument("--data", required=True, help="held-out dataset to measure PSNR on")
-    b.add_argument("--repeats", type=int, default=3, help="timed passes of our renderer (the median counts)")
-    b.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda, cuda:1 ...")
-    b = benches.add_parser("agent", help="seconds per training update at both sizes and precisions, acting rate")
-    b.add_argument("--steps", type=int, default=100, help="environment steps per acting measurement")
-    b.add_argument("--updates", type=int, default=5, help="CPU-size updates timed per precision")
-    b.add_argument("--paper-updates", type=int, default=2, help="paper-size updates timed per precision")
-    b.add_argument("--no-compile", action="store_true", help="skip the compiled updates (each compiles for minutes)")
-    b = benches.add_parser("vi", help="view-imagination's costs per environment step and per update")
-    b.add_argument("--updates", type=int, default=5, help="CPU-size updates timed per candidate set")
-    b.add_argument("--checkpoint", help="nerf.pt of a train-nerf run (else the oracle alone)")
-    b = benches.add_parser("expert", help="the scripted expert's success at several noise levels, against random")
-    b.add_argument("--task", default="Lift")
-    b.add_argument("--episodes", type=int, default=4, help="episodes per policy")
-    b.add_argument("--noise", type=lambda s: [float(x) for x in s.split(",")], default=[0.0, 0.1, 0.3],
-                   help="comma-separated noise levels (default: 0,0.1,0.3)")
-    b.add_argument("--out", help="also write the rows to this JSON file")
-    b.add_argument("overrides", nargs="*", help="environment key=value (e.g. actions=position_yaw hand_box=true)")
+    benches = p.add_subparsers(dest="what", required=True, metavar="{" + ",".join(BENCHES) + "}")
+    for name, help_ in BENCHES.items():
+        b = benches.add_parser(name, help=help_)
+        if argv[:2] == ["bench", name]:  # its options are declared beside it: imported only when it runs
+            importlib.import_module(f"viewimag.benchmarks.{name}").add_arguments(b)
     p.set_defaults(func=cmd_bench)
     return parser
 
 
 JEMALLOC_COMMANDS = ("train-nerf", "bench", "eval")  # not train: see viewimag/run/process.py
 TRAINING_BENCHES = ("agent", "vi")  # they time what train does, under train's allocator
+# viewimag bench NAME: viewimag/benchmarks/NAME.py declares its options (add_arguments) beside its main
+BENCHES = {"env": "environment steps/s, serial and in parallel collection",
+           "nerf": "our renderer against the naive one: time, PSNR, peak memory",
+           "agent": "seconds per training update at both sizes and precisions, acting rate",
+           "vi": "view-imagination's costs per environment step and per update",
+           "expert": "the scripted expert's success at several noise levels, against random"}
 
 
 def main(argv: list[str] | None = None) -> None:
-    args = build_parser().parse_args(argv)
+    args = build_parser(sys.argv[1:] if argv is None else list(argv)).parse_args(argv)
     if argv is None and args.command in JEMALLOC_COMMANDS and getattr(args, "what", None) not in TRAINING_BENCHES:
         from viewimag.run.process import reexec_with_jemalloc
 

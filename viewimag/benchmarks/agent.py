@@ -163,6 +163,15 @@ def row_label(precision: str, compile: bool, overrides: tuple[str, ...]) -> str:
         f" ({', '.join(o.rsplit('.', 1)[-1] for o in overrides)}: other maths)" if overrides else "")
 
 
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """``viewimag bench agent``'s options."""
+    parser.add_argument("--steps", type=int, default=100, help="environment steps per acting measurement")
+    parser.add_argument("--updates", type=int, default=5, help="CPU-size updates timed per precision")
+    parser.add_argument("--paper-updates", type=int, default=2, help="paper-size updates timed per precision")
+    parser.add_argument("--no-compile", action="store_true",
+                        help="skip the compiled updates (each compiles for minutes)")
+
+
 def main(args: argparse.Namespace) -> None:
     device = resolve_device("auto")
     # bf16 only where the device computes it: emulated, it takes many times fp32's time and says nothing

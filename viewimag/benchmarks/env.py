@@ -85,6 +85,12 @@ def collection_rate(workers: int, episodes: int, views: str, horizon: int) -> fl
     return (len(stamps) - workers) / (stamps[-1] - stamps[workers - 1])
 
 
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """``viewimag bench env``'s options."""
+    parser.add_argument("--steps", type=int, default=100, help="environment steps per measurement")
+    parser.add_argument("--episodes", type=int, default=4, help="episodes per parallel-collection measurement")
+
+
 def main(args: argparse.Namespace) -> None:
     steps, task = args.steps, "Lift"
     raw0, ours0, env = compare(task, [], steps)

@@ -39,6 +39,16 @@ def rollouts(env: ViewEnv, policy: str, noise: float, episodes: int, seed: int =
             "return": float(np.mean(returns)), "first_success_step": float(np.mean(first)) if first else None}
 
 
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """``viewimag bench expert``'s options."""
+    parser.add_argument("--task", default="Lift")
+    parser.add_argument("--episodes", type=int, default=4, help="episodes per policy")
+    parser.add_argument("--noise", type=lambda s: [float(x) for x in s.split(",")], default=[0.0, 0.1, 0.3],
+                        help="comma-separated noise levels (default: 0,0.1,0.3)")
+    parser.add_argument("--out", help="also write the rows to this JSON file")
+    parser.add_argument("overrides", nargs="*", help="environment key=value (e.g. actions=position_yaw hand_box=true)")
+
+
 def main(args: argparse.Namespace) -> None:
     config = apply_overrides(EnvConfig(task=args.task, views=""), args.overrides)
     env = ViewEnv(config)

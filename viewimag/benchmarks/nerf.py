@@ -41,6 +41,14 @@ def _peak_mib(device: torch.device) -> float:
     return float("nan")
 
 
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """``viewimag bench nerf``'s options."""
+    parser.add_argument("--checkpoint", required=True, help="nerf.pt of a train-nerf run")
+    parser.add_argument("--data", required=True, help="held-out dataset to measure PSNR on")
+    parser.add_argument("--repeats", type=int, default=3, help="timed passes of our renderer (the median counts)")
+    parser.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda, cuda:1 ...")
+
+
 def main(args: argparse.Namespace) -> None:
     if args.repeats < 1:
         raise UserError(f"--repeats {args.repeats}: at least one timed pass")

@@ -125,6 +125,12 @@ def per_step_table(task: str, checkpoint: str | None, updates: int) -> str:
     return "\n".join(lines)
 
 
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """``viewimag bench vi``'s options."""
+    parser.add_argument("--updates", type=int, default=5, help="CPU-size updates timed per candidate set")
+    parser.add_argument("--checkpoint", help="nerf.pt of a train-nerf run (else the oracle alone)")
+
+
 def main(args: argparse.Namespace) -> None:
     task = "Lift"
     if args.checkpoint:
