@@ -95,20 +95,6 @@ def _synthesizer(args: argparse.Namespace):
     return make_synthesizer(SynthesisConfig(args.synthesizer, args.checkpoint, options), device), meta
 
 
-def _eval_data(args: argparse.Namespace, meta):
-    from viewimag.envs.dataset import MultiViewDataset
-
-    data = MultiViewDataset(args.data)
-    trained = {v.name for v in meta.viewpoints}
-    unknown = [v.name for v in data.viewpoints if v.name not in trained and not v.is_free]
-    if data.task != meta.task or unknown:
-        data.close()
-        raise UserError(f"{args.data}: task {data.task} with views {', '.join(data.viewpoint_names[:3])}... does not "
-                        f"match the NeRF's training data (task {meta.task}, {len(meta.viewpoints)} views): "
-                        + (f"named cameras {', '.join(unknown)} were not among them" if unknown else "another task"))
-    return data
-
-
 def _view_indices(data, names: list[str], flag: str) -> list[int]:
     """Indices of the named viewpoints of ``data``; an unknown name is a UserError naming ``flag``."""
     unknown = [n for n in names if n not in data.viewpoint_names]
@@ -122,7 +108,7 @@ def cmd_eval_nerf(args: argparse.Namespace) -> None:
     from viewimag.run.logger import provenance
 
     synth, meta = _synthesizer(args)
-    with _eval_data(args, meta) as data:
+    with nerf_eval.open_eval_data(args.data, meta) as data:
         means, held_out = nerf_eval.baseline_means(meta, data)
         results = nerf_eval.evaluate(synth, data, means, args.real_view, args.stride, episodes=args.episodes,
                                      held_out_means=held_out)
@@ -133,10 +119,11 @@ def cmd_eval_nerf(args: argparse.Namespace) -> None:
 
 
 def cmd_nerf_figure(args: argparse.Namespace) -> None:
+    from viewimag.analysis import nerf_eval
     from viewimag.analysis.views import imagined_rows, true_vs_imagined_figure
 
     synth, meta = _synthesizer(args)
-    with _eval_data(args, meta) as data:
+    with nerf_eval.open_eval_data(args.data, meta) as data:
         names = data.viewpoint_names
         (real,) = _view_indices(data, [args.real_view], "--real-view")
         picks = _view_indices(data, args.views.split(","), "--views") if args.views else \
@@ -236,22 +223,10 @@ def cmd_snapshots(args: argparse.Namespace) -> None:
 
 
 def cmd_eval(args: argparse.Namespace) -> None:
-    import json
-    from pathlib import Path
+    from viewimag.run.evaluate import evaluate_to_file
 
-    from viewimag.run.evaluate import evaluate
-    from viewimag.run.figures import plot_run
-    from viewimag.run.logger import read_metrics
-
-    if args.episodes <= 0:
-        raise UserError(f"--episodes {args.episodes}: must be positive")
-    result = evaluate(args.run, args.episodes, log=lambda line: print(line, flush=True), policy=args.policy,
-                      video=args.video, snapshot=args.snapshot)
-    name = "eval.json" if args.policy == "agent" else f"eval-{args.policy}.json"
-    out = Path(args.out or Path(args.run) / (f"eval-snapshot-{args.snapshot:08d}.json" if args.snapshot else name))
-    out.write_text(json.dumps(result, indent=2))
-    if args.policy != "agent" and not args.out:  # the run's return curve shows the baseline from now on
-        plot_run(Path(args.run), read_metrics(Path(args.run) / "metrics.jsonl"), result["prefill_policy"])
+    result, out = evaluate_to_file(args.run, args.episodes, args.policy, args.video, args.snapshot, args.out,
+                                   log=lambda line: print(line, flush=True))
     print(f"return {result['return_mean']:.1f} ± {result['return_std']:.1f}, success {result['success_rate']:.0%} "
           f"over {args.episodes} episodes at env step {result['env_steps']:,}; {out}")
 
@@ -260,14 +235,8 @@ def cmd_export(args: argparse.Namespace) -> None:
     if (args.run is None) == (args.nerf is None):
         raise UserError("export takes one of --run (a training run) and --nerf (a NeRF checkpoint)")
     if args.nerf:
-        from pathlib import Path
-
         from viewimag.synthesis.nerf.checkpoint import export_half
 
-        if Path(args.out).is_dir():
-            raise UserError(f"--out {args.out}: a directory; name the file to write ({Path(args.out) / 'nerf.pt'})")
-        if Path(args.out).resolve() == Path(args.nerf).resolve():
-            raise UserError(f"--out {args.out} is the checkpoint itself: the fp32 weights would be lost")
         path = export_half(args.nerf, args.out)
         print(f"{path} ({path.stat().st_size / 1e6:.1f} MB, fp16 weights): train takes synthesis.checkpoint={path}")
         return
@@ -304,28 +273,9 @@ def cmd_viewpoints(args: argparse.Namespace) -> None:
 
 
 def _signal(args: argparse.Namespace) -> None:
-    """Value learning's diagnostics over a run, from its metrics.jsonl and config alone."""
-    import json
-    from pathlib import Path
+    from viewimag.analysis.viewpoints import signal_report
 
-    import yaml
-
-    from viewimag.analysis.viewpoints import signal_figure, signal_summary
-    from viewimag.envs.tasks import resolve_views
-    from viewimag.run.logger import read_metrics
-
-    run = Path(args.run)
-    if not (run / "metrics.jsonl").exists() or not (run / "config.yaml").exists():
-        raise UserError(f"{run}: not a training run directory (no metrics.jsonl and config.yaml)")
-    cfg = yaml.safe_load((run / "config.yaml").read_text())
-    metrics = read_metrics(run / "metrics.jsonl")
-    n = len(resolve_views(cfg["agent"]["viewpoint"]["candidates"], cfg["env"]["task"]))
-    try:
-        png = signal_figure(metrics, n, args.out or run / "value_signal.png", str(run))
-    except ValueError as e:
-        raise UserError(f"{run}: {e}") from None
-    summary = signal_summary(metrics)
-    (png.with_suffix(".json")).write_text(json.dumps(summary, indent=1))
+    summary, png = signal_report(args.run, args.out)
     print("\n".join(f"{k:<28} {v:.3f}" for k, v in summary.items()))
     print(png)
 

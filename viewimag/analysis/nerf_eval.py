@@ -142,3 +142,17 @@ def heldout_table(runs: dict[str, list[dict]]) -> str:
                   if label != base and common else "")
         lines.append(f"{label:<{width}} {last:>9} {r[last][0]:>+9.2f} {r[last][1]:>+8.2f} | {versus}")
     return "\n".join(lines)
+
+
+def open_eval_data(path: str | Path, meta):
+    """The dataset at ``path``, open, once it is checked to fit the NeRF whose metadata is ``meta`` (its task, and
+    named cameras among those it was trained on); else a UserError. The caller closes it (a context manager)."""
+    data = MultiViewDataset(path)
+    trained = {v.name for v in meta.viewpoints}
+    unknown = [v.name for v in data.viewpoints if v.name not in trained and not v.is_free]
+    if data.task != meta.task or unknown:
+        data.close()
+        raise UserError(f"{path}: task {data.task} with views {', '.join(data.viewpoint_names[:3])}... does not "
+                        f"match the NeRF's training data (task {meta.task}, {len(meta.viewpoints)} views): "
+                        + (f"named cameras {', '.join(unknown)} were not among them" if unknown else "another task"))
+    return data

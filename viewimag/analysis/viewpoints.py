@@ -161,3 +161,29 @@ def signal_figure(metrics: list[dict], candidates: int, out: str | Path, title: 
         fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     return save(fig, out)
+
+
+def signal_report(run: str | Path, out: str | Path | None = None) -> tuple[dict[str, float], Path]:
+    """``signal_figure`` of a run (to ``out``, default RUN/value_signal.png) from its metrics.jsonl and config alone,
+    and ``signal_summary`` beside it (.json)."""
+    import json
+
+    import yaml
+
+    from viewimag.envs.tasks import resolve_views
+    from viewimag.errors import UserError
+    from viewimag.run.logger import read_metrics
+
+    run = Path(run)
+    if not (run / "metrics.jsonl").exists() or not (run / "config.yaml").exists():
+        raise UserError(f"{run}: not a training run directory (no metrics.jsonl and config.yaml)")
+    cfg = yaml.safe_load((run / "config.yaml").read_text())
+    metrics = read_metrics(run / "metrics.jsonl")
+    n = len(resolve_views(cfg["agent"]["viewpoint"]["candidates"], cfg["env"]["task"]))
+    try:
+        png = signal_figure(metrics, n, out or run / "value_signal.png", str(run))
+    except ValueError as e:
+        raise UserError(f"{run}: {e}") from None
+    summary = signal_summary(metrics)
+    png.with_suffix(".json").write_text(json.dumps(summary, indent=1))
+    return summary, png

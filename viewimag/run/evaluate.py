@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +12,8 @@ from viewimag.errors import UserError
 from viewimag.run.checkpoint import open_run
 from viewimag.run.collect import episode_seed
 from viewimag.run.episode import episode_frames, run_episode, save_episodes, summary
+from viewimag.run.figures import plot_run
+from viewimag.run.logger import read_metrics
 
 
 def evaluate(run_dir: str | Path, episodes: int, log=print, policy: str = "agent",
@@ -45,3 +48,19 @@ def evaluate(run_dir: str | Path, episodes: int, log=print, policy: str = "agent
             "env_steps": state["counters"]["env_steps"], "episodes": episodes,
             "return_mean": float(np.mean(returns)), "return_std": float(np.std(returns)),
             "success_rate": float(np.mean(successes)), "returns": returns}
+
+
+def evaluate_to_file(run_dir: str | Path, episodes: int, policy: str = "agent", video: str | Path | None = None,
+                     snapshot: int | None = None, out: str | Path | None = None, log=print) -> tuple[dict, Path]:
+    """``evaluate``, written as JSON to ``out`` (default: the run's eval.json, eval-POLICY.json or
+    eval-snapshot-STEP.json); a baseline written into the run is drawn on its return curve from then on."""
+    if episodes <= 0:
+        raise UserError(f"--episodes {episodes}: must be positive")
+    result = evaluate(run_dir, episodes, log=log, policy=policy, video=video, snapshot=snapshot)
+    name = f"eval-snapshot-{snapshot:08d}.json" if snapshot else "eval.json" if policy == "agent" else \
+        f"eval-{policy}.json"
+    path = Path(out or Path(run_dir) / name)
+    path.write_text(json.dumps(result, indent=2))
+    if policy != "agent" and not out:
+        plot_run(Path(run_dir), read_metrics(Path(run_dir) / "metrics.jsonl"), result["prefill_policy"])
+    return result, path

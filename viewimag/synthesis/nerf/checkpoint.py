@@ -67,6 +67,10 @@ def load_model(path: str | Path, device: torch.device | str = "cpu") -> tuple[Vi
 def export_half(path: str | Path, out: str | Path) -> Path:
     """A trained NeRF with its floating-point weights stored as fp16 (half the size, for shipping):
     ``load_model`` casts them back to fp32, so it renders as the original does up to fp16 rounding."""
+    if Path(out).is_dir():
+        raise UserError(f"--out {out}: a directory; name the file to write ({Path(out) / 'nerf.pt'})")
+    if Path(out).resolve() == Path(path).resolve():
+        raise UserError(f"--out {out} is the checkpoint itself: the fp32 weights would be lost")
     load_model(path)  # a clear error for anything that is not a loadable NeRF
     blob = torch.load(path, map_location="cpu", weights_only=False)
     blob["model"] = {k: v.half() if v.is_floating_point() else v for k, v in blob["model"].items()}
