@@ -247,55 +247,16 @@ def cmd_export(args: argparse.Namespace) -> None:
 
 
 def cmd_viewpoints(args: argparse.Namespace) -> None:
+    from viewimag.analysis import viewpoints
+
     if args.choices:
-        return _choices(args)
-    if args.signal:
-        return _signal(args)
-    from pathlib import Path
-
-    import numpy as np
-
-    from viewimag.analysis.viewpoints import viewpoint_figure
-    from viewimag.run.checkpoint import greedy_episode
-    from viewimag.run.imagine import inspect_viewpoints
-
-    if args.states <= 0:
-        raise UserError(f"--states {args.states}: must be positive")
-    agent, imaginer, cfg, episode, extra = greedy_episode(args.run, args.seed)
-    if imaginer is None:
-        raise UserError(f"{args.run}: not a view-imagination run (agent.viewpoint.mode=none)")
-    T = len(episode["reward"])
-    steps = [int(t) for t in np.linspace(1, T - 1, args.states).round()]
-    rows = inspect_viewpoints(agent, imaginer, episode, extra["real_K"], extra["xml"], steps)
-    out = args.out or Path(args.run) / "viewpoints.png"
-    title = f"{args.run}: critic value of every candidate viewpoint (env step {extra['env_steps']:,})"
-    print(viewpoint_figure(rows, [v.name for v in imaginer.candidates], out, title))
-
-
-def _signal(args: argparse.Namespace) -> None:
-    from viewimag.analysis.viewpoints import signal_report
-
-    summary, png = signal_report(args.run, args.out)
-    print("\n".join(f"{k:<28} {v:.3f}" for k, v in summary.items()))
-    print(png)
-
-
-def _choices(args: argparse.Namespace) -> None:
-    """π's choices over a run, from its metrics.jsonl alone (a run restored from results/ has no checkpoint)."""
-    from pathlib import Path
-
-    from viewimag.analysis.viewpoints import choices_figure
-    from viewimag.plotting import save
-    from viewimag.run.logger import read_metrics
-
-    metrics = Path(args.run) / "metrics.jsonl"
-    if not metrics.exists():
-        raise UserError(f"{args.run}: no metrics.jsonl (not a training run directory)")
-    fig = choices_figure(read_metrics(metrics), f"{args.run}: the viewpoints chosen over training")
-    if fig is None:
-        raise UserError(f"{args.run}: no viewpoint choices after the prefill in its metrics.jsonl "
-                        "(not a view-imagination run, or still in its prefill)")
-    print(save(fig, args.out or Path(args.run) / "choices.png"))
+        print(viewpoints.choices_report(args.run, args.out))
+    elif args.signal:
+        summary, png = viewpoints.signal_report(args.run, args.out)
+        print("\n".join(f"{k:<28} {v:.3f}" for k, v in summary.items()))
+        print(png)
+    else:
+        print(viewpoints.viewpoints_report(args.run, args.seed, args.states, args.out))
 
 
 def cmd_sweep(args: argparse.Namespace) -> None:
@@ -328,45 +289,10 @@ def cmd_sweep(args: argparse.Namespace) -> None:
 
 
 def cmd_plot(args: argparse.Namespace) -> None:
-    from pathlib import Path
+    from viewimag.analysis.results import plot
 
-    from viewimag.analysis import results as res
-    from viewimag.analysis.claims import claims, write_claims
-
-    if all((Path(d) / "metrics.jsonl").exists() and not (Path(d) / "sweep.json").exists() for d in args.runs):
-        return _plot_nerf_runs(args)
-    sweeps = [res.load_sweep(d) for d in args.runs]
-    if not any(s["curves"] for s in sweeps):
-        raise UserError(f"no test returns yet in {', '.join(args.runs)}")
-    out = Path(args.out or Path(args.runs[0]) / "figure1")
-    for path in res.figure([panel for s in sweeps for panel in res.panels(s)], out):
-        print(path)
-    for path in res.write_table(res.table(sweeps), out.parent / "results"):
-        print(path)
-    print((out.parent / "results.md").read_text())
-    if rows := claims(sweeps):
-        md, _ = write_claims(rows, out.parent / "claims")
-        print(md.read_text())
-
-
-def _plot_nerf_runs(args: argparse.Namespace) -> None:
-    """train-nerf runs (with --eval-data) compared: their held-out curves in one figure, and a table."""
-    from pathlib import Path
-
-    from viewimag.analysis.nerf_eval import heldout_table
-    from viewimag.run.figures import heldout_curve, heldout_rows
-    from viewimag.run.logger import read_metrics
-
-    runs = {}
-    for d in args.runs:
-        label = Path(d).name if Path(d).name not in runs else d
-        runs[label] = read_metrics(Path(d) / "metrics.jsonl")
-        if not heldout_rows(runs[label]):
-            raise UserError(f"{d}: no held-out scores in its metrics.jsonl (train-nerf --eval-data records them); "
-                            "plot takes sweep directories or train-nerf runs")
-    out = Path(args.out or Path(args.runs[0]) / "heldout_compare")
-    print(heldout_curve(runs, out.with_suffix(".png")))
-    print(heldout_table(runs))
+    for line in plot(args.runs, args.out):
+        print(line)
 
 
 def cmd_saliency(args: argparse.Namespace) -> None:
@@ -391,26 +317,13 @@ def cmd_visibility(args: argparse.Namespace) -> None:
     from viewimag.analysis.visibility import visibility_table
 
     if args.run:
-        return _choice_visibility(args)
+        from viewimag.analysis.visibility import write_run_choices
+
+        print(write_run_choices(args.run, args.episodes, args.out, log=lambda line: print(line, flush=True)))
+        return
     env_cfg = _env_config(args)
     visibility_table(env_cfg, [s.strip() for s in args.sets.split(",")], args.policies.split(","), args.episodes,
                      args.stride, args.out, log=lambda line: print(line, flush=True))
-
-
-def _choice_visibility(args: argparse.Namespace) -> None:
-    """How often a view-imagination run's chosen viewpoint sees the target, over greedy test episodes."""
-    import json
-    from pathlib import Path
-
-    from viewimag.analysis.visibility import run_choices
-
-    result = run_choices(args.run, args.episodes, log=lambda line: print(line, flush=True))
-    print(f"{args.run} at env step {result['env_steps']:,}, {result['steps']} steps of {args.episodes} test episodes: "
-          f"the chosen viewpoint sees the {result['target']} in {result['chosen_sees']:.0%} of steps; some "
-          f"candidate in {result['oracle_sees']:.0%}; a uniformly random one in {result['uniform_sees']:.0%}; the best "
-          f"fixed one ({result['best_fixed']}) in {result['best_fixed_sees']:.0%}")
-    out = Path(args.out) if args.out else Path(args.run) / "choice_visibility.json"
-    out.write_text(json.dumps(result, indent=1))
 
 
 def cmd_bench(args: argparse.Namespace) -> None:

@@ -156,3 +156,20 @@ def open_eval_data(path: str | Path, meta):
                         f"match the NeRF's training data (task {meta.task}, {len(meta.viewpoints)} views): "
                         + (f"named cameras {', '.join(unknown)} were not among them" if unknown else "another task"))
     return data
+
+
+def compare_runs(runs: list[str], out: str | None = None) -> list[str]:
+    """train-nerf runs (with --eval-data) compared: their held-out curves in one figure, and a table (the lines to
+    print)."""
+    from viewimag.run.figures import heldout_curve
+    from viewimag.run.logger import read_metrics
+
+    curves = {}
+    for d in runs:
+        label = Path(d).name if Path(d).name not in curves else d
+        curves[label] = read_metrics(Path(d) / "metrics.jsonl")
+        if not heldout_rows(curves[label]):
+            raise UserError(f"{d}: no held-out scores in its metrics.jsonl (train-nerf --eval-data records them); "
+                            "plot takes sweep directories or train-nerf runs")
+    path = Path(out or Path(runs[0]) / "heldout_compare")
+    return [str(heldout_curve(curves, path.with_suffix(".png"))), heldout_table(curves)]

@@ -197,3 +197,25 @@ def write_table(results: dict, out: str | Path) -> tuple[Path, Path]:
     md.write_text("\n".join(lines) + "\n")
     js.write_text(json.dumps(results, indent=2))
     return md, js
+
+
+def plot(runs: list[str], out: str | None = None) -> list[str]:
+    """``viewimag plot``: for sweep directories, Figure 1, the results table and the claims (the lines to print:
+    the files written and the tables); for train-nerf runs, their held-out curves compared."""
+    from viewimag.analysis.claims import claims, write_claims
+
+    if all((Path(d) / "metrics.jsonl").exists() and not (Path(d) / "sweep.json").exists() for d in runs):
+        from viewimag.analysis.nerf_eval import compare_runs
+
+        return compare_runs(runs, out)
+    sweeps = [load_sweep(d) for d in runs]
+    if not any(s["curves"] for s in sweeps):
+        raise UserError(f"no test returns yet in {', '.join(runs)}")
+    path = Path(out or Path(runs[0]) / "figure1")
+    lines = [str(p) for p in figure([panel for s in sweeps for panel in panels(s)], path)]
+    lines += [str(p) for p in write_table(table(sweeps), path.parent / "results")]
+    lines.append((path.parent / "results.md").read_text())
+    if rows := claims(sweeps):
+        md, _ = write_claims(rows, path.parent / "claims")
+        lines.append(md.read_text())
+    return lines

@@ -187,3 +187,38 @@ def signal_report(run: str | Path, out: str | Path | None = None) -> tuple[dict[
     summary = signal_summary(metrics)
     png.with_suffix(".json").write_text(json.dumps(summary, indent=1))
     return summary, png
+
+
+def viewpoints_report(run: str | Path, seed: int, states: int, out: str | Path | None = None) -> Path:
+    """``viewpoint_figure`` of ``states`` steps spread over one greedy episode of a view-imagination run (to ``out``,
+    default RUN/viewpoints.png)."""
+    from viewimag.errors import UserError
+    from viewimag.run.checkpoint import greedy_episode
+    from viewimag.run.imagine import inspect_viewpoints
+
+    if states <= 0:
+        raise UserError(f"--states {states}: must be positive")
+    agent, imaginer, cfg, episode, extra = greedy_episode(run, seed)
+    if imaginer is None:
+        raise UserError(f"{run}: not a view-imagination run (agent.viewpoint.mode=none)")
+    T = len(episode["reward"])
+    steps = [int(t) for t in np.linspace(1, T - 1, states).round()]
+    rows = inspect_viewpoints(agent, imaginer, episode, extra["real_K"], extra["xml"], steps)
+    title = f"{run}: critic value of every candidate viewpoint (env step {extra['env_steps']:,})"
+    return viewpoint_figure(rows, [c.name for c in imaginer.candidates], out or Path(run) / "viewpoints.png", title)
+
+
+def choices_report(run: str | Path, out: str | Path | None = None) -> Path:
+    """``choices_figure`` of a run from its metrics.jsonl alone (a run restored from results/ has no checkpoint),
+    to ``out`` (default RUN/choices.png)."""
+    from viewimag.errors import UserError
+    from viewimag.run.logger import read_metrics
+
+    metrics = Path(run) / "metrics.jsonl"
+    if not metrics.exists():
+        raise UserError(f"{run}: no metrics.jsonl (not a training run directory)")
+    fig = choices_figure(read_metrics(metrics), f"{run}: the viewpoints chosen over training")
+    if fig is None:
+        raise UserError(f"{run}: no viewpoint choices after the prefill in its metrics.jsonl "
+                        "(not a view-imagination run, or still in its prefill)")
+    return save(fig, out or Path(run) / "choices.png")

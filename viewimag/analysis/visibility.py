@@ -142,3 +142,14 @@ def run_choices(run: str | Path, episodes: int, log=print) -> dict:
         env.close()
     result = choice_summary(np.concatenate(seen), np.concatenate(chosen), [v.name for v in imaginer.candidates])
     return result | {"run": str(run), "env_steps": state["counters"]["env_steps"], "target": env.spec.target_body}
+
+
+def write_run_choices(run: str | Path, episodes: int, out: str | Path | None = None, log=print) -> str:
+    """``run_choices`` written to ``out`` (default RUN/choice_visibility.json); a line that says what it found."""
+    result = run_choices(run, episodes, log=log)
+    path = Path(out) if out else Path(run) / "choice_visibility.json"
+    path.write_text(json.dumps(result, indent=1))
+    return (f"{run} at env step {result['env_steps']:,}, {result['steps']} steps of {episodes} test episodes: the "
+            f"chosen viewpoint sees the {result['target']} in {result['chosen_sees']:.0%} of steps; some candidate in "
+            f"{result['oracle_sees']:.0%}; a uniformly random one in {result['uniform_sees']:.0%}; the best fixed one "
+            f"({result['best_fixed']}) in {result['best_fixed_sees']:.0%}; {path}")
