@@ -1,5 +1,6 @@
 """Devices and precision: auto chooses bf16 only where the hardware computes it."""
 
+import os
 import warnings
 
 import pytest
@@ -63,3 +64,14 @@ def test_metrics_reach_the_host_as_floats_in_one_copy():
         out = dev.to_floats(metrics)
     assert out == {"a": 6.0, "b": 0.5, "c": 7.0, "d": 1.0} and all(type(v) is float for v in out.values())
     assert dev.to_floats({"x": 1}) == {"x": 1.0}
+
+
+def test_compiling_keeps_inductor_s_cache_in_a_known_place_unless_told_otherwise(monkeypatch, tmp_path):
+    monkeypatch.setattr(dev, "USER_INDUCTOR_CACHE", None)
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", "/tmp/torchinductor_root")  # what importing torch._dynamo sets
+    dev.compiled(lambda x: x + 1, "a sum")
+    assert os.environ["TORCHINDUCTOR_CACHE_DIR"] == str(dev.INDUCTOR_CACHE)
+    assert dev.INDUCTOR_CACHE.parts[-3:] == (".cache", "viewimag", "inductor")
+    monkeypatch.setattr(dev, "USER_INDUCTOR_CACHE", str(tmp_path))  # set by the user before viewimag started
+    dev.compiled(lambda x: x + 1, "a sum")
+    assert os.environ["TORCHINDUCTOR_CACHE_DIR"] == str(tmp_path)

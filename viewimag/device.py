@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import os
 import warnings
 from pathlib import Path
 
@@ -113,11 +114,19 @@ def to_floats(metrics: dict[str, torch.Tensor | float]) -> dict[str, float]:
     return {k: float(v) for k, v in metrics.items() if k not in keys} | dict(zip(keys, values, strict=True))
 
 
+# Where inductor keeps what it compiled, across processes and reboots (its default is under /tmp); the
+# TORCHINDUCTOR_CACHE_DIR environment variable, where the user set it, wins (read before torch._dynamo, whose
+# import sets it to inductor's default).
+INDUCTOR_CACHE = Path.home() / ".cache" / "viewimag" / "inductor"
+USER_INDUCTOR_CACHE = os.environ.get("TORCHINDUCTOR_CACHE_DIR")
+
+
 def compiled(fn, what: str):
     """``fn`` under ``torch.compile``: the same maths, with fused kernels (on the CPU, C++ built by the
     system's compiler at the first call, for minutes; later processes reuse inductor's cache). Where
     compiling fails (no compiler, an operation dynamo cannot trace), it warns once and ``fn`` runs
     eagerly from then on."""
+    os.environ["TORCHINDUCTOR_CACHE_DIR"] = USER_INDUCTOR_CACHE or str(INDUCTOR_CACHE)
     import torch._dynamo  # heavy to import, and only needed here
 
     fast, failed = torch.compile(fn), False
