@@ -47,29 +47,10 @@ def cmd_collect(args: argparse.Namespace) -> None:
 
 
 def cmd_views(args: argparse.Namespace) -> None:
-    from viewimag.analysis.views import views_figure
+    from viewimag.analysis.views import views_report
 
-    if args.data:
-        from viewimag.envs.dataset import MultiViewDataset
-
-        with MultiViewDataset(args.data) as data:
-            if not 0 <= args.episode < len(data):
-                raise UserError(f"{args.data}: episode {args.episode} out of range (0..{len(data) - 1})")
-            frame = data.group(args.episode)["images"][data.row(args.episode, args.step)]
-            names = data.viewpoint_names
-            title = f"{data.task}: {args.data}, episode {args.episode}, step {args.step}"
-    else:
-        from viewimag.envs.tasks import ViewEnv
-
-        env_cfg = _env_config(args, views="22")
-        env = ViewEnv(env_cfg)
-        try:
-            obs, _ = env.reset(seed=args.seed)
-            frame, names = obs["images"], [v.name for v in env.viewpoints]
-        finally:
-            env.close()
-        title = f"{env_cfg.task}: viewpoint set '{env_cfg.views}', reset seed {args.seed}"
-    print(views_figure(frame, names, args.out, title))
+    env_cfg = None if args.data else _env_config(args, views="22")
+    print(views_report(args.out, data=args.data, episode=args.episode, step=args.step, env_cfg=env_cfg, seed=args.seed))
 
 
 def cmd_train_nerf(args: argparse.Namespace) -> None:
@@ -260,31 +241,13 @@ def cmd_viewpoints(args: argparse.Namespace) -> None:
 
 
 def cmd_sweep(args: argparse.Namespace) -> None:
-    from pathlib import Path
+    from viewimag.run.sweep import run_sweep
 
-    from viewimag.run import sweep as sw
-
-    if args.seeds <= 0 or args.workers <= 0 or args.threads <= 0:
-        raise UserError("--seeds, --workers and --threads must be positive")
-    grid = sw.load_grid(args.grid, args.overrides)
-    out = Path(args.out or f"runs/{grid.name}")
-    only = args.only.split(",") if args.only else None
-    if args.list:
-        sw.check_out_dir(out, grid, args.seeds, write=False)
-        print("\n".join(sw.plan(grid, args.seeds, out, only)))
-        return
-    sw.trials(grid, args.seeds, out, only)  # a bad --only is refused before anything starts
-    if args.backend == "ray":
-        if not args.address:
-            raise UserError("--backend ray needs --address of a running Ray cluster (host:port or 'auto')")
-        backend = sw.RayBackend(args.address, args.cpus_per_trial or args.threads, args.gpus_per_trial, args.threads)
-    else:
-        backend = sw.LocalBackend(args.workers, args.threads)
-    sw.check_out_dir(out, grid, args.seeds)
-    state = sw.sweep(grid, args.seeds, out, backend, log=lambda line: print(line, flush=True), poll=args.poll,
-                     only=only)
-    if state["failed"]:
-        print(f"viewimag sweep: {len(state['failed'])} run(s) failed; the same command retries them", file=sys.stderr)
+    failed = run_sweep(args.grid, args.overrides, args.seeds, args.out, args.only, args.list, args.backend,
+                       args.workers, args.threads, args.address, args.cpus_per_trial, args.gpus_per_trial, args.poll,
+                       log=lambda line: print(line, flush=True))
+    if failed:
+        print(f"viewimag sweep: {failed} run(s) failed; the same command retries them", file=sys.stderr)
         sys.exit(1)
 
 

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from viewimag.errors import UserError
 from viewimag.plotting import pyplot, save
 
 
@@ -80,3 +81,28 @@ def imagined_rows(synth, data, real: int, picks: list[int],
         step = int(g["frames"][t]) if "frames" in g else t  # data collected --every k labels agent steps
         rows.append((f"sequence {e + 1}, step {step}", g["images"][t][picks], imagined))  # picks in any order
     return rows
+
+
+def views_report(out: str | Path, data: str | None = None, episode: int = 0, step: int = 0, env_cfg=None,
+                 seed: int = 0) -> Path:
+    """``views_figure`` of one recorded step of a dataset (``data``, ``episode``, ``step``), or of every viewpoint of
+    ``env_cfg`` at the reset state of ``seed``."""
+    if data:
+        from viewimag.envs.dataset import MultiViewDataset
+
+        with MultiViewDataset(data) as d:
+            if not 0 <= episode < len(d):
+                raise UserError(f"{data}: episode {episode} out of range (0..{len(d) - 1})")
+            frame, names = d.group(episode)["images"][d.row(episode, step)], d.viewpoint_names
+            title = f"{d.task}: {data}, episode {episode}, step {step}"
+    else:
+        from viewimag.envs.tasks import ViewEnv
+
+        env = ViewEnv(env_cfg)
+        try:
+            obs, _ = env.reset(seed=seed)
+            frame, names = obs["images"], [vp.name for vp in env.viewpoints]
+        finally:
+            env.close()
+        title = f"{env_cfg.task}: viewpoint set '{env_cfg.views}', reset seed {seed}"
+    return views_figure(frame, names, out, title)

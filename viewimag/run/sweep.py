@@ -291,3 +291,28 @@ def sweep(grid: Grid, seeds: int, out: Path, backend, log=print, poll: float = 3
             f"{len(state['failed'])} failed ({(time.time() - start) / 60:.1f} min)")
     backend.close()
     return state
+
+
+def run_sweep(spec: str, overrides: list[str], seeds: int, out: str | None, only: str | None, list_only: bool,
+              backend_name: str, workers: int, threads: int, address: str | None, cpus_per_trial: int | None,
+              gpus_per_trial: float, poll: float, log=print) -> int:
+    """``viewimag sweep``: the grid's trials on the chosen backend (or, with ``list_only``, its plan); how many
+    failed."""
+    if seeds <= 0 or workers <= 0 or threads <= 0:
+        raise UserError("--seeds, --workers and --threads must be positive")
+    grid = load_grid(spec, overrides)
+    directory = Path(out or f"runs/{grid.name}")
+    names = only.split(",") if only else None
+    if list_only:
+        check_out_dir(directory, grid, seeds, write=False)
+        log("\n".join(plan(grid, seeds, directory, names)))
+        return 0
+    trials(grid, seeds, directory, names)  # a bad --only is refused before anything starts
+    if backend_name == "ray":
+        if not address:
+            raise UserError("--backend ray needs --address of a running Ray cluster (host:port or 'auto')")
+        backend = RayBackend(address, cpus_per_trial or threads, gpus_per_trial, threads)
+    else:
+        backend = LocalBackend(workers, threads)
+    check_out_dir(directory, grid, seeds)
+    return len(sweep(grid, seeds, directory, backend, log=log, poll=poll, only=names)["failed"])
