@@ -11,33 +11,39 @@ setup: .venv/.setup-done
 .venv/.setup-done: scripts/setup.sh pyproject.toml constraints.txt
 	bash scripts/setup.sh
 
-# The main job at a small built-in default on Lift (minutes on two cores): collect a multi-view dataset,
-# train a tiny NeRF, train a tiny vi-learn-3 run with it, and draw what each imagines and chooses; beside
-# them, the trained single-view agent that comes with the project (models/) plays a test episode.
-DEMO_ENV := --task Lift --views front,3 --horizon 100
+# The main job at a small built-in default on Lift (minutes on two cores): collect a multi-view dataset, train a
+# token NeRF on it (the stage, 30 iterations: far too few to imagine), then a tiny vi-learn-3 run that imagines
+# with the NeRF that comes with the project (models/nerf-lift: the paper's pixels-only encoder, what every
+# experiment runs), and draw what it imagines and chooses; beside them, the trained single-view agent that comes
+# with the project (models/) plays two test episodes.
+DEMO_VIEWS := front,v22_00,v22_14,v22_15
+DEMO_ENV := --task Lift --views $(DEMO_VIEWS) --horizon 100
 DEMO_MODEL := models/lift-single-front-cpu
-demo: setup $(DEMO)/vi/returns.png
-	$(VENV)/viewimag nerf-figure --checkpoint $(DEMO)/nerf/nerf.pt --data $(DEMO)/lift_eval.h5 --out $(DEMO)/real_vs_imagined.png
+DEMO_NERF := models/nerf-lift/nerf.pt
+demo: setup $(DEMO)/vi/returns.png $(DEMO)/nerf/nerf.pt
+	$(VENV)/viewimag nerf-figure --checkpoint $(DEMO_NERF) --data $(DEMO)/lift_eval.h5 --out $(DEMO)/real_vs_imagined.png
 	$(VENV)/viewimag viewpoints --run $(DEMO)/vi --out $(DEMO)/viewpoints.png
 	cp $(DEMO)/vi/returns.png $(DEMO)/returns.png
 	$(VENV)/viewimag eval --run $(DEMO_MODEL) --episodes 2 --out $(DEMO)/trained_agent.json --video $(DEMO)/trained_agent.gif
-	@echo "demo: in $(DEMO)/: the tiny run's real_vs_imagined.png, viewpoints.png, returns.png (run in $(DEMO)/vi);"
-	@echo "      trained_agent.png/.gif: $(DEMO_MODEL) (30,000 env steps, see models/README.md) lifting the cube"
+	@echo "demo: in $(DEMO)/: real_vs_imagined.png ($(DEMO_NERF)), the tiny run's viewpoints.png and returns.png"
+	@echo "      (run in $(DEMO)/vi), the token NeRF stage in $(DEMO)/nerf; trained_agent.png/.gif: $(DEMO_MODEL)"
+	@echo "      (30,000 env steps, see models/README.md) lifting the cube"
 
 $(DEMO)/lift.h5: | setup
-	$(VENV)/viewimag collect $(DEMO_ENV) --episodes 6 --out $@ --resume
+	$(VENV)/viewimag collect $(DEMO_ENV) --episodes 4 --out $@ --resume
 
 $(DEMO)/lift_eval.h5: | setup
 	$(VENV)/viewimag collect $(DEMO_ENV) --episodes 2 --seed 1000 --out $@ --resume
 
 $(DEMO)/nerf/nerf.pt: $(DEMO)/lift.h5 $(DEMO)/lift_eval.h5
-	$(VENV)/viewimag train-nerf --data $< --eval-data $(DEMO)/lift_eval.h5 --out $(DEMO)/nerf --resume iterations=300
+	$(VENV)/viewimag train-nerf --data $< --eval-data $(DEMO)/lift_eval.h5 --out $(DEMO)/nerf --resume iterations=30 \
+		eval_every=30 checkpoint_every=30 log_every=10
 
 # The tiny budget (viewimag presets): 400 env steps of 40-step episodes, the pipeline end to end, not an agent
-# that learns (that takes the learn-cpu budget).
-$(DEMO)/vi/returns.png: $(DEMO)/nerf/nerf.pt
-	$(VENV)/viewimag train --preset lift-vi-learn-3-cpu --budget tiny --run $(DEMO)/vi synthesis.checkpoint=$< \
-		steps=400
+# that learns (that takes the learn-cpu budget); the candidates are three of the shipped NeRF's 22.
+$(DEMO)/vi/returns.png: | setup
+	$(VENV)/viewimag train --preset lift-vi-learn-3-cpu --budget tiny --run $(DEMO)/vi synthesis.checkpoint=$(DEMO_NERF) \
+		agent.viewpoint.candidates=v22_00,v22_14,v22_15 steps=400
 
 # The CPU-scale protocol on LiftOccluded, at the learn-cpu budget (30,000 steps a run; what a run costs:
 # docs/experiments.md, "What a run costs"), every step resuming or skipped when done): the visibility table,

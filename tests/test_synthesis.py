@@ -17,7 +17,8 @@ from viewimag.envs.tasks import PROPRIO_POSE, EnvConfig
 from viewimag.errors import UserError
 from viewimag.run.collect import CollectConfig, collect
 from viewimag.run.logger import read_metrics
-from viewimag.run.train_nerf import StepData, preset, train_nerf, update_average
+from viewimag.run.presets import nerf_preset as preset
+from viewimag.run.train_nerf import StepData, train_nerf, update_average
 from viewimag.synthesis import Scene, Synthesizer, make_synthesizer, nerf
 from viewimag.synthesis.base import SynthesisConfig
 from viewimag.synthesis.metrics import psnr, ssim

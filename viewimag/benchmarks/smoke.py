@@ -162,9 +162,10 @@ def smoke(out: Path, device_name: str = "auto", log=print) -> Check:
 
     def paper_nerf() -> str:
         from viewimag.config import apply_overrides
-        from viewimag.run.train_nerf import preset, train_nerf
+        from viewimag.run.presets import nerf_preset
+        from viewimag.run.train_nerf import train_nerf
 
-        cfg = apply_overrides(preset("paper-gpu"), ["iterations=5", "batch_states=8", "log_every=5",
+        cfg = apply_overrides(nerf_preset("paper-gpu"), ["iterations=5", "batch_states=8", "log_every=5",
                                                     "image_every=1000000", "checkpoint_every=1000000", "eval_every=0",
                                                     f"device={dev}"])
         if device.type == "cuda":
