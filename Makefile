@@ -3,7 +3,7 @@
 VENV := .venv/bin
 DEMO := demo
 
-.PHONY: setup demo test test-all bench cuda-smoke learn-cpu lint clean cpu-occluded fig1-door-cpu nerf-door-cpu \
+.PHONY: setup demo test test-all bench cuda-smoke learn-cpu lint clean cpu-occluded fig1-door-cpu nerf-door-cpu nerf-door \
 	nerf-lift fig1-lift-cpu
 
 setup: .venv/.setup-done
@@ -181,6 +181,38 @@ $(NERF)/fig2_left.png: $(NERF_RUN)/nerf.pt
 $(NERF)/bench.txt: $(NERF_RUN)/nerf.pt
 	$(VENV)/viewimag bench nerf --checkpoint $< --data data/door_eval.h5 > $@
 	cat $@
+
+# The paper's-encoder NeRF for Door (model.proprio=false, what the Door vi arms imagine with): 80 mixed
+# expert/random episodes recorded every 5th step in the agents' environment (the -cpu presets' hand box), so that
+# the data covers the task (the lever turned, the door opened), not only the random policy's reach; 3 held-out mixed
+# episodes of another seed; the cpu training preset, its evaluation and Figure 2 (left) under results/nerf-door/,
+# and the checkpoint with fp16 weights as models/nerf-door/nerf.pt (delete them to train or evaluate again).
+DOOR_MIXED := --task Door --hand-box true --policy mixed --views front,22
+nerf-door: setup models/nerf-door/nerf.pt results/nerf-door/eval.json results/nerf-door/fig2_left.png
+
+data/door_mixed80e5.h5: | setup
+	$(VENV)/viewimag collect $(DOOR_MIXED) --episodes 80 --every 5 --workers 1 --out $@ --resume
+
+data/door_mixed_eval.h5: | setup
+	$(VENV)/viewimag collect $(DOOR_MIXED) --episodes 3 --seed 1000 --workers 1 --out $@ --resume
+
+runs/nerf-door/nerf.pt: data/door_mixed80e5.h5 data/door_mixed_eval.h5
+	$(VENV)/viewimag train-nerf --data $< --eval-data data/door_mixed_eval.h5 --out runs/nerf-door --preset cpu --resume \
+		model.proprio=false eval_every=1000 eval_states=24
+
+models/nerf-door/nerf.pt:
+	$(MAKE) runs/nerf-door/nerf.pt
+	$(VENV)/viewimag export --nerf runs/nerf-door/nerf.pt --out $@
+
+results/nerf-door/eval.json: | models/nerf-door/nerf.pt data/door_mixed_eval.h5
+	mkdir -p $(@D)
+	$(VENV)/viewimag eval-nerf --checkpoint models/nerf-door/nerf.pt --data data/door_mixed_eval.h5 --out $@ --stride 10 \
+		> results/nerf-door/eval.txt
+	cat results/nerf-door/eval.txt
+	install -m644 runs/nerf-door/config.json runs/nerf-door/metrics.jsonl runs/nerf-door/heldout.png $(@D)
+
+results/nerf-door/fig2_left.png: | models/nerf-door/nerf.pt data/door_mixed_eval.h5
+	$(VENV)/viewimag nerf-figure --checkpoint models/nerf-door/nerf.pt --data data/door_mixed_eval.h5 --out $@
 
 data/liftoccluded.h5: | setup
 	$(VENV)/viewimag collect $(OCC_ENV) --episodes 40 --out $@ --resume
