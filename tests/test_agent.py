@@ -589,22 +589,42 @@ def _posed_sequences(n=8, T=8, seed=0):
 
 
 def test_a_prior_that_takes_the_view_s_pose_predicts_what_a_moving_view_shows():
-    """agent.model.prior_pose: trained alike on a second view whose pose changes every step, the model whose prior
-    takes that pose ends with a far smaller posterior-prior KL (held-out sequences) than DreamerV1's prior."""
-    kls = {}
-    for prior_pose in (False, True):
+    """agent.model.prior_pose at the RSSM: each step's observation is one of 4 slots drawn anew, and the pose
+    features name the slot. A posterior that must carry the slot (its feature reconstructs the observation) costs
+    DreamerV1's prior at least log 4 nats a step, which no past predicts; a prior given the pose predicts it.
+    (The world model's decoder takes the pose too, so on images a pose that decides the picture needs no latent.)"""
+    from torch import nn
+
+    from viewimag.agent.rssm import RSSM
+
+    def sequences(seed, n=16, T=8):
+        slot = torch.randint(4, (n, T), generator=torch.Generator().manual_seed(seed))
+        onehot = nn.functional.one_hot(slot, 4).float()
+        return torch.cat([3 * onehot, torch.zeros(n, T, 4)], -1), torch.cat([onehot, torch.zeros(n, T, 8)], -1)
+
+    def kl_and_error(rssm, head, seed):
+        embed, pose = sequences(seed)
+        post, prior = rssm.observe(embed, torch.zeros(*embed.shape[:2], 2), poses=pose if rssm.pose_dim else None)
+        kl = torch.distributions.kl_divergence(torch.distributions.Normal(post.mean, post.std),
+                                               torch.distributions.Normal(prior.mean, prior.std)).sum(-1)
+        return kl, ((head(rssm.feature(post)) - embed) ** 2).sum(-1)
+
+    results = {}
+    for pose_dim in (0, 12):
         torch.manual_seed(0)
-        cfg = WorldModelConfig(cnn_depth=8, deter=32, stoch=8, hidden=64, reward_units=16, free_nats=0.0,
-                               prior_pose=prior_pose)
-        wm = WorldModel(views=2, action_dim=2, cfg=cfg)
-        opt = torch.optim.Adam(wm.parameters(), 2e-3)
-        for k in range(100):
-            loss, _, _ = wm.loss(_posed_sequences(seed=k))
+        rssm = RSSM(8, 2, deter=16, stoch=4, hidden=32, pose_dim=pose_dim)
+        head = nn.Linear(rssm.feat_dim, 8)
+        opt = torch.optim.Adam([*rssm.parameters(), *head.parameters()], 3e-3)
+        for k in range(200):
+            loss = sum(x.mean() for x in kl_and_error(rssm, head, k))
             opt.zero_grad()
             loss.backward()
             opt.step()
-        kls[prior_pose] = wm.scores(_posed_sequences(seed=999))["kl"][:, 1:].mean().item()
-    assert kls[True] < 0.5 * kls[False], kls
+        with torch.no_grad():
+            results[pose_dim] = [x[:, 1:].mean().item() for x in kl_and_error(rssm, head, 999)]  # held out
+    (kl_off, error_off), (kl_on, error_on) = results[0], results[12]
+    assert kl_off > 0.7 * math.log(4) and kl_on < 0.1 * kl_off, results
+    assert error_on < error_off, results
 
 
 def test_the_posed_prior_takes_the_pose_and_behaviour_imagines_from_the_start_s_view(monkeypatch):

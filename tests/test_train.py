@@ -181,7 +181,7 @@ def test_training_warns_when_the_critic_exceeds_the_imagined_reward_bound(tmp_pa
 
     lines = []
     run = Run.__new__(Run)  # the training phase alone, with updates that report given metrics
-    run.counters, run.logger, run.log = Counters(), Logger(), lines.append
+    run.counters, run.logger, run.log, run.probe = Counters(), Logger(), lines.append, None
     run.replay = EpisodeReplay(tmp_path)
     run.batches = lambda updates: [None] * updates
     for value_max, warned in ((50.0, False), (120.0, True)):

@@ -200,7 +200,7 @@ class Run:
                 counts[k] += 1
         self.counters.updates += updates
         means = {k: v / counts[k] for k, v in sums.items()}
-        if behavior and self.agent.viewpoint is not None:
+        if behavior and self.probe is not None:
             means |= self.score_probe()
         self.logger.scalars(self.counters.env_steps, means | {"train/updates": self.counters.updates,
                                                               **self.memory()})
