@@ -919,12 +919,13 @@ def test_eval_nerf_scores_a_viewpoint_the_nerf_did_not_train_on_against_the_held
 
 def test_nerf_figure_takes_viewpoints_in_any_order_and_names_a_bad_one(small_data, tmp_path, monkeypatch, capsys):
     from viewimag import cli
-    from viewimag.analysis import views
+    from viewimag.analysis import nerf_figure
 
     out = tmp_path / "run"
     train_nerf(str(small_data), str(out), tiny_config(1))
     shown = []
-    monkeypatch.setattr(views, "true_vs_imagined_figure", lambda rows, names, path, title: shown.append((rows, names)))
+    monkeypatch.setattr(nerf_figure, "true_vs_imagined_figure",
+                        lambda rows, names, path, title: shown.append((rows, names)))
     cli.main(["nerf-figure", "--checkpoint", str(out / "nerf.pt"), "--data", str(small_data),
               "--out", str(tmp_path / "f.png"), "--views", "b,a"])
     (rows, names), = shown

@@ -17,6 +17,7 @@ policy does not look at what it sees).
 
 from __future__ import annotations
 
+import argparse
 import json
 from pathlib import Path
 
@@ -246,3 +247,14 @@ def figure(runs: list[dict], random: dict[str, float], out: Path) -> Path:
     for ax in axes[0]:
         ax.set_ylim(low, high)
     return save(fig, out)
+
+
+# The command line: ``viewimag learning``'s options and what it runs (viewimag/cli.py lists the commands).
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--runs", nargs="+", required=True, help="training runs or sweep directories")
+    p.add_argument("--out", required=True, help="directory for learning.md, learning.json and learning.png")
+
+
+def main(args: argparse.Namespace) -> None:
+    for path in report(args.runs, args.out):
+        print(path)

@@ -12,6 +12,7 @@ updates and at the last row, and the change against the 5% yardstick) and ``memo
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 from viewimag.analysis.learning import find_runs
@@ -110,3 +111,16 @@ def report(paths: list[str | Path], out_dir: str | Path, since: int = 300) -> tu
     unlogged = [label(run) for run in found if run not in runs]
     md.write_text("# Memory besides the replay\n\n" + table(summarize(runs, since), since, unlogged))
     return md, figure(runs, out_dir / "memory.png", since)
+
+
+# The command line: ``viewimag memory``'s options and what it runs (viewimag/cli.py lists the commands).
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--runs", nargs="+", required=True, help="training runs or sweep directories")
+    p.add_argument("--out", required=True, help="directory for memory.md and memory.png")
+    p.add_argument("--since", type=int, default=300, help="updates from which a process's change counts")
+
+
+def main(args: argparse.Namespace) -> None:
+    md, png = report(args.runs, args.out, args.since)
+    print(md.read_text())
+    print(png)

@@ -10,6 +10,7 @@ scene scores a high overall PSNR while getting the arm and the door wrong.
 
 from __future__ import annotations
 
+import argparse
 import json
 from collections.abc import Collection
 from pathlib import Path
@@ -173,3 +174,58 @@ def compare_runs(runs: list[str], out: str | None = None) -> list[str]:
                             "plot takes sweep directories or train-nerf runs")
     path = Path(out or Path(runs[0]) / "heldout_compare")
     return [str(heldout_curve(curves, path.with_suffix(".png"))), heldout_table(curves)]
+
+
+# The command line: ``viewimag eval-nerf``'s options and what it runs (viewimag/cli.py lists the commands), and
+# the options it shares with nerf-figure.
+def add_synthesizer_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--checkpoint", required=True, help="nerf.pt of a train-nerf run")
+    p.add_argument("--data", required=True, help="held-out multi-view dataset (other seeds)")
+    p.add_argument("--synthesizer", default="nerf", help="nerf, oracle, or package.module:Class")
+    p.add_argument("--real-view", default="front")
+    p.add_argument("--samples", type=int, help="nerf: workspace samples per ray (default: 1.25x as trained)")
+    p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda, cuda:1 ...")
+
+
+def load_synthesizer(args: argparse.Namespace):
+    """The synthesizer the options name, and its checkpoint's metadata (mean images, training views)."""
+    from viewimag.device import resolve_device
+    from viewimag.synthesis import make_synthesizer
+    from viewimag.synthesis.base import SynthesisConfig
+    from viewimag.synthesis.nerf import load_model
+
+    device = resolve_device(args.device, "--device")
+    _, meta = load_model(args.checkpoint)
+    options = {} if args.samples is None else {"samples": args.samples}
+    print(f"{args.synthesizer} synthesizer on {device}", flush=True)
+    return make_synthesizer(SynthesisConfig(args.synthesizer, args.checkpoint, options), device), meta
+
+
+def view_indices(data: MultiViewDataset, names: list[str], flag: str) -> list[int]:
+    """Indices of the named viewpoints of ``data``; an unknown name is a UserError naming ``flag``."""
+    unknown = [n for n in names if n not in data.viewpoint_names]
+    if unknown:
+        raise UserError(f"{flag}: {data.path} has no viewpoint {unknown}; valid: {', '.join(data.viewpoint_names)}")
+    return [data.viewpoint_names.index(n) for n in names]
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_synthesizer_arguments(p)
+    p.add_argument("--out", required=True, help=".json results")
+    p.add_argument("--stride", type=int, default=5,
+                   help="evaluate every k-th agent step (a multiple of collect --every)")
+    p.add_argument("--episodes", type=int, help="evaluate the first N episodes (default: all)")
+
+
+def main(args: argparse.Namespace) -> None:
+    from viewimag.run.logger import provenance
+
+    synth, meta = load_synthesizer(args)
+    with open_eval_data(args.data, meta) as data:
+        means, held_out = baseline_means(meta, data)
+        results = evaluate(synth, data, means, args.real_view, args.stride, episodes=args.episodes,
+                           held_out_means=held_out)
+    results.update(checkpoint=args.checkpoint, data=args.data, synthesizer=args.synthesizer,
+                   samples=getattr(synth, "samples", None), provenance=provenance())
+    print(table(results))
+    print(write(results, args.out))

@@ -5,6 +5,7 @@ times as long), so that the page of a whole grid stays small enough to commit be
 
 from __future__ import annotations
 
+import argparse
 import base64
 import html
 import io
@@ -117,3 +118,13 @@ def build(sweep_dirs: list[str | Path], out: str | Path) -> Path:
             f"<p>Table as markdown: {html.escape(str(md))}</p></body></html>")
     out.write_text(page)
     return out
+
+
+# The command line: ``viewimag report``'s options and what it runs (viewimag/cli.py lists the commands).
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--runs", nargs="+", required=True, help="sweep directories")
+    p.add_argument("--out", help=".html (default: <first sweep>/report.html)")
+
+
+def main(args: argparse.Namespace) -> None:
+    print(build(args.runs, args.out or Path(args.runs[0]) / "report.html"))

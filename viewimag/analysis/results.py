@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import functools
 import json
 from collections import Counter
@@ -219,3 +220,16 @@ def plot(runs: list[str], out: str | None = None) -> list[str]:
         md, _ = write_claims(rows, path.parent / "claims")
         lines.append(md.read_text())
     return lines
+
+
+# The command line: ``viewimag plot``'s options and what it runs (viewimag/cli.py lists the commands).
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--runs", nargs="+", required=True,
+                   help="sweep directories (viewimag sweep --out), or train-nerf run directories")
+    p.add_argument("--out", help="figure path without suffix (default: <first sweep>/figure1, or <first "
+                                 "run>/heldout_compare.png)")
+
+
+def main(args: argparse.Namespace) -> None:
+    for line in plot(args.runs, args.out):
+        print(line)

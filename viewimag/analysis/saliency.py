@@ -9,6 +9,7 @@ step over all its views, so that the views of a step compare.
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 import numpy as np
@@ -97,3 +98,18 @@ def run_panel(run: str | Path, seed: int, states: int) -> dict:
     path = Path(run).resolve()
     name = f"{path.parent.name}/{path.name}" if path.name.startswith("seed") else path.name  # <preset>/seed<k>
     return {"name": name, "labels": labels, "steps": steps, "images": episode["images"][steps], "maps": maps}
+
+
+# The command line: ``viewimag saliency``'s options and what it runs (viewimag/cli.py lists the commands).
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--run", required=True, help="training run directory (e.g. vi-learn-3)")
+    p.add_argument("--baseline", help="a baseline run shown beside it (e.g. single-front)")
+    p.add_argument("--states", type=int, default=3, help="steps of a test episode shown")
+    p.add_argument("--seed", type=int, default=0, help="which test episode")
+    p.add_argument("--out", help=".png or .pdf (default: <run>/saliency.png)")
+
+
+def main(args: argparse.Namespace) -> None:
+    panels = [run_panel(run, args.seed, args.states) for run in (args.baseline, args.run) if run]
+    out = args.out or Path(args.run) / "saliency.png"
+    print(saliency_figure(panels, out, "saliency of the actor's output (red) on each input view"))

@@ -4,6 +4,7 @@ say), in a table and a figure. ``viewimag screen-table --screens DIR... --refere
 
 from __future__ import annotations
 
+import argparse
 import json
 from pathlib import Path
 
@@ -88,3 +89,16 @@ def report(directories: list[str | Path], reference: str, out: str | Path) -> tu
     md = out / "screens.md"
     md.write_text(markdown(screens, reference))
     return md, figure(screens, reference, out / "screens.png")
+
+
+# The command line: ``viewimag screen-table``'s options and what it runs (viewimag/cli.py lists the commands).
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--screens", nargs="+", required=True, help="screen directories (viewimag screen --run)")
+    p.add_argument("--reference", required=True, help="the screen (a directory's name) the ratios are to")
+    p.add_argument("--out", required=True, help="directory for screens.md, .json and .png")
+
+
+def main(args: argparse.Namespace) -> None:
+    md, png = report(args.screens, args.reference, args.out)
+    print(md.read_text())
+    print(png)

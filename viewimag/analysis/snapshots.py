@@ -15,6 +15,8 @@ It writes ``snapshots.json``, ``snapshots.md`` and ``snapshots.png`` to DIR.
 
 from __future__ import annotations
 
+import argparse
+import functools
 import json
 from pathlib import Path
 
@@ -160,3 +162,16 @@ def report(run: str | Path, out: str | Path, episodes: int = 8, log=print) -> Pa
     (out / "snapshots.json").write_text(json.dumps(result, indent=1))
     (out / "snapshots.md").write_text(markdown(result))
     return figure(result, out / "snapshots.png")
+
+
+# The command line: ``viewimag snapshots``'s options and what it runs (viewimag/cli.py lists the commands).
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--run", required=True, help="run directory trained with snapshots=true")
+    p.add_argument("--out", required=True, help="directory for snapshots.json, .md and .png")
+    p.add_argument("--episodes", type=int, default=8, help="greedy eval episodes per snapshot")
+
+
+def main(args: argparse.Namespace) -> None:
+    if args.episodes <= 0:
+        raise UserError(f"--episodes {args.episodes}: must be positive")
+    print(report(args.run, args.out, args.episodes, log=functools.partial(print, flush=True)))

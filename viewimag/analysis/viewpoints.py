@@ -3,6 +3,7 @@ to its imagined view, and the policy's choice; and how its choices changed over 
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 import numpy as np
@@ -222,3 +223,28 @@ def choices_report(run: str | Path, out: str | Path | None = None) -> Path:
         raise UserError(f"{run}: no viewpoint choices after the prefill in its metrics.jsonl "
                         "(not a view-imagination run, or still in its prefill)")
     return save(fig, out or Path(run) / "choices.png")
+
+
+# The command line: ``viewimag viewpoints``'s options and what it runs (viewimag/cli.py lists the commands).
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--run", required=True, help="run directory of a vi-learn / vi-random training run")
+    p.add_argument("--states", type=int, default=4, help="states of the episode shown")
+    p.add_argument("--seed", type=int, default=0, help="which test episode")
+    p.add_argument("--choices", action="store_true",
+                   help="instead: the share of each viewpoint chosen per phase of training and the policy's entropy "
+                        "and agreement with the critic, from metrics.jsonl (no checkpoint needed; <run>/choices.png)")
+    p.add_argument("--signal", action="store_true",
+                   help="instead: value learning's diagnostics over training (spread, gap, noise floor, argmax, "
+                        "probe flips, visibility), from metrics.jsonl (<run>/value_signal.png and .json)")
+    p.add_argument("--out", help=".png or .pdf (default: <run>/viewpoints.png, or <run>/choices.png)")
+
+
+def main(args: argparse.Namespace) -> None:
+    if args.choices:
+        print(choices_report(args.run, args.out))
+    elif args.signal:
+        summary, png = signal_report(args.run, args.out)
+        print("\n".join(f"{k:<28} {v:.3f}" for k, v in summary.items()))
+        print(png)
+    else:
+        print(viewpoints_report(args.run, args.seed, args.states, args.out))

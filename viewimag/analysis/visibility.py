@@ -9,13 +9,16 @@ sees it (the best candidate chosen per state, the bound of what an adaptive view
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
+import functools
 import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from viewimag.config import add_flags, from_args
 from viewimag.envs.cameras import Viewpoint
 from viewimag.envs.policies import make_policy
 from viewimag.envs.tasks import MIN_PIXELS, EnvConfig, ViewEnv, resolve_views
@@ -153,3 +156,26 @@ def write_run_choices(run: str | Path, episodes: int, out: str | Path | None = N
             f"chosen viewpoint sees the {result['target']} in {result['chosen_sees']:.0%} of steps; some candidate in "
             f"{result['oracle_sees']:.0%}; a uniformly random one in {result['uniform_sees']:.0%}; the best fixed one "
             f"({result['best_fixed']}) in {result['best_fixed_sees']:.0%}; {path}")
+
+
+# The command line: ``viewimag visibility``'s options and what it runs (viewimag/cli.py lists the commands).
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_flags(p.add_argument_group("environment"), EnvConfig)
+    p.add_argument("--sets", default="front,3,22", help="real views and candidate sets, comma-separated")
+    p.add_argument("--policies", default="random,expert", help="policies whose episodes give the states")
+    p.add_argument("--episodes", type=int, default=10, help="episodes per policy")
+    p.add_argument("--stride", type=int, default=10, help="every stride-th step is a state")
+    p.add_argument("--out", help="write the result as JSON (and the table as .md beside it)")
+    p.add_argument("--run", help="instead: how often this view-imagination run's chosen viewpoint sees the target "
+                   "in --episodes greedy test episodes, against the visibility oracle")
+
+
+def main(args: argparse.Namespace) -> None:
+    log = functools.partial(print, flush=True)
+    if args.run:
+        print(write_run_choices(args.run, args.episodes, args.out, log=log))
+        return
+    env_cfg = from_args(EnvConfig, args)
+    env_cfg.validate()
+    visibility_table(env_cfg, [s.strip() for s in args.sets.split(",")], args.policies.split(","),
+                     args.episodes, args.stride, args.out, log=log)

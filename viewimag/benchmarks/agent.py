@@ -17,7 +17,7 @@ from viewimag.config import apply_overrides
 from viewimag.device import cpu_name, native_bf16, resolve_device, resolve_precision
 from viewimag.envs.tasks import ViewEnv
 from viewimag.run.presets import GRID_BUDGETS, GRIDS, preset
-from viewimag.run.process import allocator
+from viewimag.run.process import allocator, tune_glibc_for_training
 
 
 def random_batch(batch: int, length: int, views: int, action_dim: int, size: int = 64) -> dict[str, torch.Tensor]:
@@ -173,6 +173,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> None:
+    tune_glibc_for_training()  # it times what train does, under train's allocator
     device = resolve_device("auto")
     # bf16 only where the device computes it: emulated, it takes many times fp32's time and says nothing
     precisions = ("fp32", "bf16") if native_bf16(device) else ("fp32",)

@@ -230,6 +230,12 @@ def smoke(out: Path, device_name: str = "auto", log=print) -> Check:
     return check
 
 
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """``viewimag smoke``'s options."""
+    p.add_argument("--out", default="runs/smoke", help="working directory (data, runs, logs, smoke.md)")
+    p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda, cuda:1 ...")
+
+
 def main(args: argparse.Namespace) -> None:
     check = smoke(Path(args.out), args.device, log=lambda line: print(line, flush=True))
     table = check.table()

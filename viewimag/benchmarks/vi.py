@@ -19,7 +19,7 @@ from viewimag.errors import UserError
 from viewimag.run.checkpoint import build_agent
 from viewimag.run.episode import run_episode
 from viewimag.run.presets import preset
-from viewimag.run.process import allocator
+from viewimag.run.process import allocator, tune_glibc_for_training
 from viewimag.synthesis.base import SynthesisConfig
 
 
@@ -132,6 +132,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> None:
+    tune_glibc_for_training()  # it times what train does, under train's allocator
     task = "Lift"
     if args.checkpoint:
         from viewimag.synthesis.nerf import load_model

@@ -3,6 +3,7 @@ them, the lock that keeps one trainer per directory, and opening a run for analy
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
 import os
@@ -201,3 +202,23 @@ def greedy_episode(run_dir: str | Path, seed: int):
     finally:
         env.close()
     return agent, imaginer, cfg, episode, extra
+
+
+# The command line: ``viewimag export``'s options and what it runs (viewimag/cli.py lists the commands).
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--run", help="run directory of viewimag train")
+    p.add_argument("--nerf", help="a NeRF checkpoint (nerf.pt of train-nerf)")
+    p.add_argument("--out", required=True, help="directory for config.yaml and checkpoint.pt; with --nerf, a .pt file")
+
+
+def main(args: argparse.Namespace) -> None:
+    if (args.run is None) == (args.nerf is None):
+        raise UserError("export takes one of --run (a training run) and --nerf (a NeRF checkpoint)")
+    if args.nerf:
+        from viewimag.synthesis.nerf.checkpoint import export_half
+
+        path = export_half(args.nerf, args.out)
+        print(f"{path} ({path.stat().st_size / 1e6:.1f} MB, fp16 weights): train takes synthesis.checkpoint={path}")
+        return
+    path = export_policy(args.run, args.out)
+    print(f"{path} ({path.stat().st_size / 1e6:.1f} MB): eval, viewpoints and saliency take --run {args.out}")

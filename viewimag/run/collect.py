@@ -8,6 +8,8 @@ episode, and ``--resume`` continues where it stopped.
 
 from __future__ import annotations
 
+import argparse
+import functools
 import json
 import multiprocessing as mp
 import os
@@ -21,7 +23,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from viewimag.config import flat, with_added_defaults
+from viewimag.config import add_flags, flat, from_args, with_added_defaults
 from viewimag.envs import dataset as ds
 from viewimag.envs.cameras import CONVENTION
 from viewimag.envs.policies import POLICIES, make_policy
@@ -247,3 +249,32 @@ def interrupted_message(cfg: CollectConfig) -> str:
     staging = Path(cfg.out).with_name(Path(cfg.out).name + ".partial")
     kept = len(list(staging.glob("episode_*.h5"))) if staging.exists() else 0
     return f"interrupted: {kept} whole episode(s) kept in {staging}; rerun the same command with --resume"
+
+
+# The command line: ``viewimag collect``'s options and what it runs (viewimag/cli.py lists the commands).
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_flags(p.add_argument_group("environment"), EnvConfig)
+    p.add_argument("--out", required=True, help="output .h5 file")
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--workers", type=int, default=2, help="parallel worker processes (default: 2)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--policy", default="random", help="random, expert (scripted: Lift, Door) or mixed (expert "
+                   "with random actions mixed in; covers the whole task)")
+    p.add_argument("--noise", type=float, default=0.1, help="std of the expert's action noise (default: 0.1)")
+    p.add_argument("--depth", default="", help="comma-separated viewpoints whose depth images are recorded too "
+                   "(e.g. front: train-nerf's depth_weight supervises with them)")
+    p.add_argument("--every", type=int, default=1, help="render and record the observation of every k-th step "
+                   "only (default: 1): k times the episodes, so more varied states, for the same rendering time")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted collection or add episodes")
+
+
+def main(args: argparse.Namespace) -> None:
+    cfg = CollectConfig(out=args.out, episodes=args.episodes, workers=args.workers, seed=args.seed,
+                        policy=args.policy, noise=args.noise, depth=args.depth, every=args.every, resume=args.resume)
+    try:
+        env_cfg = from_args(EnvConfig, args)
+        env_cfg.validate()
+        collect(env_cfg, cfg, log=functools.partial(print, flush=True))
+    except KeyboardInterrupt:
+        print(interrupted_message(cfg), file=sys.stderr)
+        sys.exit(130)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import argparse
+import functools
 import json
 from pathlib import Path
 
@@ -64,3 +66,22 @@ def evaluate_to_file(run_dir: str | Path, episodes: int, policy: str = "agent", 
     if policy != "agent" and not out:
         plot_run(Path(run_dir), read_metrics(Path(run_dir) / "metrics.jsonl"), result["prefill_policy"])
     return result, path
+
+
+# The command line: ``viewimag eval``'s options and what it runs (viewimag/cli.py lists the commands).
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--run", required=True, help="run directory of viewimag train")
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--policy", default="agent", help="agent (the checkpoint's deterministic actor), or a baseline "
+                   "on the same environment and episodes: random, zero (all-zero actions), expert, mixed")
+    p.add_argument("--out", help="results .json (default: <run>/eval.json, <run>/eval-<policy>.json)")
+    p.add_argument("--video", help="a .gif of the episodes (and beside it a .png of eight frames of each)")
+    p.add_argument("--snapshot", type=int, metavar="STEP",
+                   help="the agent the run kept at this env step (trained with snapshots=true) instead of its last")
+
+
+def main(args: argparse.Namespace) -> None:
+    result, out = evaluate_to_file(args.run, args.episodes, args.policy, args.video, args.snapshot, args.out,
+                                   log=functools.partial(print, flush=True))
+    print(f"return {result['return_mean']:.1f} ± {result['return_std']:.1f}, success {result['success_rate']:.0%} "
+          f"over {args.episodes} episodes at env step {result['env_steps']:,}; {out}")

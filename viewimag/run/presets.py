@@ -3,6 +3,7 @@ presets, the paper's (DreamerV1 as published) and the CPU-scale ones (``-cpu``).
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 from dataclasses import dataclass, field
 
@@ -281,3 +282,42 @@ GRID_BUDGETS = {"fig1-middle-cpu": "cpu-grid", "fig1-right-cpu": "cpu-grid", "fi
 def built_in_panels(grid: str) -> dict[str, list[str]]:
     """{title: presets} of the Figure 1 panels a named grid draws (none: one panel)."""
     return {name: list(GRIDS[name]) for name in PANELS.get(grid, [])}
+
+
+# The command line: ``viewimag presets``'s options and what it runs (viewimag/cli.py lists the commands).
+def add_train_arguments(p: argparse.ArgumentParser, run_help: str) -> None:
+    """The options train and screen share: a preset, a budget over it and key=value overrides."""
+    p.add_argument("--preset", required=True, help="e.g. lift-single-front-cpu, door-multi-front-side "
+                   "(viewimag presets lists them)")
+    p.add_argument("--run", help=run_help)
+    p.add_argument("--budget", help="a named budget over the preset (viewimag presets lists them), e.g. tiny")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="e.g. seed=1 steps=50000 agent.precision=bf16")
+
+
+def train_config(args: argparse.Namespace) -> TrainConfig:
+    """The preset, its budget and the overrides of a train or screen command line, in the process train runs in."""
+    from viewimag.config import apply_overrides
+    from viewimag.run.process import apply_thread_limit, tune_glibc_for_training
+
+    tune_glibc_for_training()
+    apply_thread_limit()
+    return apply_overrides(preset(args.preset, args.budget), args.overrides)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """``viewimag presets`` takes no options."""
+
+
+def main(args: argparse.Namespace) -> None:
+    print("train --preset NAME [--budget NAME] (key=value overrides on top)")
+    for name in PRESETS:
+        print(f"  {name:<34} {describe(name)}")
+    print("\nwhat the -cpu presets change from the paper's DreamerV1 (Lift view-imagination; why: docs/agent.md)")
+    for key, paper, cpu in cpu_changes():
+        print(f"  {key:<34} {paper!s:>10} -> {cpu}")
+    print("\ntrain --budget NAME (sweep grids: budget: NAME), applied over the preset")
+    for name, settings in BUDGETS.items():
+        print(f"  {name:<34} {', '.join(f'{k}={v}' for k, v in settings.items())}")
+    print("\ntrain-nerf --preset NAME")
+    for name in NERF_PRESETS:
+        print(f"  {name:<34} {NERF_DESCRIPTIONS[name]}")

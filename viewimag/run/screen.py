@@ -8,6 +8,8 @@ prefill by episode, the warm-up by chunk) and returns the saved scores once they
 
 from __future__ import annotations
 
+import argparse
+import functools
 import json
 from pathlib import Path
 
@@ -18,7 +20,7 @@ from viewimag.agent.dreamer import Dreamer
 from viewimag.errors import UserError
 from viewimag.run.collect import episode_seed
 from viewimag.run.episode import run_episode
-from viewimag.run.presets import TrainConfig
+from viewimag.run.presets import TrainConfig, add_train_arguments, train_config
 from viewimag.run.train import Run
 
 SCREEN = "screen.json"
@@ -82,3 +84,15 @@ def screen(run_dir: str | Path, cfg: TrainConfig, episodes: int = 4, log=print) 
     losses = ", ".join(f"{v} {x:.1f}" for v, x in result["image_loss"].items())
     log(f"[screen] {run_dir}: KL {result['kl']:.2f} nats, image loss {losses}, reward loss {result['reward_loss']:.3f}")
     return result
+
+
+# The command line: ``viewimag screen``'s options and what it runs (viewimag/cli.py lists the commands).
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_train_arguments(p, "screen directory (default: runs/screen/<preset>-seed<seed>)")
+    p.add_argument("--episodes", type=int, default=4, help="held-out prefill episodes scored")
+
+
+def main(args: argparse.Namespace) -> None:
+    cfg = train_config(args)
+    screen(args.run or f"runs/screen/{args.preset}-seed{cfg.seed}", cfg, args.episodes,
+           log=functools.partial(print, flush=True))

@@ -5,6 +5,8 @@ skipped (its ``done.json``), an interrupted one resumes, and a failed one never 
 
 from __future__ import annotations
 
+import argparse
+import functools
 import json
 import os
 import queue
@@ -316,3 +318,31 @@ def run_sweep(spec: str, overrides: list[str], seeds: int, out: str | None, only
         backend = LocalBackend(workers, threads)
     check_out_dir(directory, grid, seeds)
     return len(sweep(grid, seeds, directory, backend, log=log, poll=poll, only=names)["failed"])
+
+
+# The command line: ``viewimag sweep``'s options and what it runs (viewimag/cli.py lists the commands).
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--grid", required=True, help="fig1-left, fig1-middle, fig1-right (+ -cpu), "
+                   "fig1-door-cpu (middle + right), cpu-occluded or a .yaml grid")
+    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--out", help="sweep directory (default: runs/<grid>)")
+    p.add_argument("--backend", choices=["local", "ray"], default="local")
+    p.add_argument("--workers", type=int, default=2, help="local: runs at a time (workers x threads <= cores)")
+    p.add_argument("--threads", type=int, default=1, help="CPU threads per run")
+    p.add_argument("--address", help="ray: address of an existing cluster (host:port, or auto)")
+    p.add_argument("--cpus-per-trial", type=float, help="ray: CPUs reserved per run (default: --threads)")
+    p.add_argument("--gpus-per-trial", type=float, default=0.0, help="ray: GPUs per run, fractions allowed")
+    p.add_argument("--poll", type=float, default=30.0, help="seconds between progress lines")
+    p.add_argument("--only", help="PRESET or PRESET:SEED, comma-separated: run only these of the grid's runs")
+    p.add_argument("--list", action="store_true", help="print each run in the order the sweep runs them, with "
+                   "its state (done, started, not started), and run nothing")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="for every run, e.g. synthesis.checkpoint=PATH")
+
+
+def main(args: argparse.Namespace) -> None:
+    failed = run_sweep(args.grid, args.overrides, args.seeds, args.out, args.only, args.list, args.backend,
+                       args.workers, args.threads, args.address, args.cpus_per_trial, args.gpus_per_trial, args.poll,
+                       log=functools.partial(print, flush=True))
+    if failed:
+        print(f"viewimag sweep: {failed} run(s) failed; the same command retries them", file=sys.stderr)
+        sys.exit(1)

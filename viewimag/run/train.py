@@ -12,9 +12,12 @@ loses at most the episode in progress.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
+import functools
 import json
 import math
+import sys
 import time
 from collections import defaultdict
 from concurrent.futures import ThreadPoolExecutor
@@ -41,7 +44,7 @@ from viewimag.run.episode import episode_frames, run_episode, save_gif, summary,
 from viewimag.run.figures import filmstrip, plot_run
 from viewimag.run.imagine import Probe
 from viewimag.run.logger import RunLogger, record_start
-from viewimag.run.presets import TrainConfig
+from viewimag.run.presets import TrainConfig, add_train_arguments, train_config
 from viewimag.run.process import release_freed_memory, rss_mb
 from viewimag.run.replay import EpisodeReplay
 
@@ -316,3 +319,19 @@ def train(run_dir: str | Path, cfg: TrainConfig, log=print) -> Path:
         return out
     finally:
         run.close()
+
+
+# The command line: ``viewimag train``'s options and what it runs (viewimag/cli.py lists the commands).
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_train_arguments(p, "run directory (default: runs/<preset>-seed<seed>); an existing one resumes")
+
+
+def main(args: argparse.Namespace) -> None:
+    cfg = train_config(args)
+    run = args.run or f"runs/{args.preset}-seed{cfg.seed}"
+    try:
+        out = train(run, cfg, log=functools.partial(print, flush=True))
+    except KeyboardInterrupt:
+        print(f"viewimag train: interrupted; the same command resumes {run} from its last episode", file=sys.stderr)
+        sys.exit(130)
+    print(f"viewimag train: done; curve {out}/returns.png, logs {out}/metrics.jsonl and {out}/tb")

@@ -15,8 +15,10 @@ the curve shows whether held-out quality still rises or the model has begun to m
 
 from __future__ import annotations
 
+import argparse
 import copy
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -390,3 +392,23 @@ def train_nerf(data_path: str, out: str, cfg: NerfTrainConfig, resume: bool = Fa
         if done % cfg.checkpoint_every == 0:
             run.checkpoint(done)
     return run.finish()
+
+
+# The command line: ``viewimag train-nerf``'s options and what it runs (viewimag/cli.py lists the commands).
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", required=True, help="multi-view .h5 dataset (viewimag collect)")
+    p.add_argument("--out", required=True, help="run directory")
+    p.add_argument("--preset", default="cpu",
+                   help="cpu (with proprioception; 1 h on two AMX-BF16 cores, 1.8-3 h without) or paper-gpu")
+    p.add_argument("--eval-data", help="held-out dataset for the TensorBoard pictures")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted run")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="e.g. iterations=2000 model.hidden=32")
+
+
+def main(args: argparse.Namespace) -> None:
+    from viewimag.config import apply_overrides
+    from viewimag.run.presets import nerf_preset
+
+    cfg = apply_overrides(nerf_preset(args.preset), args.overrides)
+    train_nerf(args.data, args.out, cfg, resume=args.resume, eval_data=args.eval_data,
+               log=functools.partial(print, flush=True))
