@@ -3,7 +3,7 @@
 VENV := .venv/bin
 DEMO := demo
 
-.PHONY: setup demo test test-all bench cuda-smoke learn-cpu lint clean cpu-occluded fig1-door-cpu nerf-door-cpu nerf-door \
+.PHONY: setup demo test test-all bench cuda-smoke learn-cpu lint clean cpu-occluded fig1-door-cpu nerf-door-cpu nerf-door door-levers screen-lift \
 	nerf-lift fig1-lift-cpu
 
 setup: .venv/.setup-done
@@ -257,6 +257,17 @@ learn-cpu: setup
 	  $(VENV)/viewimag eval --run $(LEARN)/$$preset/seed0 --policy random --episodes 20 || exit 1; done
 	$(VENV)/viewimag learning --runs $(LEARN) --out results/learn-cpu
 	scripts/keep-results.sh results/learn-cpu $(LEARN)
+
+# The world-model screen on Lift (issue 64): the screens that rank the world-model levers (9-19 min each on one
+# core), each resuming or skipped when its results are in results/screen-lift/, and their table.
+screen-lift: setup
+	scripts/screen-lift.sh
+
+# Door's levers against the loss of its early policy (issue 65): one seed-0 run of 30,000 steps per lever (about an
+# hour each on one core), each resuming or skipped when its results are in results/door-levers/, their snapshots
+# measured and the learning table beside the baseline (scripts/door-levers.sh ARM... runs some of them).
+door-levers: setup
+	scripts/door-levers.sh
 
 # Every GPU-node path at a tiny size (a few minutes; the CPU where there is no GPU): a table, non-zero on failure.
 cuda-smoke: setup
