@@ -14,8 +14,9 @@ declare -A SETTING=(
   [proprio]="agent.proprio=true"                       # the robot's proprioception beside the view
   [value-lr]="agent.behavior.value_lr=8e-5"            # DreamerV1's critic rate, not the -cpu presets' 3e-4
   [prefill-share]="prefill_share=0.25"
+  [horizon5]="agent.behavior.horizon=5"                # imagine 5 steps, not 15: less room to exploit the model
 )
-ARMS=("$@"); [ ${#ARMS[@]} -gt 0 ] || ARMS=(executed slow-actor proprio value-lr prefill-share)
+ARMS=("$@"); [ ${#ARMS[@]} -gt 0 ] || ARMS=(executed slow-actor proprio value-lr prefill-share horizon5)
 for arm in "${ARMS[@]}"; do
   [ -n "${SETTING[$arm]+set}" ] || { echo "door-levers: unknown arm '$arm'; arms: ${!SETTING[*]}" >&2; exit 2; }
   [ -e "$OUT/runs/$arm/done.json" ] && continue
