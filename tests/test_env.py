@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from viewimag.envs.tasks import TASKS, EnvConfig, ViewEnv, nearest_yawed, task_spec
+from viewimag.envs.hand import nearest_yawed
+from viewimag.envs.tasks import TASKS, EnvConfig, ViewEnv, task_spec
 from viewimag.errors import UserError
 
 

@@ -17,7 +17,8 @@ from collections.abc import Callable
 import mujoco
 import numpy as np
 
-from viewimag.envs.tasks import TASKS, ViewEnv, rotation_error
+from viewimag.envs.hand import rotation_error
+from viewimag.envs.tasks import TASKS, ViewEnv
 from viewimag.errors import UserError
 
 POSITION_GAIN = 15.0  # action per metre of position error (an action of 1 moves ~2.4 cm per agent step)

@@ -17,6 +17,7 @@ import mujoco
 import numpy as np
 
 from viewimag.envs.cameras import NAMED_CAMERAS, Viewpoint, camera_name, hemisphere, load_viewpoints
+from viewimag.envs.hand import nearest_yawed, rotation_error
 from viewimag.envs.occluded import DoorOcclusionConfig, OcclusionConfig, door_occluded_class, lift_occluded_class
 from viewimag.envs.render import RenderConfig, ViewRenderer, get_state, set_state, state_layout
 from viewimag.errors import UserError
@@ -66,27 +67,6 @@ CONTROLLERS = ("OSC_POSE", "OSC_POSITION", "JOINT_VELOCITY", "JOINT_POSITION", "
 NAMED_SETS = (3, 22)
 MODEL_SEED = 0  # robosuite's generator while it builds the model
 MIN_PIXELS = 4  # a viewpoint sees the target object when this many pixels of it are drawn
-
-
-def rotation_error(target: np.ndarray, quat_xyzw: np.ndarray) -> np.ndarray:
-    """Axis-angle (world frame) that turns the frame with orientation ``quat_xyzw`` into ``target`` (3×3)."""
-    current, wanted, diff, err = np.zeros(4), np.zeros(4), np.zeros(4), np.zeros(3)
-    mujoco.mju_mat2Quat(wanted, target.flatten())
-    current[:] = quat_xyzw[[3, 0, 1, 2]]  # robosuite's xyzw -> MuJoCo's wxyz
-    inverse = np.zeros(4)
-    mujoco.mju_negQuat(inverse, current)
-    mujoco.mju_mulQuat(diff, wanted, inverse)
-    mujoco.mju_quat2Vel(err, diff, 1.0)
-    return err
-
-
-def nearest_yawed(reference: np.ndarray, current: np.ndarray) -> np.ndarray:
-    """The turn of ``reference`` (3×3) about the world's z axis closest to ``current``: Rz(θ)·reference with θ
-    maximising trace(Rz(θ)ᵀ·current·referenceᵀ)."""
-    m = current @ reference.T
-    theta = np.arctan2(m[1, 0] - m[0, 1], m[0, 0] + m[1, 1])
-    c, s = np.cos(theta), np.sin(theta)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ reference
 
 
 @dataclass
