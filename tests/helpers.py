@@ -70,9 +70,9 @@ def plant(out, grid, curves):
             (run / "metrics.jsonl").write_text("".join(json.dumps(m) + "\n" for m in lines))
 
 
-def small_agent(mode="learn", candidates=5):
+def small_agent(mode="learn", candidates=5, proprio_dim=0):
     cfg = AgentConfig(model=WorldModelConfig(cnn_depth=4, deter=16, stoch=4, hidden=16, reward_units=16),
-                      viewpoint=ViewpointConfig(mode=mode, units=32), device="cpu")
+                      viewpoint=ViewpointConfig(mode=mode, units=32), device="cpu", proprio=proprio_dim > 0)
     cfg.behavior.units, cfg.behavior.layers, cfg.behavior.actor_layers = 16, 2, 2
     torch.manual_seed(0)
-    return Dreamer(2, 7, cfg, candidates)
+    return Dreamer(2, 7, cfg, candidates, proprio_dim)

@@ -55,6 +55,19 @@ def test_vi_learn_with_the_oracle_resumes_bit_exactly_after_sigkill(tmp_path):
     assert v["chosen_sees"] <= v["oracle_sees"] and v["uniform_sees"] <= v["oracle_sees"]
 
 
+def test_vi_learn_takes_the_proprioception_for_every_arm_alike(tmp_path):
+    """agent.proprio=true in a vi arm (all arms alike): it trains with value learning and its viewpoints report runs."""
+    run = tmp_path / "proprio"
+    r = viewimag(*_args(run, "synthesis.name=oracle", "agent.proprio=true", f"steps={STEPS // 2}"), timeout=600)
+    assert r.returncode == 0, r.stderr
+    metrics = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert any("viewpoint/value_loss" in m for m in metrics)
+    state = torch.load(run / "checkpoint.pt", weights_only=False)
+    assert any(k.startswith("wm.proprio_encoder.") for k in state["agent"])
+    r = viewimag("viewpoints", "--run", str(run), "--states", "2")
+    assert r.returncode == 0 and (run / "viewpoints.png").stat().st_size > 0, r.stderr
+
+
 def test_vi_learn_with_a_small_nerf_trains_and_resumes_after_sigkill(tiny_nerf, tmp_path):
     run = tmp_path / "nerf"
     kill_then_resume(_args(run, f"synthesis.checkpoint={tiny_nerf}"), run)

@@ -259,6 +259,38 @@ def test_the_kl_score_is_the_information_each_candidate_adds_to_the_prior():
             ViewpointConfig(mode="learn", **{key: bad}).validate()
 
 
+def test_with_the_proprioception_a_candidate_s_posterior_is_the_world_model_s_on_view_candidate_and_proprio():
+    """agent.proprio=true in a vi arm: the candidates' posteriors are the world model's own on the step's embedding
+    (real view, candidate, proprioception, in WorldModel.embed's order), and π takes the proprioception too."""
+    from viewimag.agent.viewpoint import candidate_scores, policy_input
+
+    agent = small_agent(proprio_dim=9)
+    wm, S, N = agent.wm, 3, 5  # small_agent: 5 candidates
+    g = torch.Generator().manual_seed(5)
+    images = torch.randint(0, 256, (S, N, 64, 64, 3), dtype=torch.uint8, generator=g)
+    real = torch.randint(0, 256, (S, 64, 64, 3), dtype=torch.uint8, generator=g)
+    c2w, proprio = torch.randn(N + 1, 4, 4, generator=g), torch.randn(S, 9, generator=g)
+    with torch.no_grad():
+        prior = wm.rssm.img_step(wm.rssm.initial(S, "cpu"), torch.rand(S, 7, generator=g))
+        e_real = wm.encoder.embed_views(real, pose_features(c2w[0]).expand(S, -1))
+        e_cand = wm.encoder.embed_views(images, pose_features(c2w[1:])[None].expand(S, N, -1))
+        e_proprio = wm.proprio_embedding(proprio)
+        scores = candidate_scores(agent, prior, e_real, e_cand, e_proprio)
+        for i in range(N):
+            pair = torch.stack([real, images[:, i]], 1)
+            post = wm.rssm.posterior(prior, wm.embed(pair, torch.stack([c2w[0], c2w[i + 1]])[None].expand(S, 2, 4, 4),
+                                                     proprio))
+            ref = torch.distributions.kl_divergence(torch.distributions.Normal(post.mean, post.std),
+                                                    torch.distributions.Normal(prior.mean, prior.std)).sum(-1)
+            torch.testing.assert_close(scores["kl"][:, i], ref)
+            feat = torch.cat([post.mean, post.deter], -1)
+            torch.testing.assert_close(scores["value"][:, i], agent.ac.state_value(feat))
+        s = policy_input(prior, e_real, e_proprio)
+        assert agent.viewpoint(s).shape == (S, N)
+        moved = policy_input(prior, e_real, wm.proprio_embedding(proprio + 1))
+        assert not torch.allclose(agent.viewpoint(s), agent.viewpoint(moved))  # π sees the proprioception
+
+
 def test_the_probe_set_is_drawn_from_pool_states_whose_window_fits_and_saves_whole(tmp_path):
     from viewimag.run.imagine import Probe
 

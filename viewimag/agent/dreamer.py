@@ -14,7 +14,7 @@ from torch import nn
 from viewimag.agent.actor_critic import ActorCritic, BehaviorConfig
 from viewimag.agent.rssm import PosedDynamics, State
 from viewimag.agent.viewpoint import ViewpointConfig, ViewpointPolicy
-from viewimag.agent.world_model import WorldModel, WorldModelConfig
+from viewimag.agent.world_model import PROPRIO_UNITS, WorldModel, WorldModelConfig
 from viewimag.device import autocast, check_precision, compiled, resolve_device, resolve_precision, to_floats
 from viewimag.errors import UserError
 
@@ -72,7 +72,7 @@ class Dreamer(nn.Module):
         self.model_loss = compiled(self.wm.loss, "the world model's loss") if cfg.compile else self.wm.loss
         self.viewpoint = None
         if cfg.viewpoint.mode == "learn":
-            state_dim = self.wm.rssm.feat_dim + self.wm.encoder.view_dim
+            state_dim = self.wm.rssm.feat_dim + self.wm.encoder.view_dim + (PROPRIO_UNITS if cfg.proprio else 0)
             self.viewpoint = ViewpointPolicy(state_dim, candidates, cfg.viewpoint)
         self.to(self.device)
 

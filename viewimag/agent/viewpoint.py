@@ -90,18 +90,24 @@ class ViewpointPolicy(nn.Module):
         return self.net(s).float()
 
 
-def policy_input(prior: State, real_embed: torch.Tensor) -> torch.Tensor:
-    """s_t: the prior's feature and the real view's embedding (detached: π does not train them)."""
-    return torch.cat([prior.stoch, prior.deter, real_embed.float()], -1).detach()
+def policy_input(prior: State, real_embed: torch.Tensor, proprio_embed: torch.Tensor | None = None) -> torch.Tensor:
+    """s_t: the prior's feature and the real view's embedding, and the proprioception's for a model that takes it
+    (detached: π does not train them)."""
+    extra = [] if proprio_embed is None else [proprio_embed.float()]
+    return torch.cat([prior.stoch, prior.deter, real_embed.float(), *extra], -1).detach()
 
 
 def candidate_scores(agent, prior: State, real_embed: torch.Tensor, cand_embed: torch.Tensor,
-                     ) -> dict[str, torch.Tensor]:
-    """For S states and N candidates (prior (S, ·), real_embed (S, D), cand_embed (S, N, D)), each (S, N): the
-    online critic's V_ψ(s_t(o_t, õ_t(v_i))) (value), the EMA critic's (ema; the online one's without an EMA
+                     proprio_embed: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """For S states and N candidates (prior (S, ·), real_embed (S, D), cand_embed (S, N, D); for a model that takes
+    the proprioception, its embedding (S, P), last in a step's embedding as in ``WorldModel.embed``), each (S, N):
+    the online critic's V_ψ(s_t(o_t, õ_t(v_i))) (value), the EMA critic's (ema; the online one's without an EMA
     target), and KL(s_t(o_t, õ_t(v_i)) ‖ prior) (kl: what the candidate's view tells beyond the prior)."""
     S, N = cand_embed.shape[:2]
-    embed = torch.cat([real_embed[:, None].expand(S, N, -1), cand_embed], -1).float()
+    parts = [real_embed[:, None].expand(S, N, -1), cand_embed]
+    if proprio_embed is not None:
+        parts.append(proprio_embed[:, None].expand(S, N, -1).to(cand_embed.dtype))
+    embed = torch.cat(parts, -1).float()
     with torch.autocast(embed.device.type, enabled=False):  # fp32: candidates differ by small margins
         shared = prior.map(lambda x: x[:, None].expand(S, N, -1).float())
         post = agent.wm.rssm.posterior(shared, embed)
@@ -110,9 +116,10 @@ def candidate_scores(agent, prior: State, real_embed: torch.Tensor, cand_embed: 
                 "kl": gaussian_kl(post, shared)}
 
 
-def candidate_values(agent, prior: State, real_embed: torch.Tensor, cand_embed: torch.Tensor) -> torch.Tensor:
+def candidate_values(agent, prior: State, real_embed: torch.Tensor, cand_embed: torch.Tensor,
+                     proprio_embed: torch.Tensor | None = None) -> torch.Tensor:
     """V_ψ(s_t(o_t, õ_t(v_i))) (S, N) of the online critic (``candidate_scores``)."""
-    return candidate_scores(agent, prior, real_embed, cand_embed)["value"]
+    return candidate_scores(agent, prior, real_embed, cand_embed, proprio_embed)["value"]
 
 
 def target_scores(scores: dict[str, torch.Tensor], cfg: ViewpointConfig) -> torch.Tensor:

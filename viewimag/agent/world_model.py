@@ -79,9 +79,16 @@ class WorldModel(nn.Module):
         embed = self.encoder(images, pose_features(c2w))
         if not self.proprio_dim:
             return embed
+        return torch.cat([embed, self.proprio_embedding(proprio).to(embed.dtype)], -1)
+
+    def proprio_embedding(self, proprio: torch.Tensor | None) -> torch.Tensor | None:
+        """The proprioception's part (..., PROPRIO_UNITS) of a step's embedding, last in it; None for a model that
+        does not take it."""
+        if not self.proprio_dim:
+            return None
         if proprio is None:
             raise ValueError("this world model takes the proprioception (agent.proprio=true): pass it")
-        return torch.cat([embed, self.proprio_encoder(symlog(proprio.float())).to(embed.dtype)], -1)
+        return self.proprio_encoder(symlog(proprio.float()))
 
     def prior_poses(self, c2w: torch.Tensor) -> torch.Tensor | None:
         """What the prior takes of the poses c2w (..., V, 4, 4) of a step's views: the last view's features (with

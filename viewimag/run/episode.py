@@ -42,7 +42,7 @@ def run_episode(env: ViewEnv, agent: Dreamer, seed: int, mode: str, rng: np.rand
             t = len(steps["viewpoint"])
             if t % imaginer.cfg.hold == 0:  # a new choice; else the last one is held (agent.viewpoint.hold)
                 sample = imaginer.cfg.sample_train if mode == "explore" else imaginer.cfg.sample_test
-                v, probs = imaginer.choose(prior, images[0], c2w[0], sample, rng)
+                v, probs = imaginer.choose(prior, images[0], c2w[0], sample, rng, obs["proprio"])
             else:
                 v, probs = steps["viewpoint"][-1], steps["viewpoint_probs"][-1]
             state = env.state()

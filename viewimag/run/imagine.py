@@ -50,17 +50,19 @@ class Imaginer:
         return len(self.candidates)
 
     def choose(self, prior: State | None, real: np.ndarray, real_c2w: np.ndarray, sample: bool,
-               rng: np.random.Generator) -> tuple[int, np.ndarray]:
+               rng: np.random.Generator, proprio: np.ndarray | None = None) -> tuple[int, np.ndarray]:
         """A viewpoint index for this step and the policy's probabilities: uniform for vi-random and
         for the random-policy episodes of the prefill (``prior`` None). A sampled choice draws from π mixed
-        with ``explore`` of the uniform distribution."""
+        with ``explore`` of the uniform distribution. ``proprio``: the step's, for a model that takes it."""
         if self.cfg.mode == "random" or self.agent.viewpoint is None or prior is None:
             return int(rng.integers(self.n)), np.full(self.n, 1 / self.n)
         agent = self.agent
         with torch.no_grad(), agent.autocast():
             e_real = agent.wm.encoder.embed_views(torch.from_numpy(real[None]).to(agent.device),
                                                   pose_features(torch.from_numpy(real_c2w[None]).to(agent.device)))
-            probs = agent.viewpoint(policy_input(prior, e_real)).softmax(-1)[0].cpu().numpy().astype(np.float64)
+            e_proprio = self.proprio_embedding(None if proprio is None else torch.from_numpy(proprio[None]))
+            s = policy_input(prior, e_real, e_proprio)
+            probs = agent.viewpoint(s).softmax(-1)[0].cpu().numpy().astype(np.float64)
         probs /= probs.sum()
         if not sample:
             return int(probs.argmax()), probs
@@ -106,7 +108,8 @@ class Imaginer:
                 prev = post.map(lambda x, b=b, t=t: x[b, t - 1])
                 with agent.autocast():
                     prior = agent.wm.rssm.img_step(prev, batch["action"][b, t])
-                s, scores = self.scores(prior, batch["images"][b, t, 0], batch["c2w"][b, t, 0], cand)
+                proprio = batch["proprio"][b, t] if "proprio" in batch else None
+                s, scores = self.scores(prior, batch["images"][b, t, 0], batch["c2w"][b, t, 0], cand, proprio)
                 logits = agent.viewpoint(s)
             visible = pool["visible"][pick] if "visible" in pool else None
             metrics = value_diagnostics(scores["value"], scores["ema"], logits, visible)
@@ -119,16 +122,26 @@ class Imaginer:
         return sums
 
     def scores(self, prior: State, real: torch.Tensor, real_c2w: torch.Tensor, cand: torch.Tensor,
-               ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+               proprio: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """For S states: π's input s_t (S, ·) and ``candidate_scores`` (each (S, N)) of the N candidates'
-        images ``cand`` (S, N, H, W, 3), given each state's prior, real view (S, H, W, 3) and its pose (S, 4, 4)."""
+        images ``cand`` (S, N, H, W, 3), given each state's prior, real view (S, H, W, 3) and its pose (S, 4, 4),
+        and its proprioception (S, P) for a model that takes it."""
         agent = self.agent
         with torch.no_grad(), agent.autocast():
             e_real = agent.wm.encoder.embed_views(real.to(agent.device), pose_features(real_c2w.to(agent.device)))
             poses = pose_features(self.c2w.to(agent.device))[None].expand(len(cand), self.n, -1)
             e_cand = agent.wm.encoder.embed_views(cand.to(agent.device), poses)
-            scores = candidate_scores(agent, prior, e_real, e_cand)
-        return policy_input(prior, e_real), {k: v.float() for k, v in scores.items()}
+            e_proprio = self.proprio_embedding(proprio)
+            scores = candidate_scores(agent, prior, e_real, e_cand, e_proprio)
+        return policy_input(prior, e_real, e_proprio), {k: v.float() for k, v in scores.items()}
+
+    def proprio_embedding(self, proprio: torch.Tensor | None) -> torch.Tensor | None:
+        """The world model's embedding of the proprioception (S, P) (None where the model does not take it)."""
+        if not self.agent.wm.proprio_dim:
+            return None
+        if proprio is None:
+            raise ValueError("this agent takes the proprioception (agent.proprio=true): pass the step's")
+        return self.agent.wm.proprio_embedding(proprio.to(self.agent.device))
 
     def pool_of_batch(self, sample: dict[str, np.ndarray], episodes: list[dict[str, np.ndarray]],
                       length: int) -> dict[str, torch.Tensor]:
@@ -170,9 +183,11 @@ def inspect_viewpoints(agent: Dreamer, imaginer: Imaginer, episode: dict[str, np
             e_real = agent.wm.encoder.embed_views(torch.from_numpy(real[None]).to(agent.device), real_pose)
             poses = pose_features(imaginer.c2w.to(agent.device))[None]
             e_cand = agent.wm.encoder.embed_views(torch.from_numpy(imagined[None]).to(agent.device), poses)
-            values = candidate_values(agent, prior, e_real, e_cand)[0].float().cpu().numpy()
+            proprio = _rows(episode, "proprio", slice(t, t + 1))
+            e_proprio = imaginer.proprio_embedding(None if proprio is None else torch.from_numpy(proprio))
+            values = candidate_values(agent, prior, e_real, e_cand, e_proprio)[0].float().cpu().numpy()
             if agent.viewpoint is not None:
-                probs = agent.viewpoint(policy_input(prior, e_real)).softmax(-1)[0].float().cpu().numpy()
+                probs = agent.viewpoint(policy_input(prior, e_real, e_proprio)).softmax(-1)[0].float().cpu().numpy()
             else:
                 probs = np.full(imaginer.n, 1 / imaginer.n)
         rows.append({"t": t, "real": real, "imagined": imagined, "values": values, "probs": probs})
@@ -230,7 +245,8 @@ class Probe:
                 post, _ = agent.wm.rssm.observe(embed, batch["action"], poses=agent.wm.prior_poses(batch["c2w"]))
                 prior = agent.wm.rssm.img_step(post.map(lambda x: x[:, -2]), batch["action"][:, -1])
             s, scores = imaginer.scores(prior, batch["images"][:, -1, 0], batch["c2w"][:, -1, 0],
-                                        torch.from_numpy(self.images))
+                                        torch.from_numpy(self.images),
+                                        batch["proprio"][:, -1] if "proprio" in batch else None)
             logits = agent.viewpoint(s)
         visible = None if self.visible is None else torch.from_numpy(self.visible)
         out = {k.replace("viewpoint/", "probe/"): float(v)

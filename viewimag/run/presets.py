@@ -94,9 +94,6 @@ class TrainConfig:
         if self.batch_length > self.env.horizon // self.env.action_repeat + 1:
             raise UserError(f"batch_length={self.batch_length} is longer than an episode "
                             f"({self.env.horizon // self.env.action_repeat + 1} steps)")
-        if self.imagines and self.agent.proprio:
-            raise UserError("agent.proprio=true with view-imagination is not supported: the viewpoint policy and "
-                            "value learning embed views alone")
         if self.imagines:
             if len(resolve_views(self.env.views, self.env.task)) != 1:
                 raise UserError(f"env.views={self.env.views}: view-imagination takes one real view (e.g. front)")
