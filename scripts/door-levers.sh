@@ -3,7 +3,7 @@
 # door-single-front-cpu with env.actions=position_yaw, snapshots=true and eager, seed 0 unless it says, changing one
 # thing against results/door-diag. An arm resumes where it stopped; a finished one's small files land in
 # results/door-levers/runs/ARM and its snapshots' measurements in results/door-levers/ARM-snapshots (an arm already
-# there is skipped); then the learning table of every finished arm beside the baseline.
+# there is skipped); then the learning table of every arm kept there beside the baseline.
 # Usage: scripts/door-levers.sh [ARM...]   (default: every arm below; RUNS=DIR puts the runs elsewhere)
 set -euo pipefail
 V=.venv/bin/viewimag; OUT=results/door-levers; RUNS=${RUNS:-runs/door-levers}
@@ -31,8 +31,8 @@ done
 cmp=$RUNS-cmp; rm -rf "$cmp"
 mkdir -p "$cmp/diag/door-single-front-cpu"
 ln -s "$PWD/results/door-diag/runs/position-yaw-seed0" "$cmp/diag/door-single-front-cpu/seed0"
-for done in "$OUT"/runs/*/done.json; do
-  run=$(dirname "$done"); mkdir -p "$cmp/$(basename "$run")/door-single-front-cpu"
+for metrics in "$OUT"/runs/*/metrics.jsonl; do  # finished arms, and those kept unfinished (no done.json)
+  run=$(dirname "$metrics"); mkdir -p "$cmp/$(basename "$run")/door-single-front-cpu"
   ln -s "$PWD/$run" "$cmp/$(basename "$run")/door-single-front-cpu/seed0"
 done
 $V learning --runs "$cmp"/* --out "$OUT"
