@@ -18,7 +18,6 @@ from viewimag.agent.networks import pose_features
 from viewimag.agent.rssm import State
 from viewimag.agent.viewpoint import (
     candidate_scores,
-    candidate_values,
     policy_input,
     target_scores,
     value_diagnostics,
@@ -136,12 +135,9 @@ class Imaginer:
         return policy_input(prior, e_real, e_proprio), {k: v.float() for k, v in scores.items()}
 
     def proprio_embedding(self, proprio: torch.Tensor | None) -> torch.Tensor | None:
-        """The world model's embedding of the proprioception (S, P) (None where the model does not take it)."""
-        if not self.agent.wm.proprio_dim:
-            return None
-        if proprio is None:
-            raise ValueError("this agent takes the proprioception (agent.proprio=true): pass the step's")
-        return self.agent.wm.proprio_embedding(proprio.to(self.agent.device))
+        """The world model's embedding of the proprioception (S, P) on the agent's device (None where the model
+        does not take it)."""
+        return self.agent.wm.proprio_embedding(None if proprio is None else proprio.to(self.agent.device))
 
     def pool_of_batch(self, sample: dict[str, np.ndarray], episodes: list[dict[str, np.ndarray]],
                       length: int) -> dict[str, torch.Tensor]:
@@ -174,20 +170,16 @@ def inspect_viewpoints(agent: Dreamer, imaginer: Imaginer, episode: dict[str, np
     priors = agent.step_priors(episode, steps)
     rows = []
     for i, t in enumerate(steps):
-        real = episode["images"][t, 0]
+        real, proprio = episode["images"][t, 0], _rows(episode, "proprio", slice(t, t + 1))
         imagined = imaginer.imagine(real[None], episode["c2w"][t, :1], real_K[None], episode["sim_state"][t:t + 1],
-                                    xml, list(range(imaginer.n)), _rows(episode, "proprio", slice(t, t + 1)))[0]
-        with torch.no_grad(), agent.autocast():
-            prior = priors.map(lambda x, i=i: x[i:i + 1])
-            real_pose = pose_features(torch.from_numpy(episode["c2w"][t, :1]).to(agent.device))
-            e_real = agent.wm.encoder.embed_views(torch.from_numpy(real[None]).to(agent.device), real_pose)
-            poses = pose_features(imaginer.c2w.to(agent.device))[None]
-            e_cand = agent.wm.encoder.embed_views(torch.from_numpy(imagined[None]).to(agent.device), poses)
-            proprio = _rows(episode, "proprio", slice(t, t + 1))
-            e_proprio = imaginer.proprio_embedding(None if proprio is None else torch.from_numpy(proprio))
-            values = candidate_values(agent, prior, e_real, e_cand, e_proprio)[0].float().cpu().numpy()
+                                    xml, list(range(imaginer.n)), proprio)[0]
+        with torch.no_grad():
+            s, scores = imaginer.scores(priors.map(lambda x, i=i: x[i:i + 1]), torch.from_numpy(real[None]),
+                                        torch.from_numpy(episode["c2w"][t, :1]), torch.from_numpy(imagined[None]),
+                                        None if proprio is None else torch.from_numpy(proprio))
+            values = scores["value"][0].cpu().numpy()
             if agent.viewpoint is not None:
-                probs = agent.viewpoint(policy_input(prior, e_real, e_proprio)).softmax(-1)[0].float().cpu().numpy()
+                probs = agent.viewpoint(s).softmax(-1)[0].float().cpu().numpy()
             else:
                 probs = np.full(imaginer.n, 1 / imaginer.n)
         rows.append({"t": t, "real": real, "imagined": imagined, "values": values, "probs": probs})

@@ -281,7 +281,8 @@ def built_in_panels(grid: str) -> dict[str, list[str]]:
     return {name: list(GRIDS[name]) for name in PANELS.get(grid, [])}
 
 
-# The command line: ``viewimag presets``'s options and what it runs (viewimag/cli.py lists the commands).
+# The command line: the options train and screen share, and ``viewimag presets``'s own (viewimag/cli.py lists the
+# commands).
 def add_train_arguments(p: argparse.ArgumentParser, run_help: str) -> None:
     """The options train and screen share: a preset, a budget over it and key=value overrides."""
     p.add_argument("--preset", required=True, help="e.g. lift-single-front-cpu, door-multi-front-side "
