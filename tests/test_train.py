@@ -560,7 +560,7 @@ def test_presets_applied_as_typed_settings_equal_their_key_value_text():
     from viewimag.config import apply_settings, flat
     from viewimag.run import presets
 
-    for name, (task, variant, cpu) in presets.PRESETS.items():
+    for name, (task, variant, cpu, proprio) in presets.PRESETS.items():
         if not cpu:
             continue
         base = presets._preset(task, variant, False)
@@ -568,6 +568,7 @@ def test_presets_applied_as_typed_settings_equal_their_key_value_text():
         changes = presets.CPU_CHANGES | (presets.CPU_VI_CHANGES if variant in presets.VI_VARIANTS else {})
         changes |= presets.LIFT_CPU_CHANGES if task.startswith("Lift") else {}
         changes |= presets.CPU_GRID_BUDGET if task == "LiftOccluded" else {}
+        changes |= presets.DOOR_PROPRIO_CHANGES if proprio else {}
         text = apply_overrides(base, [f"{k}={v}" for k, v in changes.items()])
         assert flat(presets.preset(name)) == flat(text), name
     cfg = presets.preset("lift-single-front-cpu", "tiny")

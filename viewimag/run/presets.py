@@ -170,10 +170,16 @@ CPU_VI_CHANGES = {"agent.viewpoint.value_states": 16}  # states per value-learni
 OCCLUDED_VIEWS = {"single-front": "front", "multi-front-best": "front,v22_06"}
 OCCLUDED_VI = ("vi-random-22", "vi-learn-22")
 
+# Door's CPU presets that learn it (issue 65; docs/agent-experiments.md, "Door"): the agent drives the hand's
+# position, yaw and gripper (5 actions; the environment holds the hand pointing at the door), and every arm alike
+# takes the robot's proprioception beside its views. Pixels-only Door at this budget finds a policy and loses it:
+# what it lacks is where the hand is. The paper's agents see pixels only, so the name says "proprio".
+DOOR_PROPRIO_CHANGES = {"env.actions": "position_yaw", "agent.proprio": True}
 
-def _preset(task: str, name: str, cpu: bool) -> TrainConfig:
+
+def _preset(task: str, name: str, cpu: bool, proprio: bool = False) -> TrainConfig:
     if name in ORACLE_VARIANTS:
-        cfg = _preset(task, ORACLE_VARIANTS[name], cpu)
+        cfg = _preset(task, ORACLE_VARIANTS[name], cpu, proprio)
         cfg.synthesis.name = "oracle"
         return cfg
     if name in VI_VARIANTS:
@@ -185,25 +191,31 @@ def _preset(task: str, name: str, cpu: bool) -> TrainConfig:
         changes = CPU_CHANGES | (CPU_VI_CHANGES if name in VI_VARIANTS else {})
         changes |= LIFT_CPU_CHANGES if task.startswith("Lift") else {}
         changes |= CPU_GRID_BUDGET if task == "LiftOccluded" else {}
+        changes |= DOOR_PROPRIO_CHANGES if proprio else {}
         apply_settings(cfg, changes)
     return cfg
 
 
-PRESETS = {f"{task.lower()}-{name}{'-cpu' if cpu else ''}": (task, name, cpu)
+# name -> (task, variant, cpu, proprio): the arguments of _preset
+PRESETS = {f"{task.lower()}-{name}{'-cpu' if cpu else ''}": (task, name, cpu, False)
            for task in ("Lift", "Door") for name in (*BASELINE_VIEWS, *VI_VARIANTS, *ORACLE_VARIANTS)
            for cpu in (False, True)}
-PRESETS |= {f"liftoccluded-{name}-cpu": ("LiftOccluded", name, True) for name in (*OCCLUDED_VIEWS, *OCCLUDED_VI)}
+PRESETS |= {f"door-{name}-proprio-cpu": ("Door", name, True, True)
+            for name in (*BASELINE_VIEWS, *VI_VARIANTS, *ORACLE_VARIANTS)}
+PRESETS |= {f"liftoccluded-{name}-cpu": ("LiftOccluded", name, True, False)
+            for name in (*OCCLUDED_VIEWS, *OCCLUDED_VI)}
 
 
 def describe(name: str) -> str:
     """One line on what a preset runs."""
-    task, variant, cpu = PRESETS[name]
+    task, variant, cpu, proprio = PRESETS[name]
     if variant in VI_VARIANTS | ORACLE_VARIANTS:
         mode, n = VI_VARIANTS[ORACLE_VARIANTS.get(variant, variant)]
         seen = f"the front view + one imagined view, {'learned' if mode == 'learn' else 'uniform'} viewpoint of {n}"
         seen += ", rendered by the simulator (oracle: an upper bound)" if variant in ORACLE_VARIANTS else ""
     else:
         seen = f"real views {(BASELINE_VIEWS | OCCLUDED_VIEWS)[variant]}"
+    seen += " + the robot's proprioception, position-and-yaw actions" if proprio else ""
     size = "CPU size, DreamerV3 behaviour learning (README: what -cpu changes)" if cpu else "DreamerV1 as published"
     return f"{task}, {seen}; {size}"
 
