@@ -11,6 +11,7 @@ from viewimag.agent.distributions import BoundedNormal, ScalarHead, TanhGaussian
 from viewimag.agent.networks import MultiViewEncoder, ViewDecoder, pose_features
 from viewimag.agent.rssm import State, feature, gaussian_kl, kl_loss
 from viewimag.agent.world_model import WorldModel, WorldModelConfig
+from viewimag.errors import UserError
 from viewimag.run.replay import EpisodeReplay
 
 
@@ -113,6 +114,60 @@ def test_the_decoder_computes_its_transposed_convolutions_on_a_1x1_input_as_the_
     grads = [torch.autograd.grad(y.square().sum(), [feat, dec.deconv[0].weight]) for y in (out, reference)]
     for a, b in zip(*grads, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+
+
+def test_pose_film_starts_as_the_plain_networks_and_modulates_each_layer_as_written_by_hand():
+    """FiLM: each layer's channels times 1 + γ(pose) plus β(pose); zero at initialisation, so a FiLM network with the
+    plain one's weights computes the same; with random FiLM weights, the layers recomputed with torch's functional
+    convolutions; a scale of zero on the decoder's input takes the state out of the image."""
+    import torch.nn.functional as F
+
+    torch.manual_seed(0)
+    images = torch.randint(0, 256, (3, 2, 64, 64, 3), dtype=torch.uint8)
+    feat, poses = torch.randn(3, 10), pose_features(torch.randn(3, 2, 4, 4))
+    enc, dec = MultiViewEncoder(views=2, depth=4), ViewDecoder(feat_dim=10, depth=4)
+    fenc, fdec = MultiViewEncoder(views=2, depth=4, film=True), ViewDecoder(feat_dim=10, depth=4, film=True)
+    assert not fenc.load_state_dict(enc.state_dict(), strict=False).unexpected_keys
+    assert not fdec.load_state_dict(dec.state_dict(), strict=False).unexpected_keys
+    torch.testing.assert_close(fenc(images, poses), enc(images, poses), rtol=0, atol=0)
+    torch.testing.assert_close(fdec(feat, poses), dec(feat, poses), rtol=1e-5, atol=1e-6)
+
+    for net in (fenc.film.net, fdec.film.net):
+        torch.nn.init.normal_(net[-1].weight, std=0.1)
+        torch.nn.init.normal_(net[-1].bias, std=0.1)
+
+    def film(net, sizes, p):  # (N, 12) -> [(scale, shift)] per layer
+        out = net[-1](F.elu(net[0](p))).split([c for c in sizes for _ in (0, 1)], -1)
+        return [(1 + out[2 * i][:, :, None, None], out[2 * i + 1][:, :, None, None]) for i in range(len(sizes))]
+
+    x = images.reshape(6, 64, 64, 3).permute(0, 3, 1, 2).float() / 255 - 0.5
+    layers = film(fenc.film.net, [4, 8, 16, 32], poses.reshape(6, 12))
+    for conv, (scale, shift) in zip(fenc.cnn[::2], layers, strict=True):
+        x = F.relu(F.conv2d(x, conv.weight, conv.bias, stride=2)) * scale + shift
+    reference = x.reshape(3, 2, 128) + fenc.pose(poses)
+    torch.testing.assert_close(fenc(images, poses), reference.flatten(1), rtol=1e-5, atol=1e-5)
+
+    layers = film(fdec.film.net, [128, 16, 8, 4], poses.reshape(6, 12))
+    x = fdec.inp(torch.cat([feat[:, None].expand(3, 2, 10), poses], -1)).reshape(6, 128, 1, 1)
+    x = x * layers[0][0] + layers[0][1]
+    deconvs = fdec.deconv[::2]
+    for deconv, (scale, shift) in zip(deconvs[:-1], layers[1:], strict=True):
+        x = F.relu(F.conv_transpose2d(x, deconv.weight, deconv.bias, stride=2)) * scale + shift
+    reference = F.conv_transpose2d(x, deconvs[-1].weight, deconvs[-1].bias, stride=2).view(3, 2, 3, 64, 64)
+    torch.testing.assert_close(fdec(feat, poses), reference, rtol=1e-4, atol=1e-5)
+
+    with torch.no_grad():  # the input's scale at 0 (γ = -1): the image no longer depends on the state
+        fdec.film.net[-1].weight[:128] = 0
+        fdec.film.net[-1].bias[:128] = -1
+    torch.testing.assert_close(fdec(feat, poses), fdec(torch.randn(3, 10), poses), rtol=0, atol=0)
+
+
+def test_the_world_model_takes_its_pose_film_setting_and_refuses_a_bad_one():
+    cfg = WorldModelConfig(cnn_depth=4, deter=16, stoch=4, hidden=16, reward_units=16, pose_film="decoder")
+    wm = WorldModel(views=2, action_dim=2, cfg=cfg)
+    assert wm.decoder.film is not None and wm.encoder.film is None
+    with pytest.raises(UserError, match="agent.model.pose_film=all: valid: none, encoder, decoder, both"):
+        WorldModel(views=2, action_dim=2, cfg=WorldModelConfig(pose_film="all"))
 
 
 def _moving_square_sequences(n=4, T=10):

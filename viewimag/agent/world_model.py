@@ -40,16 +40,23 @@ class WorldModelConfig:
     # posterior with this probability (their embedding slots zeroed) and still reconstructed, so that the state
     # holds what the first view shows and the others only add to it (0: off, DreamerV1)
     view_dropout: float = 0.0
+    # The views' poses also scale and shift the channels of every layer (FiLM) of the encoder, the decoder or both,
+    # so that how a view looks can depend on where it is seen from multiplicatively, not through one added term
+    # (none: DreamerV1's networks with the pose input; docs/view-imagination.md, "Levers")
+    pose_film: str = "none"
 
     def validate(self) -> None:
         if self.reward_head not in SCALAR_HEADS:
             raise UserError(f"agent.model.reward_head={self.reward_head}: valid: {', '.join(SCALAR_HEADS)}")
         if not 0 <= self.view_dropout < 1:
             raise UserError(f"agent.model.view_dropout={self.view_dropout}: a probability, in [0, 1)")
+        if self.pose_film not in POSE_FILM:
+            raise UserError(f"agent.model.pose_film={self.pose_film}: valid: {', '.join(POSE_FILM)}")
         if self.decode_stride < 1:
             raise UserError(f"agent.model.decode_stride={self.decode_stride}: must be >= 1")
 
 
+POSE_FILM = ("none", "encoder", "decoder", "both")
 PROPRIO_LAYERS, PROPRIO_UNITS = 2, 200  # the proprioception's encoder and decoder MLPs
 
 
@@ -60,7 +67,7 @@ class WorldModel(nn.Module):
         super().__init__()
         cfg.validate()
         self.cfg, self.proprio_dim = cfg, proprio_dim
-        self.encoder = MultiViewEncoder(views, cfg.cnn_depth)
+        self.encoder = MultiViewEncoder(views, cfg.cnn_depth, film=cfg.pose_film in ("encoder", "both"))
         embed_dim = self.encoder.out_dim
         if proprio_dim:
             self.proprio_encoder = mlp(proprio_dim, PROPRIO_UNITS, PROPRIO_LAYERS - 1, PROPRIO_UNITS)
@@ -69,7 +76,7 @@ class WorldModel(nn.Module):
                          POSE_DIM if cfg.prior_pose else 0)
         if proprio_dim:
             self.proprio_decoder = mlp(self.rssm.feat_dim, proprio_dim, PROPRIO_LAYERS, PROPRIO_UNITS)
-        self.decoder = ViewDecoder(self.rssm.feat_dim, cfg.cnn_depth)
+        self.decoder = ViewDecoder(self.rssm.feat_dim, cfg.cnn_depth, film=cfg.pose_film in ("decoder", "both"))
         self.reward_head = ScalarHead(cfg.reward_head)
         self.reward = mlp(self.rssm.feat_dim, self.reward_head.size, cfg.reward_layers, cfg.reward_units,
                           zero_out=cfg.reward_head == "twohot")
