@@ -3,7 +3,7 @@
 VENV := .venv/bin
 DEMO := demo
 
-.PHONY: setup demo test test-all bench cuda-smoke learn-cpu lint clean cpu-occluded fig1-door-cpu nerf-door-cpu nerf-door door-levers screen-lift \
+.PHONY: setup demo test test-all bench cuda-smoke learn-cpu lint clean cpu-occluded fig1-door-cpu nerf-door-cpu nerf-door door-levers screen-lift door-proprio-cpu \
 	nerf-lift fig1-lift-cpu
 
 setup: .venv/.setup-done
@@ -268,6 +268,24 @@ screen-lift: setup
 # measured and the learning table beside the baseline (scripts/door-levers.sh ARM... runs some of them).
 door-levers: setup
 	scripts/door-levers.sh
+
+# Door's -proprio-cpu presets (issue 65; results/door-proprio-cpu/README.md): single-front seeds 0-2 and the fixed
+# front + side pair seed 0 at 30,000 steps (40-60 min each on one core), resuming; the random and zero-action
+# baselines (20 episodes), each run's snapshots measured (4 episodes each), the learning table, the small files kept.
+DOOR_PROPRIO := runs/door-proprio-cpu
+DOOR_PROPRIO_OUT := results/door-proprio-cpu
+DOOR_PROPRIO_RUNS := door-single-front-proprio-cpu:0,door-single-front-proprio-cpu:1,door-single-front-proprio-cpu:2,door-multi-front-side-proprio-cpu:0
+door-proprio-cpu: setup
+	scripts/restore-results.sh $(DOOR_PROPRIO_OUT) $(DOOR_PROPRIO)
+	$(VENV)/viewimag sweep --grid grids/door-proprio-cpu.yaml --seeds 3 --workers 2 --threads 1 --out $(DOOR_PROPRIO) \
+	  --only $(DOOR_PROPRIO_RUNS)
+	for policy in random zero; do run=$(DOOR_PROPRIO)/door-single-front-proprio-cpu/seed0; \
+	  test -e $$run/eval-$$policy.json || $(VENV)/viewimag eval --run $$run --policy $$policy --episodes 20 || exit 1; done
+	for run in $(DOOR_PROPRIO)/*/seed?; do out=$(DOOR_PROPRIO_OUT)/snapshots/$${run#$(DOOR_PROPRIO)/}; \
+	  if test -e $$out/snapshots.json || ! test -d $$run/snapshots; then :; \
+	  else $(VENV)/viewimag snapshots --run $$run --out $$out --episodes 4 || exit 1; fi; done
+	$(VENV)/viewimag learning --runs $(DOOR_PROPRIO) --out $(DOOR_PROPRIO_OUT)
+	scripts/keep-results.sh $(DOOR_PROPRIO_OUT) $(DOOR_PROPRIO)
 
 # Every GPU-node path at a tiny size (a few minutes; the CPU where there is no GPU): a table, non-zero on failure.
 cuda-smoke: setup
