@@ -45,7 +45,7 @@ def test_learning_report_per_seed(tmp_path):
     assert b["explore_episodes"] == 0
     assert b["random_return"] == 4.0 and b["final_vs_random"] == 15.0  # the preset's baseline, from seed0
     assert (b["final_success"], b["best_success"], b["finished"]) == (0.375, 0.375, False)
-    assert "| lift-x-cpu | seed1 (running) | 30,000 | 60.0 | 15.0× |" in md.read_text()
+    assert "| lift-x-cpu | seed1 (unfinished) | 30,000 | 60.0 | 15.0× |" in md.read_text()
     assert "| no | – |" in md.read_text() and "| yes | 75.0 / 50% (2) |" in md.read_text()
     assert "Test episodes per point: 8" in md.read_text() and png.stat().st_size > 10_000
     _run(tmp_path / "lone", [(10000, 1.0, 0.0)], [(10000, 0.1, 1.0)])
@@ -91,7 +91,7 @@ def test_one_preset_in_two_sweeps_is_two_arms_compared_over_seeds(tmp_path):
     assert (f"| lift-single-front-cpu (cheap) | 3 | 40.0 ({40 - half_cheap:.1f}, {40 + half_cheap:.1f}) "
             f"| 0.50× [{lo:.2f}, {hi:.2f}] |") in text
     md, _, _ = report([tmp_path / "base"], tmp_path / "one")  # one arm: no comparison, the preset's own name
-    assert "Arms" not in md.read_text() and "| lift-single-front-cpu | seed0 (running) |" in md.read_text()
+    assert "Arms" not in md.read_text() and "| lift-single-front-cpu | seed0 (unfinished) |" in md.read_text()
 
 
 def test_the_arms_overlay_averages_the_steps_every_seed_has_reached(tmp_path):

@@ -170,7 +170,7 @@ def report(paths: list[str | Path], out: str | Path) -> tuple[Path, Path, Path]:
              "| max saturated share | critic above bound (phases) | wall min |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['preset']} | {r['seed']}{'' if r['finished'] else ' (running)'} | {r['env_steps']:,} "
+        lines.append(f"| {r['preset']} | {r['seed']}{'' if r['finished'] else ' (unfinished)'} | {r['env_steps']:,} "
                      f"| {r['final_return']:.1f} | {r['final_vs_random']:.1f}× | {r['best_return']:.1f} "
                      f"({r['best_at']:,}) | {r['final_success']:.0%} / {r['best_success']:.0%} "
                      f"| {'yes' if r['fell_below_half_best'] else 'no'} | {exploring_cell(r)} "
