@@ -605,3 +605,40 @@ def test_a_screen_scores_held_out_prefill_episodes_and_its_table_gives_ratios(tm
     md, _ = report([tmp_path / "one", tmp_path / "two"], "two", tmp_path / "table")
     row = next(line for line in md.read_text().splitlines() if line.startswith("| one |"))
     assert f"{one['kl'] / two['kl']:.2f}×" in row and "| – | – |" in row
+
+
+def test_a_screen_takes_the_prefill_of_a_finished_screen_that_differs_only_in_the_world_model(tmp_path):
+    """--prefill-from: the copied episodes are those the screen collects itself (bit-equal), logged with the same
+    train/ rows; a screen of other prefill settings is not taken (in a directory: the screen collects its own; named:
+    an error that names the settings)."""
+    from viewimag.run.screen import screen
+
+    def cfg(*extra):
+        return apply_overrides(preset("lift-vi-random-22-cpu", "tiny"),
+                               ["agent.precision=fp32", "agent.device=cpu", "synthesis.name=oracle", *extra])
+
+    def quiet(*_):
+        pass
+
+    screen(tmp_path / "screens" / "base", cfg(), episodes=1, log=quiet)
+    said: list[str] = []
+    screen(tmp_path / "film", cfg("agent.model.pose_film=decoder"), episodes=1, log=said.append,
+           prefill_from=tmp_path / "screens")
+    assert any(f"copied from {tmp_path / 'screens' / 'base'}" in line for line in said)
+    screen(tmp_path / "own", cfg("agent.model.pose_film=decoder"), episodes=1, log=quiet)
+    names = sorted(p.name for p in (tmp_path / "own" / "episodes").glob("*.npz"))
+    assert len(names) > 1 and names == sorted(p.name for p in (tmp_path / "film" / "episodes").glob("*.npz"))
+    for name in names:
+        with np.load(tmp_path / "own" / "episodes" / name) as own, np.load(tmp_path / "film" / "episodes" / name) as cp:
+            assert own.files == cp.files and all(np.array_equal(own[k], cp[k]) for k in own.files)
+
+    def train_rows(run):
+        return [{k: v for k, v in row.items() if k.startswith("train/")} | {"step": row["step"]}
+                for row in metrics(tmp_path / run) if "train/return" in row]
+
+    assert train_rows("film") == train_rows("own") and train_rows("own")
+    said = []
+    screen(tmp_path / "seed1", cfg("seed=1"), episodes=1, log=said.append, prefill_from=tmp_path / "screens")
+    assert any("collecting its own" in line for line in said)
+    with pytest.raises(UserError, match=r"its prefill was collected with other settings: seed=0 \(here 1\)$"):
+        screen(tmp_path / "seed1b", cfg("seed=1"), episodes=1, log=quiet, prefill_from=tmp_path / "screens" / "base")

@@ -4,7 +4,9 @@ reconstruction error. It costs the first minutes of a run instead of a whole one
 model before any long run (docs/view-imagination.md, "The world-model screen").
 
 A screen directory is a run directory stopped after its warm-up: rerunning the same command resumes it (the
-prefill by episode, the warm-up by chunk) and returns the saved scores once they are written."""
+prefill by episode, the warm-up by chunk) and returns the saved scores once they are written. Screens that differ
+only in the world model's settings share one prefill: ``--prefill-from`` copies a finished screen's episodes
+instead of collecting them again (most of a view-imagination screen's time is its prefill's rendering)."""
 
 from __future__ import annotations
 
@@ -15,8 +17,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import yaml
 
 from viewimag.agent.dreamer import Dreamer
+from viewimag.config import flat
 from viewimag.errors import UserError
 from viewimag.run.collect import episode_seed
 from viewimag.run.episode import run_episode
@@ -44,8 +48,50 @@ def score_episodes(agent: Dreamer, episodes: list[dict[str, np.ndarray]], length
     return {k: np.concatenate(v) for k, v in out.items()}
 
 
-def screen(run_dir: str | Path, cfg: TrainConfig, episodes: int = 4, log=print) -> dict:
-    """The screen of ``cfg`` in ``run_dir``: its prefill, its ``model_warmup`` updates, and the scores of the
+# What a screen's prefill does not read, so screens that differ only here share one (--prefill-from): the world
+# model's settings (the prefill's policy is scripted, its views rendered by the simulator or the named synthesizer).
+PREFILL_BLIND = "agent.model."
+
+
+def prefill_differences(cfg: TrainConfig, screen_dir: Path) -> list[str]:
+    """The settings, other than ``PREFILL_BLIND``'s, in which the screen in ``screen_dir`` differs from ``cfg``."""
+    mine, theirs = flat(cfg), flat(yaml.safe_load((screen_dir / "config.yaml").read_text()))
+    return [f"{k}={theirs.get(k)} (here {mine.get(k)})" for k in sorted(set(mine) | set(theirs))
+            if not k.startswith(PREFILL_BLIND) and mine.get(k) != theirs.get(k)]
+
+
+def prefill_source(cfg: TrainConfig, source: Path, log=print) -> Path | None:
+    """The finished screen whose prefill ``cfg``'s screen can take: ``source`` itself (an error if it differs beyond
+    the world model's settings), or the first such screen in the directory ``source``, or None."""
+    if (source / SCREEN).exists():
+        if differences := prefill_differences(cfg, source):
+            raise UserError(f"--prefill-from {source}: its prefill was collected with other settings: "
+                            + ", ".join(differences))
+        return source
+    if not source.is_dir():
+        raise UserError(f"--prefill-from {source}: neither a finished screen nor a directory of screens")
+    for candidate in sorted(source.iterdir()):
+        if (candidate / SCREEN).exists() and not prefill_differences(cfg, candidate):
+            return candidate
+    log(f"[screen] no finished screen in {source} shares this screen's prefill settings: collecting its own")
+    return None
+
+
+def copy_prefill(run: Run, source: Path) -> None:
+    """Fill a new screen's replay with the prefill episodes of the finished screen ``source``, in order, logged as
+    the screen would have logged its own."""
+    for path in sorted((source / "episodes").glob("episode-*.npz")):
+        if run.counters.env_steps >= run.cfg.prefill:
+            break
+        with np.load(path) as f:
+            run.record({k: f[k] for k in f.files}, "prefill")
+    run.checkpoint()
+
+
+def screen(run_dir: str | Path, cfg: TrainConfig, episodes: int = 4, log=print,
+           prefill_from: str | Path | None = None) -> dict:
+    """The screen of ``cfg`` in ``run_dir``: its prefill (or, with ``prefill_from``, that of a finished screen of
+    the same settings but the world model's: ``prefill_source``), its ``model_warmup`` updates, and the scores of the
     warmed-up world model on ``episodes`` held-out prefill episodes (written to ``run_dir``/screen.json)."""
     out = Path(run_dir) / SCREEN
     if out.exists():
@@ -58,6 +104,10 @@ def screen(run_dir: str | Path, cfg: TrainConfig, episodes: int = 4, log=print) 
     run = Run(run_dir, cfg, log)
     try:
         c = run.counters
+        source = prefill_source(cfg, Path(prefill_from), log) if prefill_from and not c.episodes else None
+        if source is not None:
+            copy_prefill(run, source)
+            log(f"[screen] prefill: {c.episodes} episodes ({c.env_steps:,} env steps) copied from {source}")
         while c.env_steps < cfg.prefill:  # value learning's pools are not needed before behaviour learning
             run.collect("prefill", pool=False)
             run.checkpoint()
@@ -90,9 +140,11 @@ def screen(run_dir: str | Path, cfg: TrainConfig, episodes: int = 4, log=print) 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_train_arguments(p, "screen directory (default: runs/screen/<preset>-seed<seed>)")
     p.add_argument("--episodes", type=int, default=4, help="held-out prefill episodes scored")
+    p.add_argument("--prefill-from", metavar="DIR", help="a finished screen, or a directory of screens: take the "
+                   "prefill of one whose settings differ only in agent.model.* instead of collecting it")
 
 
 def main(args: argparse.Namespace) -> None:
     cfg = train_config(args)
     screen(args.run or f"runs/screen/{args.preset}-seed{cfg.seed}", cfg, args.episodes,
-           log=functools.partial(print, flush=True))
+           log=functools.partial(print, flush=True), prefill_from=args.prefill_from)

@@ -274,6 +274,11 @@ class Run:
         episode = run_episode(self.env, self.agent, episode_seed(cfg.seed, c.episodes), mode, self.rng,
                               self.imaginer, pool=pool, prefill=(cfg.prefill_policy, cfg.prefill_noise),
                               executed=cfg.executed_actions)
+        return self.record(episode, mode)
+
+    def record(self, episode: dict[str, np.ndarray], mode: str) -> float:
+        """A collected episode of ``mode`` into the replay, counted and logged; its return."""
+        cfg, c = self.cfg, self.counters
         self.replay.add(episode)
         self.trim_pools()
         c.episodes += 1
