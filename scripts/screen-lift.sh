@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The world-model screen on Lift (issue 64; results/screen-lift/README.md): each screen is a preset's prefill and
 # 1,000 warm-up updates, then the model's KL and per-view error on held-out prefill episodes (9-19 min on one core).
+# A screen takes the prefill of a finished one whose settings differ only in agent.model.* (screen --prefill-from).
 # A screen resumes where it stopped; a finished one's small files land in results/screen-lift/runs/NAME (a screen
 # already there is skipped); then the table of every screen there, as ratios to the fixed front + side pair.
 # Usage: scripts/screen-lift.sh [NAME...]   (default: every screen below; RUNS=DIR puts the screens elsewhere)
@@ -28,7 +29,7 @@ for name in "${NAMES[@]}"; do
   [ -n "${SCREEN[$name]+set}" ] || { echo "screen-lift: unknown screen '$name'; screens: ${!SCREEN[*]}" >&2; exit 2; }
   [ -e "$OUT/runs/$name/screen.json" ] && continue
   # shellcheck disable=SC2086  # the preset and settings are separate words
-  $V screen --run "$RUNS/$name" ${SCREEN[$name]} agent.compile=false
+  $V screen --run "$RUNS/$name" --prefill-from "$RUNS" ${SCREEN[$name]} agent.compile=false
   for f in config.yaml metrics.jsonl provenance.jsonl screen.json; do
     install -D -m644 "$RUNS/$name/$f" "$OUT/runs/$name/$f"
   done
