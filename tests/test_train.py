@@ -600,6 +600,7 @@ def test_a_screen_scores_held_out_prefill_episodes_and_its_table_gives_ratios(tm
     two = screen(tmp_path / "two", cfg("lift-vi-random-22-cpu", "synthesis.name=oracle"), episodes=2,
                  log=lambda *_: None)
     assert list(two["image_loss"]) == ["front", "imagined"]
+    assert 0 <= two["kl_top_sees"] <= two["best_per_state_sees"] <= 1 and "kl_top_sees" not in one
     said = []
     assert screen(tmp_path / "one", cfg("lift-single-front-cpu"), log=said.append) == one and not said
     md, _ = report([tmp_path / "one", tmp_path / "two"], "two", tmp_path / "table")

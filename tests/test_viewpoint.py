@@ -319,3 +319,22 @@ def test_the_signal_summary_averages_the_last_phases_and_the_figure_needs_diagno
     assert signal_figure(metrics, 22, tmp_path / "s.png").stat().st_size > 10_000
     with pytest.raises(ValueError, match="no value-learning diagnostics"):
         signal_figure([{"step": 1, "train/return": 0.0}], 22, tmp_path / "t.png")
+
+
+def test_the_screen_s_target_visibility_is_how_often_the_top_kl_candidate_sees_the_target(monkeypatch):
+    """target_visibility by hand: 4 pool states, 3 candidates, planted KL scores (the scores themselves are the world
+    model's own: test_the_kl_score_is_the_information_each_candidate_adds_to_the_prior)."""
+    from viewimag.run.imagine import Probe
+    from viewimag.run.screen import target_visibility
+
+    visible = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 0], [1, 1, 1]], bool)
+    kl = np.array([[3.0, 1, 2], [0, 1, 5], [1, 2, 3], [0, 0, 1]])  # top: 0 (sees), 2 (not), 2 (not), 2 (sees)
+    episodes = [{"pool_t": np.array([20, 30]), "pool_images": np.zeros((2, 3, 4, 4, 3), np.uint8),
+                 "pool_visible": visible[2 * e:2 * e + 2]} for e in range(2)]
+    row = {(e, t): 2 * e + j for e in range(2) for j, t in enumerate((20, 30))}
+    monkeypatch.setattr(Probe, "candidate_scores", lambda self, imaginer, eps, length: (None, {"kl": torch.tensor(
+        kl[[row[e, t] for e, t in zip(self.episode.tolist(), self.t.tolist(), strict=True)]])}))
+    out = target_visibility(None, episodes, length=10)
+    assert out == pytest.approx({"kl_top_sees": 2 / 4, "uniform_sees": 5 / 12, "best_fixed_sees": 2 / 4,
+                                 "best_per_state_sees": 3 / 4, "target_states": 4})
+    assert target_visibility(None, [{"reward": np.zeros(3)}], length=10) == {}

@@ -224,9 +224,9 @@ class Probe:
         with np.load(path) as f:
             return cls(f["episode"], f["t"], f["images"], f["visible"] if "visible" in f.files else None)
 
-    def score(self, imaginer: Imaginer, episodes: list[dict[str, np.ndarray]], length: int) -> dict[str, float]:
-        """probe/* metrics of the current agent: ``value_diagnostics`` of the probe states and the share of them
-        whose best candidate changed since the last scoring."""
+    def candidate_scores(self, imaginer: Imaginer, episodes: list[dict[str, np.ndarray]], length: int,
+                         ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """π's input s_t at the probe states and ``Imaginer.scores`` of every candidate there (no gradients)."""
         agent = imaginer.agent
         windows = [{k: episodes[e][k][t - length + 1:t + 1] for k in agent.batch_keys}
                    for e, t in zip(self.episode, self.t, strict=True)]
@@ -236,10 +236,16 @@ class Probe:
                 embed = agent.wm.embed(batch["images"], batch["c2w"], batch.get("proprio"))
                 post, _ = agent.wm.rssm.observe(embed, batch["action"], poses=agent.wm.prior_poses(batch["c2w"]))
                 prior = agent.wm.rssm.img_step(post.map(lambda x: x[:, -2]), batch["action"][:, -1])
-            s, scores = imaginer.scores(prior, batch["images"][:, -1, 0], batch["c2w"][:, -1, 0],
-                                        torch.from_numpy(self.images),
-                                        batch["proprio"][:, -1] if "proprio" in batch else None)
-            logits = agent.viewpoint(s)
+            return imaginer.scores(prior, batch["images"][:, -1, 0], batch["c2w"][:, -1, 0],
+                                   torch.from_numpy(self.images),
+                                   batch["proprio"][:, -1] if "proprio" in batch else None)
+
+    def score(self, imaginer: Imaginer, episodes: list[dict[str, np.ndarray]], length: int) -> dict[str, float]:
+        """probe/* metrics of the current agent: ``value_diagnostics`` of the probe states and the share of them
+        whose best candidate changed since the last scoring."""
+        s, scores = self.candidate_scores(imaginer, episodes, length)
+        with torch.no_grad():
+            logits = imaginer.agent.viewpoint(s)
         visible = None if self.visible is None else torch.from_numpy(self.visible)
         out = {k.replace("viewpoint/", "probe/"): float(v)
                for k, v in value_diagnostics(scores["value"], scores["ema"], logits, visible).items()}

@@ -24,6 +24,7 @@ from viewimag.config import flat
 from viewimag.errors import UserError
 from viewimag.run.collect import episode_seed
 from viewimag.run.episode import run_episode
+from viewimag.run.imagine import Imaginer, Probe
 from viewimag.run.presets import TrainConfig, add_train_arguments, train_config
 from viewimag.run.train import Run
 
@@ -88,6 +89,22 @@ def copy_prefill(run: Run, source: Path) -> None:
     run.checkpoint()
 
 
+def target_visibility(imaginer: Imaginer, episodes: list[dict[str, np.ndarray]], length: int) -> dict[str, float]:
+    """Whether the information score (``agent.viewpoint.score=kl``) of the warmed-up world model prefers the views
+    that see the task's target, on the pool states of ``episodes`` (every ``pool_stride``-th step whose window
+    fits): how often its top candidate sees it, against a uniform choice, the best fixed candidate and the best
+    candidate of each state; {} where the episodes record no visibility."""
+    probe = Probe.choose(episodes, length, sum(len(e.get("pool_t", ())) for e in episodes), np.random.default_rng(0))
+    if probe is None or probe.visible is None:
+        return {}
+    _, scores = probe.candidate_scores(imaginer, episodes, length)
+    seen = probe.visible.astype(np.float64)  # (S, N)
+    top = scores["kl"].float().cpu().numpy().argmax(-1)
+    return {"kl_top_sees": float(seen[np.arange(len(seen)), top].mean()), "uniform_sees": float(seen.mean()),
+            "best_fixed_sees": float(seen.mean(0).max()), "best_per_state_sees": float(seen.max(1).mean()),
+            "target_states": len(seen)}
+
+
 def screen(run_dir: str | Path, cfg: TrainConfig, episodes: int = 4, log=print,
            prefill_from: str | Path | None = None) -> dict:
     """The screen of ``cfg`` in ``run_dir``: its prefill (or, with ``prefill_from``, that of a finished screen of
@@ -115,8 +132,8 @@ def screen(run_dir: str | Path, cfg: TrainConfig, episodes: int = 4, log=print,
         run.warm_up()
         rng = np.random.default_rng([cfg.seed, 5])
         held_out = [run_episode(run.env, run.agent, episode_seed(cfg.seed, k, "screen"), "prefill", rng,
-                                run.imaginer, prefill=(cfg.prefill_policy, cfg.prefill_noise),
-                                executed=cfg.executed_actions)
+                                run.imaginer, pool=run.imaginer is not None,
+                                prefill=(cfg.prefill_policy, cfg.prefill_noise), executed=cfg.executed_actions)
                     for k in range(episodes)]
         scores = score_episodes(run.agent, held_out, cfg.batch_length)
         views = [v.name for v in run.env.viewpoints] + (["imagined"] if cfg.imagines else [])
@@ -127,7 +144,7 @@ def screen(run_dir: str | Path, cfg: TrainConfig, episodes: int = 4, log=print,
             "kl_ci95": 1.96 * float(scores["kl"].std() / np.sqrt(len(scores["kl"]))),  # steps are correlated: a floor
             "held_out_episodes": episodes, "held_out_steps": len(scores["kl"]),
             "env_steps": c.env_steps, "updates": c.updates, "wall_min": round(run.wall_s / 60, 1),
-        }
+        } | (target_visibility(run.imaginer, held_out, cfg.batch_length) if run.imaginer is not None else {})
     finally:
         run.close()
     out.write_text(json.dumps(result, indent=2))
