@@ -606,6 +606,13 @@ def test_a_screen_scores_held_out_prefill_episodes_and_its_table_gives_ratios(tm
     md, _ = report([tmp_path / "one", tmp_path / "two"], "two", tmp_path / "table")
     row = next(line for line in md.read_text().splitlines() if line.startswith("| one |"))
     assert f"{one['kl'] / two['kl']:.2f}×" in row and "| – | – |" in row
+    assert f"| two | Lift | {two['kl_top_sees']:.0%} | {two['uniform_sees']:.0%} |" in md.read_text()
+    import shutil  # a screen of another task: no ratio to a Lift reference
+    shutil.copytree(tmp_path / "one", tmp_path / "other")
+    text = (tmp_path / "other" / "config.yaml").read_text()
+    (tmp_path / "other" / "config.yaml").write_text(text.replace("task: Lift", "task: LiftOccluded", 1))
+    md, _ = report([tmp_path / "one", tmp_path / "two", tmp_path / "other"], "two", tmp_path / "table")
+    assert "| other |" not in md.read_text() and "Screens of LiftOccluded are left out" in md.read_text()
 
 
 def test_a_screen_takes_the_prefill_of_a_finished_screen_that_differs_only_in_the_world_model(tmp_path):

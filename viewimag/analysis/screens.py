@@ -24,7 +24,7 @@ def load(directories: list[str | Path]) -> dict[str, dict]:
         result = json.loads((d / SCREEN).read_text())
         cfg = yaml.safe_load((d / "config.yaml").read_text())
         starts = [json.loads(line) for line in (d / "provenance.jsonl").read_text().splitlines()]
-        result["views"] = cfg["env"]["views"]
+        result["task"], result["views"] = cfg["env"]["task"], cfg["env"]["views"]
         vp = cfg["agent"]["viewpoint"]
         result["second_view"] = (f"{vp['candidates']} candidates, held {vp.get('hold', 1)}"
                                  if vp["mode"] != "none" else "fixed")
@@ -48,6 +48,8 @@ def markdown(screens: dict[str, dict], reference: str) -> str:
              "| second-view ratio | reward loss | held-out steps | wall min | commit |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, r in screens.items():
+        if r["task"] != ref["task"]:
+            continue
         first = list(r["image_loss"].values())[0]
         second = second_view_loss(r)
         seen = second == second  # one view: no second
@@ -57,6 +59,18 @@ def markdown(screens: dict[str, dict], reference: str) -> str:
                      f"| {cells} | {r['reward_loss']:.3f} | {r['held_out_steps']} "
                      f"| {r['wall_min']} | {r['commit'][:7]} |")
     lines += ["", "± : 1.96 standard errors over the held-out steps (steps of an episode are correlated: a floor)."]
+    others = sorted({r["task"] for r in screens.values()} - {ref["task"]})
+    if others:
+        lines.append(f"Screens of {', '.join(others)} are left out of the ratios to `{reference}` ({ref['task']}).")
+    seen = {name: r for name, r in screens.items() if "kl_top_sees" in r}
+    if seen:
+        lines += ["", "Does the information score of the warmed-up model (`agent.viewpoint.score=kl`) pick views "
+                  "that see the target? Share of the held-out pool states in which the view seen sees it:", "",
+                  "| screen | task | the KL's top candidate | uniform choice | best fixed candidate "
+                  "| best candidate per state | states |", "|---|---|---|---|---|---|---|"]
+        lines += [f"| {name} | {r['task']} | {r['kl_top_sees']:.0%} | {r['uniform_sees']:.0%} "
+                  f"| {r['best_fixed_sees']:.0%} | {r['best_per_state_sees']:.0%} | {r['target_states']} |"
+                  for name, r in seen.items()]
     return "\n".join(lines) + "\n"
 
 
