@@ -126,7 +126,7 @@ class ViewDecoder(nn.Module):
         lead = x.shape[:-1]
         x = x.reshape(-1, x.shape[-1])
         films = self.film(poses.reshape(-1, POSE_DIM).to(x.dtype)) if self.film is not None else None
-        if films:
+        if films is not None:
             x = x * films[0][0][..., 0, 0] + films[0][1][..., 0, 0]
         # The first transposed convolution sees a 1x1 input: each output pixel is x times a slice of the
         # kernel, one matmul (the convolution kernels take many times longer, backward above all).
