@@ -111,3 +111,15 @@ def test_bench_vi_splits_an_episode_into_parts_that_add_up_to_at_most_its_time()
     assert set(costs) == {"env", "acting", "imagined view", "pool"} and min(costs.values()) > 0
     env_steps = 200  # Lift -cpu: a 200-control-step episode
     assert sum(costs.values()) * env_steps <= wall
+
+
+def test_bench_vi_times_the_oracle_arm_with_the_settings_it_is_given(monkeypatch):
+    """``viewimag bench vi key=value`` times the vi arm with those settings: they reach the agent it builds."""
+    from viewimag.benchmarks import vi
+
+    built, build_agent = [], vi.build_agent
+    monkeypatch.setattr(vi, "build_agent", lambda cfg, env: built.append(cfg) or build_agent(cfg, env))
+    vi.update_times("Lift", 3, 1, ("agent.compile=false", "agent.model.pose_film=decoder"))
+    assert built[-1].agent.model.pose_film == "decoder"
+    r = viewimag("bench", "vi", "--updates", "1", "agent.model.pose_film=sideways")
+    assert r.returncode == 2 and "pose_film=sideways: valid: none, encoder, decoder, both" in r.stderr, r.stderr

@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from viewimag.benchmarks.agent import random_batch, time_updates, update_flops
+from viewimag.config import apply_overrides
 from viewimag.device import cpu_name, resolve_device, resolve_precision
 from viewimag.envs.tasks import EnvConfig, ViewEnv
 from viewimag.errors import UserError
@@ -23,9 +24,10 @@ from viewimag.run.process import allocator, tune_glibc_for_training
 from viewimag.synthesis.base import SynthesisConfig
 
 
-def update_times(task: str, n: int, updates: int) -> tuple[float, float, float]:
-    """(update without, value learning alone, batch pool lookup) seconds at the CPU preset with N candidates."""
-    cfg = preset(f"{task.lower()}-vi-learn-{n}-cpu")
+def update_times(task: str, n: int, updates: int, overrides: tuple[str, ...] = ()) -> tuple[float, float, float]:
+    """(update without, value learning alone, batch pool lookup) seconds at the CPU preset with N candidates
+    (and ``overrides`` over it)."""
+    cfg = apply_overrides(preset(f"{task.lower()}-vi-learn-{n}-cpu"), list(overrides))
     cfg.synthesis = SynthesisConfig("oracle")
     env = ViewEnv(EnvConfig(task=task, views="front", horizon=cfg.env.horizon))
     try:
@@ -72,10 +74,11 @@ class _Timed:
         setattr(obj, method, timed)
 
 
-def episode_costs(preset_name: str, synthesis: SynthesisConfig | None) -> dict[str, float]:
+def episode_costs(preset_name: str, synthesis: SynthesisConfig | None,
+                  overrides: tuple[str, ...] = ()) -> dict[str, float]:
     """Seconds per environment step of one exploring episode of a CPU preset (the pool included for
     view-imagination): environment, acting (actor, and the viewpoint policy), the imagined view, the pool."""
-    cfg = preset(preset_name)
+    cfg = apply_overrides(preset(preset_name), list(overrides))
     if synthesis is not None:
         cfg.synthesis = synthesis
     env = ViewEnv(cfg.env)
@@ -99,9 +102,10 @@ def episode_costs(preset_name: str, synthesis: SynthesisConfig | None) -> dict[s
     return {k: v / env_steps for k, v in seconds.items()}
 
 
-def per_step_table(task: str, checkpoint: str | None, updates: int) -> str:
+def per_step_table(task: str, checkpoint: str | None, updates: int, overrides: tuple[str, ...] = ()) -> str:
     """Seconds per environment step of single-front and of vi-learn-22 (oracle, and the NeRF with a
-    checkpoint) at the CPU presets, updates included (train_steps per train_every), and their ratio."""
+    checkpoint) at the CPU presets, updates included (train_steps per train_every), and their ratio; with
+    ``overrides``, one more column: the oracle arm with them."""
     single = preset(f"{task.lower()}-single-front-cpu")
     per_step = single.train_steps / single.train_every
     precision = resolve_precision("auto", resolve_device("auto"))
@@ -115,6 +119,10 @@ def per_step_table(task: str, checkpoint: str | None, updates: int) -> str:
         costs = episode_costs(f"{task.lower()}-vi-learn-22-cpu", synthesis)
         costs["updates"] = per_step * (model + value + lookup)
         columns[f"vi-learn-22, {name}"] = costs
+    if overrides:
+        costs = episode_costs(f"{task.lower()}-vi-learn-22-cpu", SynthesisConfig("oracle"), overrides)
+        costs["updates"] = per_step * sum(update_times(task, 22, updates, overrides))
+        columns["vi-learn-22, oracle, " + " ".join(overrides)] = costs
     parts = ("env", "acting", "imagined view", "pool", "updates")
     lines = ["| seconds per env step | " + " | ".join(columns) + " |", "|---|" + "---|" * len(columns)]
     for part in parts:
@@ -129,6 +137,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """``viewimag bench vi``'s options."""
     parser.add_argument("--updates", type=int, default=5, help="CPU-size updates timed per candidate set")
     parser.add_argument("--checkpoint", help="nerf.pt of a train-nerf run (else the oracle alone)")
+    parser.add_argument("overrides", nargs="*", metavar="key=value",
+                        help="a column more: the oracle arm with these settings over its preset, e.g. "
+                             "agent.model.pose_film=decoder")
 
 
 def main(args: argparse.Namespace) -> None:
@@ -140,12 +151,14 @@ def main(args: argparse.Namespace) -> None:
         task = load_model(args.checkpoint)[1].task
     if args.updates <= 0:
         raise UserError("--updates must be positive")
+    # bad settings fail here, before the first timing
+    apply_overrides(preset(f"{task.lower()}-vi-learn-22-cpu"), list(args.overrides)).validate()
     device = resolve_device("auto")
     where = cpu_name() if device.type == "cpu" else torch.cuda.get_device_name(device)
     print(f"View-imagination on {task}, CPU presets, on {where}; {allocator()}")
     print(f"\nOne exploring episode of each, seconds per environment step (updates: {args.updates} timed, "
           "times train_steps / train_every; the pool: all N candidates at every pool_stride-th step)")
-    print(per_step_table(task, args.checkpoint, args.updates), flush=True)
+    print(per_step_table(task, args.checkpoint, args.updates, tuple(args.overrides)), flush=True)
     print("\n| N | update without value learning (s) | value learning (s) | pool lookup (s) | added |")
     print("|---|---|---|---|---|")
     for n in (3, 22):
