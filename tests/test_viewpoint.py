@@ -216,6 +216,12 @@ def test_value_diagnostics_by_hand():
     assert d["viewpoint/agreement"] == pytest.approx(2 / 3)
     assert d["viewpoint/argmax_sees"] == pytest.approx(2 / 3)  # rows 0 and 1 choose a candidate that sees it
     assert d["viewpoint/uniform_sees"] == pytest.approx(5 / 9)
+    assert d["viewpoint/policy_sees"] == pytest.approx(2 / 3)  # π's top picks 1, 0, 0: rows 0 and 1 see it
+    assert "viewpoint/target_sees" not in d  # π's target is the values' argmax (argmax_sees)
+    kl = torch.tensor([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 0.0, 1.0]])  # picks 0, 0, 0: row 1 alone sees it
+    with_target = value_diagnostics(values, ema, logits, visible, target=kl)
+    assert float(with_target["viewpoint/target_sees"]) == pytest.approx(1 / 3)
+    assert float(with_target["viewpoint/argmax_sees"]) == pytest.approx(2 / 3)  # still the values' argmax
     # row 1 sees it from every candidate: left out; rows 0 and 2 by np.corrcoef
     ref = np.mean([np.corrcoef(values[r].numpy(), visible[r].float().numpy())[0, 1] for r in (0, 2)])
     assert d["viewpoint/value_vis_corr"] == pytest.approx(ref, rel=1e-5)
@@ -338,3 +344,24 @@ def test_the_screen_s_target_visibility_is_how_often_the_top_kl_candidate_sees_t
     assert out == pytest.approx({"kl_top_sees": 2 / 4, "uniform_sees": 5 / 12, "best_fixed_sees": 2 / 4,
                                  "best_per_state_sees": 3 / 4, "target_states": 4})
     assert target_visibility(None, [{"reward": np.zeros(3)}], length=10) == {}
+
+
+@pytest.mark.parametrize("score", ["value", "kl"])
+def test_value_learning_logs_how_often_its_target_and_pi_see_the_target(lift_env, score):
+    """With the pool's visibility known, value learning logs what π's top pick sees, and, where π trains toward
+    another score than the values (score=kl), what that target's top pick sees."""
+    agent, imaginer = _imaginer(lift_env, "learn", "3")
+    imaginer.cfg.score = score
+    g = torch.Generator().manual_seed(0)
+    episodes = [{"reward": np.zeros(30), "pool_t": np.array([1, 11, 21]),
+                 "pool_images": torch.randint(0, 256, (3, 3, 64, 64, 3), dtype=torch.uint8, generator=g).numpy(),
+                 "pool_visible": np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1]], bool)}]
+    sample = {"_episode": np.array([0, 0]), "_start": np.array([0, 10])}
+    batch = {"images": torch.randint(0, 256, (2, 10, 2, 64, 64, 3), dtype=torch.uint8, generator=g),
+             "c2w": torch.eye(4).expand(2, 10, 2, 4, 4).clone(), "action": torch.rand(2, 10, 7, generator=g)}
+    with torch.no_grad():
+        embed = agent.wm.embed(batch["images"], batch["c2w"])
+        post, _ = agent.wm.rssm.observe(embed, batch["action"])
+    m = imaginer.value_learning(batch, post, imaginer.pool_of_batch(sample, episodes, 10), np.random.default_rng(0))
+    assert 0 <= m["viewpoint/policy_sees"] <= 1 and m["viewpoint/uniform_sees"] == pytest.approx(1 / 3)
+    assert ("viewpoint/target_sees" in m) == (score == "kl")

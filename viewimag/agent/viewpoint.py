@@ -159,7 +159,8 @@ def _entropy(probs: torch.Tensor) -> torch.Tensor:
 
 
 def value_diagnostics(values: torch.Tensor, ema_values: torch.Tensor, logits: torch.Tensor,
-                      visible: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+                      visible: torch.Tensor | None = None, target: torch.Tensor | None = None,
+                      ) -> dict[str, torch.Tensor]:
     """What value learning's target is made of, for S states of N candidates: ``values`` (S, N) of the critic that
     scores them, ``ema_values`` (S, N) of the EMA critic on the same states (their difference is the noise floor
     a preference must clear), π's ``logits`` (S, N) and, where known, which candidates see the target (S, N).
@@ -169,8 +170,10 @@ def value_diagnostics(values: torch.Tensor, ema_values: torch.Tensor, logits: to
     the argmax; ema_gap: mean |online − EMA|, and ema_gap_centred the same of the values relative to each state's
     mean over candidates (what an argmax sees: a shift common to all candidates cancels); ema_agreement:
     how often the two critics' argmax agree; argmax_sees / uniform_sees: how often the argmax candidate (a
-    uniform one) sees the target; value_vis_corr: the per-state correlation across candidates of value and
-    visibility, over the states where some but not all candidates see it."""
+    uniform one) sees the target; policy_sees: how often π's most likely candidate sees it, and target_sees, given
+    the ``target`` scores (S, N) π trains toward where they are not the values (score=kl), how often their
+    argmax does; value_vis_corr: the per-state correlation across candidates of value and visibility, over the
+    states where some but not all candidates see it."""
     S, N = values.shape
     top2 = values.topk(2, -1).values
     best = values.argmax(-1)
@@ -187,6 +190,9 @@ def value_diagnostics(values: torch.Tensor, ema_values: torch.Tensor, logits: to
     vis = visible.float()
     out["viewpoint/argmax_sees"] = vis.gather(1, best[:, None]).mean()
     out["viewpoint/uniform_sees"] = vis.mean()
+    out["viewpoint/policy_sees"] = vis.gather(1, logits.argmax(-1)[:, None]).mean()
+    if target is not None:
+        out["viewpoint/target_sees"] = vis.gather(1, target.argmax(-1)[:, None]).mean()
     mixed = (vis.sum(-1) > 0) & (vis.sum(-1) < N)
     if mixed.any():
         v, x = values[mixed] - values[mixed].mean(-1, keepdim=True), vis[mixed] - vis[mixed].mean(-1, keepdim=True)

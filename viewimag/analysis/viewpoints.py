@@ -97,7 +97,7 @@ def choices_figure(metrics: list[dict], title: str = ""):
 
 
 SIGNAL_KEYS = ("value_spread", "value_gap", "ema_gap", "ema_gap_centred", "argmax_entropy", "agreement",
-               "ema_agreement", "argmax_sees", "uniform_sees", "value_vis_corr")
+               "ema_agreement", "argmax_sees", "policy_sees", "target_sees", "uniform_sees", "value_vis_corr")
 
 
 def signal_rows(metrics: list[dict], prefix: str) -> list[dict]:
@@ -120,7 +120,8 @@ def signal_summary(metrics: list[dict], last: int = 3) -> dict[str, float]:
 def signal_figure(metrics: list[dict], candidates: int, out: str | Path, title: str = "") -> Path:
     """Whether value learning's target is signal, over a run: the candidates' spread and best-minus-second gap
     against the online-vs-EMA critic gap (the noise floor); the argmax's entropy against log N and π's agreement
-    with it; the probe set's flips; how often the argmax sees the target against a uniform choice."""
+    with it; the probe set's flips; how often the argmax (π's top pick, its target's) sees the target against a
+    uniform choice."""
     batch, probe = signal_rows(metrics, "viewpoint"), signal_rows(metrics, "probe")
     if not batch:
         raise ValueError("no value-learning diagnostics in these metrics (a vi-learn run logs them)")
@@ -129,7 +130,8 @@ def signal_figure(metrics: list[dict], candidates: int, out: str | Path, title: 
 
     def line(a, rows, key, **kw):
         rows = [m for m in rows if key in m]
-        a.plot([m["step"] for m in rows], [m[key] for m in rows], **kw)
+        if rows:  # a run made before the key was logged has no line (nor a legend entry) for it
+            a.plot([m["step"] for m in rows], [m[key] for m in rows], **kw)
 
     line(ax[0], batch, "viewpoint/value_spread", label="spread (std over candidates)")
     line(ax[0], batch, "viewpoint/value_gap", label="best − second")
@@ -152,6 +154,8 @@ def signal_figure(metrics: list[dict], candidates: int, out: str | Path, title: 
     ax[2].set_ylim(0, 1)
     ax[2].set_title("a fixed probe set of states", fontsize=9)
     line(ax[3], batch, "viewpoint/argmax_sees", label="argmax's view sees the target")
+    line(ax[3], batch, "viewpoint/policy_sees", label="π's top pick sees it")
+    line(ax[3], batch, "viewpoint/target_sees", label="π's target's top (score=kl) sees it")
     line(ax[3], batch, "viewpoint/uniform_sees", ls="--", label="a uniform view sees it")
     line(ax[3], batch, "viewpoint/value_vis_corr", label="corr(value, visibility) per state")
     ax[3].set_title("does value follow visibility?", fontsize=9)

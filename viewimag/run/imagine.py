@@ -111,9 +111,10 @@ class Imaginer:
                 s, scores = self.scores(prior, batch["images"][b, t, 0], batch["c2w"][b, t, 0], cand, proprio)
                 logits = agent.viewpoint(s)
             visible = pool["visible"][pick] if "visible" in pool else None
-            metrics = value_diagnostics(scores["value"], scores["ema"], logits, visible)
-            metrics |= value_learning_step(agent.viewpoint, s, target_scores(scores, cfg), cfg.target_temperature,
-                                           scale)
+            target = target_scores(scores, cfg)
+            metrics = value_diagnostics(scores["value"], scores["ema"], logits, visible,
+                                        None if target is scores["value"] else target)
+            metrics |= value_learning_step(agent.viewpoint, s, target, cfg.target_temperature, scale)
             for k, v in metrics.items():
                 sums[k] = sums.get(k, 0.0) + float(v) / cfg.value_steps
             values_sum += scores["value"].mean(0).cpu() / cfg.value_steps
@@ -247,8 +248,9 @@ class Probe:
         with torch.no_grad():
             logits = imaginer.agent.viewpoint(s)
         visible = None if self.visible is None else torch.from_numpy(self.visible)
-        out = {k.replace("viewpoint/", "probe/"): float(v)
-               for k, v in value_diagnostics(scores["value"], scores["ema"], logits, visible).items()}
+        target = target_scores(scores, imaginer.cfg)
+        out = {k.replace("viewpoint/", "probe/"): float(v) for k, v in value_diagnostics(
+            scores["value"], scores["ema"], logits, visible, None if target is scores["value"] else target).items()}
         argmax = scores["value"].argmax(-1).cpu().numpy()
         if self.last_argmax is not None:
             out["probe/argmax_flips"] = float((argmax != self.last_argmax).mean())
