@@ -243,3 +243,36 @@ def test_zero_policy_holds_the_hand_still():
         assert np.linalg.norm(env.task_obs()["robot0_eef_pos"] - start) < 0.01  # metres
     finally:
         env.close()
+
+
+def test_wander_holds_each_random_action_a_geometric_number_of_steps(lift_env):
+    act = make_policy("wander", lift_env, np.random.default_rng(0))
+    actions = np.stack([act({}) for _ in range(20_000)])
+    change = np.flatnonzero(np.abs(np.diff(actions, axis=0)).sum(1) > 0)
+    runs = np.diff(change)
+    assert runs.mean() == pytest.approx(10, rel=0.1)  # geometric, mean 10: its std is ~9.5, ~2,000 runs
+    assert np.mean(runs == 1) == pytest.approx(0.1, abs=0.03)  # P(run = 1) = p = 1/10
+    assert actions.min() >= -1 and actions.max() <= 1 and np.unique(actions[:, 0]).size == change.size + 1
+
+
+def test_prefill_wander_walks_into_the_hand_box_and_without_it_the_prefill_draws_as_before():
+    """A wander episode reaches the hand box's faces (blocked steps) where the mixed prefill does not; with no
+    wander share, the prefill draws no more random numbers than its policy (a run without it is unchanged)."""
+    from tests.helpers import small_agent
+    from viewimag.run.episode import run_episode
+
+    env = ViewEnv(EnvConfig(task="Door", views="front", hand_box=True, actions="position_yaw", horizon=200))
+    try:
+        agent = small_agent("none")  # not asked: a prefill episode acts by its policy alone
+        blocked = {}
+        for share in (0.0, 1.0):
+            eps = [run_episode(env, agent, s, "prefill", np.random.default_rng(s), prefill=("mixed", 0.1, share))
+                   for s in range(2)]
+            blocked[share] = np.mean(np.concatenate([e["blocked"] for e in eps]))
+        assert blocked[1.0] > 0.1 and blocked[0.0] < 0.05, blocked
+        rng, ref = np.random.default_rng(5), np.random.default_rng(5)
+        ep = run_episode(env, agent, 5, "prefill", rng, prefill=("random", 0.0, 0.0))
+        expected = np.stack([ref.uniform(-1, 1, env.action_dim) for _ in range(len(ep["action"]) - 1)])
+        np.testing.assert_allclose(ep["action"][1:], expected.astype(np.float32))
+    finally:
+        env.close()

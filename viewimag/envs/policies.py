@@ -60,6 +60,22 @@ class RandomPolicy:
         return self.rng.uniform(-1.0, 1.0, self.action_dim)
 
 
+class WanderPolicy:
+    """Uniform random actions, each held for a geometric number of steps (mean ``hold``): a random walk that
+    reaches the faces of the hand box (env.hand_box), where a step-by-step random or mixed policy never goes."""
+
+    def __init__(self, env: ViewEnv, rng: np.random.Generator, noise: float = 0.0, hold: int = 10):
+        self.action_dim, self.rng, self.hold = env.action_dim, rng, hold
+        self.action, self.left = np.zeros(self.action_dim), 0
+
+    def __call__(self, obs: dict) -> np.ndarray:
+        if self.left == 0:
+            self.action = self.rng.uniform(-1.0, 1.0, self.action_dim)
+            self.left = int(self.rng.geometric(1 / self.hold))
+        self.left -= 1
+        return self.action
+
+
 class ZeroPolicy:
     """All-zero actions: the hand holds still (with env.actions=position_yaw it still turns to the held
     orientation), the "do nothing" baseline."""
@@ -238,7 +254,7 @@ class MixedPolicy:
 
 
 POLICIES: dict[str, Callable] = {"random": RandomPolicy, "zero": ZeroPolicy, "expert": expert_policy,
-                                 "mixed": MixedPolicy}
+                                 "mixed": MixedPolicy, "wander": WanderPolicy}
 
 
 def make_policy(name: str, env: ViewEnv, rng: np.random.Generator, noise: float = 0.0) -> Callable:

@@ -17,10 +17,12 @@ from viewimag.run.imagine import Imaginer
 
 
 def run_episode(env: ViewEnv, agent: Dreamer, seed: int, mode: str, rng: np.random.Generator,
-                imaginer: Imaginer | None = None, pool: bool = False, prefill: tuple[str, float] = ("random", 0.0),
+                imaginer: Imaginer | None = None, pool: bool = False,
+                prefill: tuple[str, float, float] = ("random", 0.0, 0.0),
                 executed: bool = False) -> dict[str, np.ndarray]:
-    """One episode of ``mode``: ``prefill`` (the data policy ``prefill`` = (name, noise): random, expert
-    or mixed), ``explore`` (the actor's samples plus exploration noise) or ``greedy`` (the actor's mode).
+    """One episode of ``mode``: ``prefill`` (the data policy ``prefill`` = (name, noise, wander): random, expert
+    or mixed, or with probability ``wander`` a random walk), ``explore`` (the actor's samples plus exploration
+    noise) or ``greedy`` (the actor's mode).
 
     With an ``imaginer`` (view-imagination) every observation is the real view plus the view
     imagined at the chosen viewpoint, and the choice is recorded; ``pool`` adds the value-learning
@@ -62,7 +64,10 @@ def run_episode(env: ViewEnv, agent: Dreamer, seed: int, mode: str, rng: np.rand
         steps["blocked"].append(blocked)  # the hand box shortened the step's action
 
     observe(obs, np.zeros(env.action_dim, np.float32), 0.0, info["success"], False, 0.0)
-    policy = make_policy(prefill[0], env, rng, prefill[1]) if mode == "prefill" else None
+    policy = None
+    if mode == "prefill":  # (no draw without wander: the episodes of a run without it stay as they were)
+        name = "wander" if prefill[2] and rng.random() < prefill[2] else prefill[0]
+        policy = make_policy(name, env, rng, prefill[1])
     done = False
     while not done:
         if policy is not None:

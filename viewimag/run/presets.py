@@ -48,6 +48,9 @@ class TrainConfig:
     prefill: int = 5000  # environment steps of prefill episodes before training starts
     prefill_policy: str = "random"  # random (DreamerV1), expert or mixed (scripted, see envs/policies.py)
     prefill_noise: float = 0.1  # action noise of the expert and mixed prefill policies
+    # the share of prefill episodes that are random walks (policy wander) instead: data at the hand box's faces,
+    # where the first behaviour phase's policy goes and a model fit on the mixed prefill alone has none (0: off)
+    prefill_wander: float = 0.0
     train_every: int = 1000
     train_steps: int = 100
     # world-model-only updates on the prefill data before the first actor-critic update: behaviour
@@ -69,6 +72,11 @@ class TrainConfig:
     # so that a later analysis can evaluate and compare the agent of any test point (eval --snapshot STEP)
     snapshots: bool = False
 
+    @property
+    def prefill_spec(self) -> tuple[str, float, float]:
+        """The prefill's data policy as run_episode takes it: (policy, noise, wander share)."""
+        return self.prefill_policy, self.prefill_noise, self.prefill_wander
+
     def validate(self) -> None:
         self.env.validate()
         self.agent.validate()
@@ -89,6 +97,8 @@ class TrainConfig:
             raise UserError(f"replay_action={self.replay_action}: valid: {', '.join(REPLAY_ACTIONS)}")
         if self.prefill_policy not in POLICIES:
             raise UserError(f"prefill_policy={self.prefill_policy}: valid: {', '.join(POLICIES)}")
+        if not 0 <= self.prefill_wander <= 1:
+            raise UserError(f"prefill_wander={self.prefill_wander}: a share of the prefill's episodes, in [0, 1]")
         if self.prefill_policy != "random":
             expert_class(self.env.task)
         if self.batch_length > self.env.horizon // self.env.action_repeat + 1:

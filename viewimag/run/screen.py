@@ -133,7 +133,7 @@ def screen(run_dir: str | Path, cfg: TrainConfig, episodes: int = 4, log=print,
         rng = np.random.default_rng([cfg.seed, 5])
         held_out = [run_episode(run.env, run.agent, episode_seed(cfg.seed, k, "screen"), "prefill", rng,
                                 run.imaginer, pool=run.imaginer is not None,
-                                prefill=(cfg.prefill_policy, cfg.prefill_noise), executed=cfg.executed_actions)
+                                prefill=cfg.prefill_spec, executed=cfg.executed_actions)
                     for k in range(episodes)]
         scores = score_episodes(run.agent, held_out, cfg.batch_length)
         views = [v.name for v in run.env.viewpoints] + (["imagined"] if cfg.imagines else [])

@@ -272,7 +272,7 @@ class Run:
         """One more episode of ``mode`` (prefill or explore) into the replay, logged; its return."""
         cfg, c = self.cfg, self.counters
         episode = run_episode(self.env, self.agent, episode_seed(cfg.seed, c.episodes), mode, self.rng,
-                              self.imaginer, pool=pool, prefill=(cfg.prefill_policy, cfg.prefill_noise),
+                              self.imaginer, pool=pool, prefill=cfg.prefill_spec,
                               executed=cfg.executed_actions)
         return self.record(episode, mode)
 
