@@ -257,6 +257,9 @@ def test_the_kl_score_is_the_information_each_candidate_adds_to_the_prior():
             ref = torch.distributions.kl_divergence(torch.distributions.Normal(post.mean, post.std),
                                                     torch.distributions.Normal(prior.mean, prior.std)).sum(-1)
             torch.testing.assert_close(scores["kl"][:, i], ref)
+        # the prior's own value: the critic's head on the prior's mean state, as on each posterior's
+        prior_feat = torch.cat([prior.mean, prior.deter], -1)
+        torch.testing.assert_close(scores["prior_value"], agent.ac.state_value(prior_feat))
     cfg = ViewpointConfig(mode="learn", score="kl")
     assert target_scores(scores, cfg) is scores["kl"]
     assert target_scores(scores, ViewpointConfig(mode="learn", critic="ema")) is scores["ema"]
@@ -365,3 +368,27 @@ def test_value_learning_logs_how_often_its_target_and_pi_see_the_target(lift_env
     m = imaginer.value_learning(batch, post, imaginer.pool_of_batch(sample, episodes, 10), np.random.default_rng(0))
     assert 0 <= m["viewpoint/policy_sees"] <= 1 and m["viewpoint/uniform_sees"] == pytest.approx(1 / 3)
     assert ("viewpoint/target_sees" in m) == (score == "kl")
+
+
+def test_value_anatomy_by_hand():
+    from viewimag.analysis.viewpoints import value_anatomy
+
+    visible = np.array([[1, 0, 0], [0, 1, 1], [1, 1, 1]], bool)  # row 2 (every candidate sees it) is left out
+    prior = np.array([10.0, 20.0, 0.0])
+    values = np.array([[11.0, 13.0, 12.0], [24.0, 21.0, 23.0], [5.0, 5.0, 5.0]])  # hidden views score higher
+    kl = np.array([[4.0, 1.0, 1.0], [1.0, 3.0, 5.0], [0.0, 0.0, 0.0]])
+    a = value_anatomy(values, kl, visible, prior)
+    # gains over the prior: row 0 sees 1, hides (3 + 2)/2; row 1 sees (1 + 3)/2, hides 4
+    assert a["value_gain_sees"] == pytest.approx((1 + 2) / 2) and a["value_gain_hidden"] == pytest.approx((2.5 + 4) / 2)
+    diffs = np.array([1 - 2.5, 2 - 4])
+    assert a["value_gain_paired"] == pytest.approx(diffs.mean())
+    assert a["value_gain_paired_95"] == pytest.approx(1.96 * diffs.std() / np.sqrt(2))
+    assert a["kl_paired"] == pytest.approx(((4 - 1) + (4 - 1)) / 2)
+    # top by value: 1 (hidden), 0 (hidden), 0 (sees); by KL: 0 (sees), 2 (sees), 0 (sees)
+    assert a["top_value_sees"] == pytest.approx(1 / 3) and a["top_kl_sees"] == pytest.approx(1.0)
+    assert a["uniform_sees"] == pytest.approx(6 / 9) and a["mixed_states"] == 2
+    offset = np.tile([[-1.0, 1.0, 0.0]], (3, 1))  # the same ranking in every state: all offset
+    assert value_anatomy(offset + prior[:, None], kl, visible, prior)["value_offset_share"] == pytest.approx(1.0)
+    centred = values - values.mean(1, keepdims=True)
+    ref = 1 - ((centred - centred.mean(0)) ** 2).sum() / (centred ** 2).sum()
+    assert a["value_offset_share"] == pytest.approx(ref)

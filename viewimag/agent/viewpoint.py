@@ -102,7 +102,8 @@ def candidate_scores(agent, prior: State, real_embed: torch.Tensor, cand_embed: 
     """For S states and N candidates (prior (S, ·), real_embed (S, D), cand_embed (S, N, D); for a model that takes
     the proprioception, its embedding (S, P), last in a step's embedding as in ``WorldModel.embed``), each (S, N):
     the online critic's V_ψ(s_t(o_t, õ_t(v_i))) (value), the EMA critic's (ema; the online one's without an EMA
-    target), and KL(s_t(o_t, õ_t(v_i)) ‖ prior) (kl: what the candidate's view tells beyond the prior)."""
+    target), and KL(s_t(o_t, õ_t(v_i)) ‖ prior) (kl: what the candidate's view tells beyond the prior); and (S,) the
+    online critic's value of the shared prior itself (prior_value: what the state is worth before any second view)."""
     S, N = cand_embed.shape[:2]
     parts = [real_embed[:, None].expand(S, N, -1), cand_embed]
     if proprio_embed is not None:
@@ -112,8 +113,9 @@ def candidate_scores(agent, prior: State, real_embed: torch.Tensor, cand_embed: 
         shared = prior.map(lambda x: x[:, None].expand(S, N, -1).float())
         post = agent.wm.rssm.posterior(shared, embed)
         feat = torch.cat([post.mean, post.deter], -1)
+        prior_feat = torch.cat([prior.mean, prior.deter], -1).float()
         return {"value": agent.ac.state_value(feat), "ema": agent.ac.state_value(feat, target=True),
-                "kl": gaussian_kl(post, shared)}
+                "kl": gaussian_kl(post, shared), "prior_value": agent.ac.state_value(prior_feat)}
 
 
 def candidate_values(agent, prior: State, real_embed: torch.Tensor, cand_embed: torch.Tensor,

@@ -229,6 +229,61 @@ def choices_report(run: str | Path, out: str | Path | None = None) -> Path:
     return save(fig, out or Path(run) / "choices.png")
 
 
+def value_anatomy(values: np.ndarray, kl: np.ndarray, visible: np.ndarray, prior_value: np.ndarray) -> dict:
+    """What the candidates' scores (S, N) are made of, against which candidates see the target (S, N) and the
+    prior's value (S,): over the states where some but not all candidates see it, the mean gain over the prior's
+    value of the candidates that see it and of those that do not, and their paired difference per state (with a
+    95% half-width); the same of the KL; how often the top candidate by value, by KL and a uniform one see the
+    target; and the share of the candidates' within-state spread that is a constant offset per candidate (1: the
+    score ranks the viewpoints alike in every state, whatever their views show)."""
+    vis = visible.astype(bool)
+    rows = np.flatnonzero(vis.any(1) & ~vis.all(1))
+    out: dict[str, float] = {"states": int(len(vis)), "mixed_states": int(len(rows)),
+                             "prior_value": float(prior_value.mean()), "value": float(values.mean())}
+    for name, x in (("value_gain", values - prior_value[:, None]), ("kl", kl)):
+        sees = np.array([x[i][vis[i]].mean() for i in rows])
+        hidden = np.array([x[i][~vis[i]].mean() for i in rows])
+        diff = sees - hidden
+        out |= {f"{name}_sees": float(sees.mean()), f"{name}_hidden": float(hidden.mean()),
+                f"{name}_paired": float(diff.mean()),
+                f"{name}_paired_95": float(1.96 * diff.std() / np.sqrt(len(diff)))}
+    pick = np.arange(len(vis))
+    out |= {"top_value_sees": float(vis[pick, values.argmax(1)].mean()),
+            "top_kl_sees": float(vis[pick, kl.argmax(1)].mean()), "uniform_sees": float(vis.mean())}
+    for name, x in (("value", values), ("kl", kl)):
+        c = x - x.mean(1, keepdims=True)
+        out[f"{name}_offset_share"] = float(1 - ((c - c.mean(0)) ** 2).sum() / max((c ** 2).sum(), 1e-12))
+    return out
+
+
+def anatomy_report(run: str | Path, episodes: int = 40, states: int = 512) -> dict:
+    """``value_anatomy`` of a run's checkpoint on up to ``states`` pool states of its last ``episodes`` replay
+    episodes (their recorded visibility), written to RUN/value_anatomy.json."""
+    import json
+
+    from viewimag.errors import UserError
+    from viewimag.run.checkpoint import open_run
+    from viewimag.run.imagine import Probe
+
+    cfg, state, env, agent, imaginer = open_run(run)
+    env.close()
+    if imaginer is None:
+        raise UserError(f"{run}: not a view-imagination run (agent.viewpoint.mode=none)")
+    loaded = []
+    for name in state["episodes"][-episodes:]:
+        with np.load(Path(run) / "episodes" / name) as f:
+            loaded.append({k: f[k] for k in f.files})
+    probe = Probe.choose(loaded, cfg.batch_length, states, np.random.default_rng(0))
+    if probe is None or probe.visible is None:
+        raise UserError(f"{run}: its last {episodes} episodes have no pool with recorded visibility")
+    _, scores = probe.candidate_scores(imaginer, loaded, cfg.batch_length)
+    result = value_anatomy(*(scores[k].cpu().numpy() for k in ("value", "kl")), probe.visible,
+                           scores["prior_value"].cpu().numpy())
+    result |= {"run": str(run), "env_steps": state["counters"]["env_steps"], "episodes": len(loaded)}
+    (Path(run) / "value_anatomy.json").write_text(json.dumps(result, indent=1))
+    return result
+
+
 # The command line: ``viewimag viewpoints``'s options and what it runs (viewimag/cli.py lists the commands).
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run", required=True, help="run directory of a vi-learn / vi-random training run")
@@ -240,12 +295,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--signal", action="store_true",
                    help="instead: value learning's diagnostics over training (spread, gap, noise floor, argmax, "
                         "probe flips, visibility), from metrics.jsonl (<run>/value_signal.png and .json)")
+    p.add_argument("--anatomy", action="store_true",
+                   help="instead: what the checkpoint's candidate values and KL are made of, on pool states of its "
+                        "last episodes, against which candidates see the target (<run>/value_anatomy.json)")
     p.add_argument("--out", help=".png or .pdf (default: <run>/viewpoints.png, or <run>/choices.png)")
 
 
 def main(args: argparse.Namespace) -> None:
     if args.choices:
         print(choices_report(args.run, args.out))
+    elif args.anatomy:
+        print("\n".join(f"{k:<22} {v:.3f}" if isinstance(v, float) else f"{k:<22} {v}"
+                        for k, v in anatomy_report(args.run).items()))
     elif args.signal:
         summary, png = signal_report(args.run, args.out)
         print("\n".join(f"{k:<28} {v:.3f}" for k, v in summary.items()))
