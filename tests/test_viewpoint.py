@@ -392,3 +392,35 @@ def test_value_anatomy_by_hand():
     centred = values - values.mean(1, keepdims=True)
     ref = 1 - ((centred - centred.mean(0)) ** 2).sum() / (centred ** 2).sum()
     assert a["value_offset_share"] == pytest.approx(ref)
+
+
+def test_reward_errors_roll_each_candidate_s_posterior_forward_one_by_one():
+    """The batched rollout of reward_errors against one (state, candidate) at a time by hand."""
+    from viewimag.agent.rssm import State
+    from viewimag.analysis.viewpoints import reward_errors, value_anatomy
+
+    agent = small_agent()
+    S, N, K = 2, 3, 2
+    g = torch.Generator().manual_seed(4)
+    rssm = agent.wm.rssm
+    prior = rssm.img_step(rssm.initial(S * N, "cpu"), torch.rand(S * N, 7, generator=g))
+    post = State(*(x.detach().reshape(S, N, -1) for x in prior))
+    actions, rewards = torch.rand(S, K, 7, generator=g), torch.rand(S, K + 1, generator=g)
+    errors = reward_errors(agent, post, actions, rewards)
+    with torch.no_grad():
+        for i in range(S):
+            for j in range(N):
+                st = post.map(lambda x, i=i, j=j: x[i, j][None])
+                total = 0.0
+                for k in range(K + 1):
+                    st = st._replace(stoch=st.mean)
+                    r = agent.wm.predict_reward(torch.cat([st.mean, st.deter], -1))[0]
+                    total += float((r - rewards[i, k]) ** 2)
+                    if k < K:
+                        st = rssm.img_step(st, actions[i, k][None])
+                assert float(errors[i, j]) == pytest.approx(total, rel=1e-5)
+    visible = np.array([[1, 0, 0], [0, 1, 1]], bool)
+    planted = np.array([[0.1, 0.5, 0.3], [0.9, 0.2, 0.4]])  # the smallest error: 0 (sees), 1 (sees)
+    a = value_anatomy(np.zeros((2, 3)), np.zeros((2, 3)), visible, np.zeros(2), planted)
+    assert a["top_reward_sees"] == 1.0
+    assert a["reward_error_paired"] == pytest.approx(((0.1 - 0.4) + (0.3 - 0.9)) / 2)

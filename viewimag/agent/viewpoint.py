@@ -97,6 +97,18 @@ def policy_input(prior: State, real_embed: torch.Tensor, proprio_embed: torch.Te
     return torch.cat([prior.stoch, prior.deter, real_embed.float(), *extra], -1).detach()
 
 
+def candidate_posteriors(agent, prior: State, real_embed: torch.Tensor, cand_embed: torch.Tensor,
+                         proprio_embed: torch.Tensor | None = None) -> tuple[State, State]:
+    """(the prior, the posterior s_t(o_t, õ_t(v_i))), each (S, N, ·) in fp32, for S states and N candidates (the
+    arguments as ``candidate_scores`` takes them)."""
+    S, N = cand_embed.shape[:2]
+    parts = [real_embed[:, None].expand(S, N, -1), cand_embed]
+    if proprio_embed is not None:
+        parts.append(proprio_embed[:, None].expand(S, N, -1).to(cand_embed.dtype))
+    shared = prior.map(lambda x: x[:, None].expand(S, N, -1).float())
+    return shared, agent.wm.rssm.posterior(shared, torch.cat(parts, -1).float())
+
+
 def candidate_scores(agent, prior: State, real_embed: torch.Tensor, cand_embed: torch.Tensor,
                      proprio_embed: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """For S states and N candidates (prior (S, ·), real_embed (S, D), cand_embed (S, N, D); for a model that takes
@@ -104,14 +116,8 @@ def candidate_scores(agent, prior: State, real_embed: torch.Tensor, cand_embed: 
     the online critic's V_ψ(s_t(o_t, õ_t(v_i))) (value), the EMA critic's (ema; the online one's without an EMA
     target), and KL(s_t(o_t, õ_t(v_i)) ‖ prior) (kl: what the candidate's view tells beyond the prior); and (S,) the
     online critic's value of the shared prior itself (prior_value: what the state is worth before any second view)."""
-    S, N = cand_embed.shape[:2]
-    parts = [real_embed[:, None].expand(S, N, -1), cand_embed]
-    if proprio_embed is not None:
-        parts.append(proprio_embed[:, None].expand(S, N, -1).to(cand_embed.dtype))
-    embed = torch.cat(parts, -1).float()
-    with torch.autocast(embed.device.type, enabled=False):  # fp32: candidates differ by small margins
-        shared = prior.map(lambda x: x[:, None].expand(S, N, -1).float())
-        post = agent.wm.rssm.posterior(shared, embed)
+    with torch.autocast(cand_embed.device.type, enabled=False):  # fp32: candidates differ by small margins
+        shared, post = candidate_posteriors(agent, prior, real_embed, cand_embed, proprio_embed)
         feat = torch.cat([post.mean, post.deter], -1)
         prior_feat = torch.cat([prior.mean, prior.deter], -1).float()
         return {"value": agent.ac.state_value(feat), "ema": agent.ac.state_value(feat, target=True),

@@ -5,10 +5,14 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from viewimag.plotting import pyplot, save
+
+if TYPE_CHECKING:
+    import torch
 
 
 def viewpoint_figure(rows: list[dict], names: list[str], out: str | Path, title: str = "") -> Path:
@@ -229,18 +233,23 @@ def choices_report(run: str | Path, out: str | Path | None = None) -> Path:
     return save(fig, out or Path(run) / "choices.png")
 
 
-def value_anatomy(values: np.ndarray, kl: np.ndarray, visible: np.ndarray, prior_value: np.ndarray) -> dict:
+def value_anatomy(values: np.ndarray, kl: np.ndarray, visible: np.ndarray, prior_value: np.ndarray,
+                  reward_error: np.ndarray | None = None) -> dict:
     """What the candidates' scores (S, N) are made of, against which candidates see the target (S, N) and the
     prior's value (S,): over the states where some but not all candidates see it, the mean gain over the prior's
     value of the candidates that see it and of those that do not, and their paired difference per state (with a
     95% half-width); the same of the KL; how often the top candidate by value, by KL and a uniform one see the
     target; and the share of the candidates' within-state spread that is a constant offset per candidate (1: the
-    score ranks the viewpoints alike in every state, whatever their views show)."""
+    score ranks the viewpoints alike in every state, whatever their views show); given each candidate's
+    ``reward_error`` (S, N), the same of it, its top candidate the one with the smallest error."""
     vis = visible.astype(bool)
     rows = np.flatnonzero(vis.any(1) & ~vis.all(1))
     out: dict[str, float] = {"states": int(len(vis)), "mixed_states": int(len(rows)),
                              "prior_value": float(prior_value.mean()), "value": float(values.mean())}
-    for name, x in (("value_gain", values - prior_value[:, None]), ("kl", kl)):
+    named = {"value_gain": values - prior_value[:, None], "kl": kl}
+    if reward_error is not None:
+        named["reward_error"] = reward_error
+    for name, x in named.items():
         sees = np.array([x[i][vis[i]].mean() for i in rows])
         hidden = np.array([x[i][~vis[i]].mean() for i in rows])
         diff = sees - hidden
@@ -250,17 +259,43 @@ def value_anatomy(values: np.ndarray, kl: np.ndarray, visible: np.ndarray, prior
     pick = np.arange(len(vis))
     out |= {"top_value_sees": float(vis[pick, values.argmax(1)].mean()),
             "top_kl_sees": float(vis[pick, kl.argmax(1)].mean()), "uniform_sees": float(vis.mean())}
-    for name, x in (("value", values), ("kl", kl)):
+    if reward_error is not None:
+        out["top_reward_sees"] = float(vis[pick, reward_error.argmin(1)].mean())
+    for name, x in (("value", values), ("kl", kl)) + ((("reward_error", reward_error),) if reward_error is not None
+                                                      else ()):
         c = x - x.mean(1, keepdims=True)
         out[f"{name}_offset_share"] = float(1 - ((c - c.mean(0)) ** 2).sum() / max((c ** 2).sum(), 1e-12))
     return out
 
 
-def anatomy_report(run: str | Path, episodes: int = 40, states: int = 512) -> dict:
+def reward_errors(agent, post, actions: torch.Tensor, rewards: torch.Tensor) -> torch.Tensor:
+    """(S, N) squared error of the rewards each candidate's posterior ``post`` (S, N, ·) predicts, at its step and
+    along an open-loop rollout (posterior means) of the K recorded ``actions`` (S, K, A) after it, against the
+    recorded ``rewards`` (S, K + 1)."""
+    import torch
+
+    S, N = post.mean.shape[:2]
+    state = post.map(lambda x: x.reshape(S * N, -1))
+    preds = []
+    with torch.no_grad():
+        for k in range(actions.shape[1] + 1):
+            state = state._replace(stoch=state.mean)
+            preds.append(agent.wm.predict_reward(torch.cat([state.mean, state.deter], -1)).float().reshape(S, N))
+            if k < actions.shape[1]:
+                step = actions[:, None, k].expand(S, N, -1).reshape(S * N, -1).to(state.mean)
+                state = agent.wm.rssm.img_step(state, step)
+    return ((torch.stack(preds, -1) - rewards[:, None].to(preds[0])) ** 2).sum(-1)
+
+
+def anatomy_report(run: str | Path, episodes: int = 40, states: int = 512, horizon: int = 5) -> dict:
     """``value_anatomy`` of a run's checkpoint on up to ``states`` pool states of its last ``episodes`` replay
-    episodes (their recorded visibility), written to RUN/value_anatomy.json."""
+    episodes (their recorded visibility; those at least ``horizon`` steps before their episode's end), with the
+    reward error over ``horizon`` steps, written to RUN/value_anatomy.json."""
     import json
 
+    import torch
+
+    from viewimag.agent.viewpoint import candidate_posteriors
     from viewimag.errors import UserError
     from viewimag.run.checkpoint import open_run
     from viewimag.run.imagine import Probe
@@ -273,12 +308,20 @@ def anatomy_report(run: str | Path, episodes: int = 40, states: int = 512) -> di
     for name in state["episodes"][-episodes:]:
         with np.load(Path(run) / "episodes" / name) as f:
             loaded.append({k: f[k] for k in f.files})
-    probe = Probe.choose(loaded, cfg.batch_length, states, np.random.default_rng(0))
+    # pool steps with ``horizon`` steps after them: a prefix of each (ascending) pool_t, so its images keep their rows
+    probe = Probe.choose([{**e, "pool_t": e["pool_t"][e["pool_t"] + horizon < len(e["reward"])]}
+                          if "pool_t" in e else e for e in loaded], cfg.batch_length, states, np.random.default_rng(0))
     if probe is None or probe.visible is None:
         raise UserError(f"{run}: its last {episodes} episodes have no pool with recorded visibility")
-    _, scores = probe.candidate_scores(imaginer, loaded, cfg.batch_length)
+    inputs = probe.inputs(imaginer, loaded, cfg.batch_length)
+    _, scores = imaginer.scores(*inputs)
+    _, post = candidate_posteriors(agent, inputs[0], *imaginer.embeddings(*inputs[1:]))
+    after = [(loaded[e], t) for e, t in zip(probe.episode, probe.t, strict=True)]
+    actions = torch.from_numpy(np.stack([ep["action"][t + 1:t + 1 + horizon] for ep, t in after]))
+    rewards = torch.from_numpy(np.stack([ep["reward"][t:t + 1 + horizon] for ep, t in after]))
+    errors = reward_errors(agent, post, actions, rewards).cpu().numpy()
     result = value_anatomy(*(scores[k].cpu().numpy() for k in ("value", "kl")), probe.visible,
-                           scores["prior_value"].cpu().numpy())
+                           scores["prior_value"].cpu().numpy(), errors)
     result |= {"run": str(run), "env_steps": state["counters"]["env_steps"], "episodes": len(loaded)}
     (Path(run) / "value_anatomy.json").write_text(json.dumps(result, indent=1))
     return result

@@ -126,14 +126,21 @@ class Imaginer:
         """For S states: π's input s_t (S, ·) and ``candidate_scores`` (each (S, N)) of the N candidates'
         images ``cand`` (S, N, H, W, 3), given each state's prior, real view (S, H, W, 3) and its pose (S, 4, 4),
         and its proprioception (S, P) for a model that takes it."""
+        e_real, e_cand, e_proprio = self.embeddings(real, real_c2w, cand, proprio)
+        with torch.no_grad(), self.agent.autocast():
+            scores = candidate_scores(self.agent, prior, e_real, e_cand, e_proprio)
+        return policy_input(prior, e_real, e_proprio), {k: v.float() for k, v in scores.items()}
+
+    def embeddings(self, real: torch.Tensor, real_c2w: torch.Tensor, cand: torch.Tensor,
+                   proprio: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """The world model's embeddings (no gradients) of S states' real views, of their N candidates' images and
+        of their proprioception (None where the model does not take it): the inputs of ``candidate_scores``."""
         agent = self.agent
         with torch.no_grad(), agent.autocast():
             e_real = agent.wm.encoder.embed_views(real.to(agent.device), pose_features(real_c2w.to(agent.device)))
             poses = pose_features(self.c2w.to(agent.device))[None].expand(len(cand), self.n, -1)
             e_cand = agent.wm.encoder.embed_views(cand.to(agent.device), poses)
-            e_proprio = self.proprio_embedding(proprio)
-            scores = candidate_scores(agent, prior, e_real, e_cand, e_proprio)
-        return policy_input(prior, e_real, e_proprio), {k: v.float() for k, v in scores.items()}
+            return e_real, e_cand, self.proprio_embedding(proprio)
 
     def proprio_embedding(self, proprio: torch.Tensor | None) -> torch.Tensor | None:
         """The world model's embedding of the proprioception (S, P) on the agent's device (None where the model
@@ -228,6 +235,11 @@ class Probe:
     def candidate_scores(self, imaginer: Imaginer, episodes: list[dict[str, np.ndarray]], length: int,
                          ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """π's input s_t at the probe states and ``Imaginer.scores`` of every candidate there (no gradients)."""
+        return imaginer.scores(*self.inputs(imaginer, episodes, length))
+
+    def inputs(self, imaginer: Imaginer, episodes: list[dict[str, np.ndarray]], length: int) -> tuple:
+        """What ``Imaginer.scores`` takes at the probe states: the prior (filtered over the ``length`` steps up to
+        each), the real view and its pose, the candidates' images and the proprioception (or None)."""
         agent = imaginer.agent
         windows = [{k: episodes[e][k][t - length + 1:t + 1] for k in agent.batch_keys}
                    for e, t in zip(self.episode, self.t, strict=True)]
@@ -237,9 +249,8 @@ class Probe:
                 embed = agent.wm.embed(batch["images"], batch["c2w"], batch.get("proprio"))
                 post, _ = agent.wm.rssm.observe(embed, batch["action"], poses=agent.wm.prior_poses(batch["c2w"]))
                 prior = agent.wm.rssm.img_step(post.map(lambda x: x[:, -2]), batch["action"][:, -1])
-            return imaginer.scores(prior, batch["images"][:, -1, 0], batch["c2w"][:, -1, 0],
-                                   torch.from_numpy(self.images),
-                                   batch["proprio"][:, -1] if "proprio" in batch else None)
+        return (prior, batch["images"][:, -1, 0], batch["c2w"][:, -1, 0], torch.from_numpy(self.images),
+                batch["proprio"][:, -1] if "proprio" in batch else None)
 
     def score(self, imaginer: Imaginer, episodes: list[dict[str, np.ndarray]], length: int) -> dict[str, float]:
         """probe/* metrics of the current agent: ``value_diagnostics`` of the probe states and the share of them
