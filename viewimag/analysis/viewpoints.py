@@ -137,6 +137,10 @@ def signal_figure(metrics: list[dict], candidates: int, out: str | Path, title: 
         if rows:  # a run made before the key was logged has no line (nor a legend entry) for it
             a.plot([m["step"] for m in rows], [m[key] for m in rows], **kw)
 
+    def legend(a, **kw):
+        if a.get_legend_handles_labels()[0]:
+            a.legend(fontsize=7, **kw)
+
     line(ax[0], batch, "viewpoint/value_spread", label="spread (std over candidates)")
     line(ax[0], batch, "viewpoint/value_gap", label="best − second")
     line(ax[0], batch, "viewpoint/ema_gap", ls="--", color="k", label="|online − EMA|")
@@ -150,7 +154,7 @@ def signal_figure(metrics: list[dict], candidates: int, out: str | Path, title: 
     line(b, batch, "viewpoint/ema_agreement", color="tab:purple", label="EMA argmax = argmax")
     b.axhline(1 / candidates, color="tab:red", ls=":", lw=1)
     b.set_ylim(0, 1)
-    b.legend(fontsize=7, loc="upper right")
+    legend(b, loc="upper right")
     ax[1].set_title("is there a best candidate? (red dotted: chance)", fontsize=9)
     line(ax[2], probe, "probe/argmax_flips", marker=".", label="probe: argmax changed since last phase")
     line(ax[2], probe, "probe/agreement", marker=".", label="probe: π = argmax")
@@ -165,7 +169,7 @@ def signal_figure(metrics: list[dict], candidates: int, out: str | Path, title: 
     ax[3].set_title("does value follow visibility?", fontsize=9)
     for a in ax:
         a.set_xlabel("env steps")
-        a.legend(fontsize=7, loc="upper left")
+        legend(a, loc="upper left")
     if title:
         fig.suptitle(title, fontsize=9)
     fig.tight_layout()

@@ -30,7 +30,9 @@ def evaluate(run_dir: str | Path, episodes: int, log=print, policy: str = "agent
     cfg, state, env, agent, imaginer = open_run(run_dir, snapshot)
     try:
         rng = np.random.default_rng(cfg.seed)
-        mode, prefill = ("greedy", ("random", 0.0)) if policy == "agent" else ("prefill", (policy, cfg.prefill_noise))
+        # a baseline policy is scored as it is: no share of random walks (prefill_wander)
+        mode, prefill = (("greedy", ("random", 0.0, 0.0)) if policy == "agent"
+                         else ("prefill", (policy, cfg.prefill_noise, 0.0)))
         returns, successes, frames = [], [], []
         for k in range(episodes):
             episode = run_episode(env, agent, episode_seed(cfg.seed, k, "eval"), mode, rng, imaginer, prefill=prefill,
