@@ -121,5 +121,6 @@ def test_bench_vi_times_the_oracle_arm_with_the_settings_it_is_given(monkeypatch
     monkeypatch.setattr(vi, "build_agent", lambda cfg, env: built.append(cfg) or build_agent(cfg, env))
     vi.update_times("Lift", 3, 1, ("agent.compile=false", "agent.model.pose_film=decoder"))
     assert built[-1].agent.model.pose_film == "decoder"
+    vi.check_overrides("Lift", ("agent.model.pose_film=decoder",))  # a valid setting passes the check
     r = viewimag("bench", "vi", "--updates", "1", "agent.model.pose_film=sideways")
     assert r.returncode == 2 and "pose_film=sideways: valid: none, encoder, decoder, both" in r.stderr, r.stderr

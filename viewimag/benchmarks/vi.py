@@ -133,6 +133,13 @@ def per_step_table(task: str, checkpoint: str | None, updates: int, overrides: t
     return "\n".join(lines)
 
 
+def check_overrides(task: str, overrides: tuple[str, ...]) -> None:
+    """Bad settings for the oracle arm fail here, before the first timing (a clear error, not one minutes in)."""
+    cfg = apply_overrides(preset(f"{task.lower()}-vi-learn-22-cpu"), list(overrides))
+    cfg.synthesis = SynthesisConfig("oracle")  # the arm the settings are timed on
+    cfg.validate()
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """``viewimag bench vi``'s options."""
     parser.add_argument("--updates", type=int, default=5, help="CPU-size updates timed per candidate set")
@@ -151,8 +158,7 @@ def main(args: argparse.Namespace) -> None:
         task = load_model(args.checkpoint)[1].task
     if args.updates <= 0:
         raise UserError("--updates must be positive")
-    # bad settings fail here, before the first timing
-    apply_overrides(preset(f"{task.lower()}-vi-learn-22-cpu"), list(args.overrides)).validate()
+    check_overrides(task, tuple(args.overrides))
     device = resolve_device("auto")
     where = cpu_name() if device.type == "cpu" else torch.cuda.get_device_name(device)
     print(f"View-imagination on {task}, CPU presets, on {where}; {allocator()}")
