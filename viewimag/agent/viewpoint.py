@@ -179,8 +179,8 @@ def value_diagnostics(values: torch.Tensor, ema_values: torch.Tensor, logits: to
     mean over candidates (what an argmax sees: a shift common to all candidates cancels); ema_agreement:
     how often the two critics' argmax agree; argmax_sees / uniform_sees: how often the argmax candidate (a
     uniform one) sees the target; policy_sees: how often π's most likely candidate sees it, and target_sees, given
-    the ``target`` scores (S, N) π trains toward where they are not the values (score=kl), how often their
-    argmax does; value_vis_corr: the per-state correlation across candidates of value and visibility, over the
+    the ``target`` scores (S, N) π trains toward, where they are not ``values`` themselves (score=kl), how often
+    their argmax does; value_vis_corr: the per-state correlation across candidates of value and visibility, over the
     states where some but not all candidates see it."""
     S, N = values.shape
     top2 = values.topk(2, -1).values
@@ -199,7 +199,7 @@ def value_diagnostics(values: torch.Tensor, ema_values: torch.Tensor, logits: to
     out["viewpoint/argmax_sees"] = vis.gather(1, best[:, None]).mean()
     out["viewpoint/uniform_sees"] = vis.mean()
     out["viewpoint/policy_sees"] = vis.gather(1, logits.argmax(-1)[:, None]).mean()
-    if target is not None:
+    if target is not None and target is not values:  # π's target is another score than these values
         out["viewpoint/target_sees"] = vis.gather(1, target.argmax(-1)[:, None]).mean()
     mixed = (vis.sum(-1) > 0) & (vis.sum(-1) < N)
     if mixed.any():

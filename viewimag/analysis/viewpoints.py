@@ -250,10 +250,9 @@ def value_anatomy(values: np.ndarray, kl: np.ndarray, visible: np.ndarray, prior
     rows = np.flatnonzero(vis.any(1) & ~vis.all(1))
     out: dict[str, float] = {"states": int(len(vis)), "mixed_states": int(len(rows)),
                              "prior_value": float(prior_value.mean()), "value": float(values.mean())}
-    named = {"value_gain": values - prior_value[:, None], "kl": kl}
-    if reward_error is not None:
-        named["reward_error"] = reward_error
-    for name, x in named.items():
+    scores = {"value": values, "kl": kl} | ({} if reward_error is None else {"reward_error": reward_error})
+    gains = {"value_gain": values - prior_value[:, None]} | {k: x for k, x in scores.items() if k != "value"}
+    for name, x in gains.items():
         sees = np.array([x[i][vis[i]].mean() for i in rows])
         hidden = np.array([x[i][~vis[i]].mean() for i in rows])
         diff = sees - hidden
@@ -265,8 +264,7 @@ def value_anatomy(values: np.ndarray, kl: np.ndarray, visible: np.ndarray, prior
             "top_kl_sees": float(vis[pick, kl.argmax(1)].mean()), "uniform_sees": float(vis.mean())}
     if reward_error is not None:
         out["top_reward_sees"] = float(vis[pick, reward_error.argmin(1)].mean())
-    for name, x in (("value", values), ("kl", kl)) + ((("reward_error", reward_error),) if reward_error is not None
-                                                      else ()):
+    for name, x in scores.items():
         c = x - x.mean(1, keepdims=True)
         out[f"{name}_offset_share"] = float(1 - ((c - c.mean(0)) ** 2).sum() / max((c ** 2).sum(), 1e-12))
     return out

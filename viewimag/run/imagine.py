@@ -112,8 +112,7 @@ class Imaginer:
                 logits = agent.viewpoint(s)
             visible = pool["visible"][pick] if "visible" in pool else None
             target = target_scores(scores, cfg)
-            metrics = value_diagnostics(scores["value"], scores["ema"], logits, visible,
-                                        None if target is scores["value"] else target)
+            metrics = value_diagnostics(scores["value"], scores["ema"], logits, visible, target)
             metrics |= value_learning_step(agent.viewpoint, s, target, cfg.target_temperature, scale)
             for k, v in metrics.items():
                 sums[k] = sums.get(k, 0.0) + float(v) / cfg.value_steps
@@ -260,8 +259,8 @@ class Probe:
             logits = imaginer.agent.viewpoint(s)
         visible = None if self.visible is None else torch.from_numpy(self.visible)
         target = target_scores(scores, imaginer.cfg)
-        out = {k.replace("viewpoint/", "probe/"): float(v) for k, v in value_diagnostics(
-            scores["value"], scores["ema"], logits, visible, None if target is scores["value"] else target).items()}
+        diagnostics = value_diagnostics(scores["value"], scores["ema"], logits, visible, target)
+        out = {k.replace("viewpoint/", "probe/"): float(v) for k, v in diagnostics.items()}
         argmax = scores["value"].argmax(-1).cpu().numpy()
         if self.last_argmax is not None:
             out["probe/argmax_flips"] = float((argmax != self.last_argmax).mean())
