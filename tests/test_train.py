@@ -645,6 +645,12 @@ def test_a_screen_takes_the_prefill_of_a_finished_screen_that_differs_only_in_th
                 for row in metrics(tmp_path / run) if "train/return" in row]
 
     assert train_rows("film") == train_rows("own") and train_rows("own")
+    saved = tmp_path / "screens" / "base" / "config.yaml"  # a screen whose config predates a key still shares
+    saved.write_text(saved.read_text().replace("prefill_wander: 0.0\n", ""))
+    said = []
+    screen(tmp_path / "film2", cfg("agent.model.pose_film=decoder"), episodes=1, log=said.append,
+           prefill_from=tmp_path / "screens")
+    assert any("copied from" in line for line in said)
     said = []
     screen(tmp_path / "seed1", cfg("seed=1"), episodes=1, log=said.append, prefill_from=tmp_path / "screens")
     assert any("collecting its own" in line for line in said)

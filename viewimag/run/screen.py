@@ -20,7 +20,7 @@ import torch
 import yaml
 
 from viewimag.agent.dreamer import Dreamer
-from viewimag.config import flat
+from viewimag.config import flat, with_added_defaults
 from viewimag.errors import UserError
 from viewimag.run.collect import episode_seed
 from viewimag.run.episode import run_episode
@@ -55,8 +55,11 @@ PREFILL_BLIND = "agent.model."
 
 
 def prefill_differences(cfg: TrainConfig, screen_dir: Path) -> list[str]:
-    """The settings, other than ``PREFILL_BLIND``'s, in which the screen in ``screen_dir`` differs from ``cfg``."""
-    mine, theirs = flat(cfg), flat(yaml.safe_load((screen_dir / "config.yaml").read_text()))
+    """The settings, other than ``PREFILL_BLIND``'s, in which the screen in ``screen_dir`` differs from ``cfg``
+    (keys its config lacks, added since, count at their defaults)."""
+    mine = flat(cfg)
+    theirs = with_added_defaults(flat(yaml.safe_load((screen_dir / "config.yaml").read_text())), mine,
+                                 flat(TrainConfig()))
     return [f"{k}={theirs.get(k)} (here {mine.get(k)})" for k in sorted(set(mine) | set(theirs))
             if not k.startswith(PREFILL_BLIND) and mine.get(k) != theirs.get(k)]
 
