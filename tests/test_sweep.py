@@ -267,3 +267,28 @@ def test_local_runs_are_spread_over_the_gpus_and_a_run_given_none_sees_none(tmp_
     assert sorted(seen) == ["2", "2", "5", "5"]  # two workers, one GPU each, reused as runs finish
     assert run_trial(show, str(tmp_path / "none.log"), 1, gpus="") == 0  # Ray gave the trial no GPU
     assert (tmp_path / "none.log").read_text().strip() == ""
+
+
+def test_a_run_another_process_is_training_is_left_to_it_not_failed(tmp_path):
+    """A run whose lock another process holds (here this test, as a train started by hand would) is not started
+    a second time, nor counted as failed; once the lock is gone the same command runs it."""
+    import os
+
+    from viewimag.run.checkpoint import lock_run
+
+    grid, out = _grid(tmp_path), tmp_path / "sweep"
+    run = out / "lift-single-front-cpu" / "seed0"
+    run.mkdir(parents=True)
+    (out / "sweep.json").write_text(json.dumps({"grid": "tiny", "presets": ["lift-single-front-cpu",
+                                                                            "lift-single-side-cpu"]}))
+    held = lock_run(run)
+    args = ("sweep", "--grid", str(grid), "--seeds", "1", "--out", str(out), "--poll", "1",
+            "--only", "lift-single-front-cpu:0")
+    r = viewimag(*args, timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert f"lift-single-front-cpu seed 0 is running in another process (pid {os.getpid()})" in r.stdout
+    assert "0 runs to do" in r.stdout and "failed" not in r.stdout.split("runs to do")[1].replace("0 failed", "")
+    assert not (run / "done.json").exists()
+    held.close()
+    r = viewimag(*args, timeout=600)
+    assert r.returncode == 0 and "1 runs to do" in r.stdout and (run / "done.json").exists(), r.stdout + r.stderr

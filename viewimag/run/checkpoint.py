@@ -154,9 +154,8 @@ def restore_agent(agent: Dreamer, state: dict, path: Path) -> None:
         raise UserError(f"{path}: does not fit this agent's architecture ({str(e).splitlines()[0]})") from None
 
 
-def lock_run(directory: Path) -> IO[str]:
-    """An exclusive lock on a run directory for this process's life (released when it exits, however):
-    a second ``train`` on the same directory (two sweeps of one grid, say) is refused, not interleaved."""
+def _take_lock(directory: Path) -> tuple[IO[str] | None, str]:
+    """The run lock's file, locked, and ""; or None and the pid its holder wrote, if another process holds it."""
     import fcntl
 
     f = open(directory / "train.lock", "a+")  # noqa: SIM115  (held open: the lock lives with the file)
@@ -166,12 +165,32 @@ def lock_run(directory: Path) -> IO[str]:
         f.seek(0)
         holder = f.read().strip() or "?"
         f.close()
+        return None, holder
+    return f, ""
+
+
+def lock_run(directory: Path) -> IO[str]:
+    """An exclusive lock on a run directory for this process's life (released when it exits, however):
+    a second ``train`` on the same directory (two sweeps of one grid, say) is refused, not interleaved."""
+    f, holder = _take_lock(directory)
+    if f is None:
         raise UserError(f"{directory}: another viewimag train is running in this directory "
-                        f"(pid {holder}); wait for it or choose another --run") from None
+                        f"(pid {holder}); wait for it or choose another --run")
     f.truncate(0)
     f.write(str(os.getpid()))
     f.flush()
     return f
+
+
+def lock_holder(directory: Path) -> str | None:
+    """The pid of the process training in ``directory`` now (it holds the run lock), else None; keeps no lock."""
+    if not (directory / "train.lock").exists():
+        return None
+    f, holder = _take_lock(directory)
+    if f is None:
+        return holder
+    f.close()
+    return None
 
 
 def open_run(run_dir: str | Path, snapshot: int | None = None,

@@ -22,7 +22,7 @@ import yaml
 
 from viewimag.config import apply_overrides
 from viewimag.errors import UserError
-from viewimag.run.checkpoint import DONE, check_imagination
+from viewimag.run.checkpoint import DONE, check_imagination, lock_holder
 from viewimag.run.presets import GRID_BUDGETS, GRIDS, budget, built_in_panels, preset
 
 
@@ -267,6 +267,12 @@ def sweep(grid: Grid, seeds: int, out: Path, backend, log=print, poll: float = 3
     chosen = trials(grid, seeds, out, only)
     todo = [t for t in chosen if not t.done(steps[t.preset])]
     skipped = len(chosen) - len(todo)
+    elsewhere = []  # runs another process is training now (another sweep, or a train started by hand)
+    for t in todo:
+        if pid := lock_holder(t.run):
+            log(f"[sweep] {t.preset} seed {t.seed} is running in another process (pid {pid}): left to it")
+            elsewhere.append(t)
+    todo = [t for t in todo if t not in elsewhere]
     for name in dict.fromkeys(t.preset for t in todo):  # a synthesizer that cannot imagine a run's views fails now
         check_imagination(grid.config(name))
     log(f"[sweep] {grid.name}: {len(todo)} runs to do, {skipped} already done -> {out}")
@@ -274,7 +280,7 @@ def sweep(grid: Grid, seeds: int, out: Path, backend, log=print, poll: float = 3
     for t in todo:
         t.run.parent.mkdir(parents=True, exist_ok=True)
         running[backend.submit(t.command(grid.overrides_for(t.preset), grid.budget), str(t.log))] = t
-    state: dict[str, list[Trial]] = {"done": [], "failed": []}
+    state: dict[str, list[Trial]] = {"done": [], "failed": [], "elsewhere": elsewhere}
     start = time.time()
     while running:
         finished, _ = wait(list(running), timeout=poll, return_when=FIRST_COMPLETED)
@@ -291,6 +297,9 @@ def sweep(grid: Grid, seeds: int, out: Path, backend, log=print, poll: float = 3
         active = sum(f.running() for f in running)
         log(f"[sweep] {len(state['done']) + skipped} done, {active} running, {len(running) - active} queued, "
             f"{len(state['failed'])} failed ({(time.time() - start) / 60:.1f} min)")
+    if elsewhere:
+        log(f"[sweep] {len(elsewhere)} run(s) left to the process training them; the same command takes up any "
+            "that stops unfinished")
     backend.close()
     return state
 
