@@ -12,7 +12,7 @@ setup: .venv/.setup-done
 	bash scripts/setup.sh
 
 # The main job at a small built-in default on Lift (minutes on two cores): collect a multi-view dataset, train a
-# token NeRF on it (the stage, 30 iterations: far too few to imagine), then a tiny vi-learn-3 run that imagines
+# token NeRF on it (the stage, 10 iterations: far too few to imagine), then a tiny vi-learn-3 run that imagines
 # with the NeRF that comes with the project (models/nerf-lift: the paper's pixels-only encoder, what every
 # experiment runs), and draw what it imagines and chooses; beside them, the trained single-view agent that comes
 # with the project (models/) plays two test episodes.
@@ -36,14 +36,14 @@ $(DEMO)/lift_eval.h5: | setup
 	$(VENV)/viewimag collect $(DEMO_ENV) --episodes 2 --seed 1000 --out $@ --resume
 
 $(DEMO)/nerf/nerf.pt: $(DEMO)/lift.h5 $(DEMO)/lift_eval.h5
-	$(VENV)/viewimag train-nerf --data $< --eval-data $(DEMO)/lift_eval.h5 --out $(DEMO)/nerf --resume iterations=30 \
-		eval_every=30 checkpoint_every=30 log_every=10
+	$(VENV)/viewimag train-nerf --data $< --eval-data $(DEMO)/lift_eval.h5 --out $(DEMO)/nerf --resume iterations=10 \
+		eval_every=10 checkpoint_every=10 log_every=5
 
-# The tiny budget (viewimag presets): 400 env steps of 40-step episodes, the pipeline end to end, not an agent
+# The tiny budget (viewimag presets): 240 env steps of 40-step episodes, the pipeline end to end, not an agent
 # that learns (that takes the learn-cpu budget); the candidates are three of the shipped NeRF's 22.
 $(DEMO)/vi/returns.png: | setup
 	$(VENV)/viewimag train --preset lift-vi-learn-3-cpu --budget tiny --run $(DEMO)/vi synthesis.checkpoint=$(DEMO_NERF) \
-		agent.viewpoint.candidates=v22_00,v22_14,v22_15 steps=400
+		agent.viewpoint.candidates=v22_00,v22_14,v22_15 steps=240
 
 # The CPU-scale protocol on LiftOccluded, at the learn-cpu budget (30,000 steps a run; what a run costs:
 # docs/experiments.md, "What a run costs"), every step resuming or skipped when done): the visibility table,

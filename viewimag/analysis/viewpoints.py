@@ -217,7 +217,7 @@ def viewpoints_report(run: str | Path, seed: int, states: int, out: str | Path |
     T = len(episode["reward"])
     steps = [int(t) for t in np.linspace(1, T - 1, states).round()]
     rows = inspect_viewpoints(agent, imaginer, episode, extra["real_K"], extra["xml"], steps)
-    title = f"{run}: critic value of every candidate viewpoint (env step {extra['env_steps']:,})"
+    title = f"{run}\ncritic value of every candidate viewpoint (env step {extra['env_steps']:,})"
     return viewpoint_figure(rows, [c.name for c in imaginer.candidates], out or Path(run) / "viewpoints.png", title)
 
 
