@@ -81,6 +81,8 @@ def test_presets_lists_every_preset_with_a_line_each():
     assert "Lift, the front view + one imagined view, learned viewpoint of 22" in lines["lift-vi-learn-22-cpu"]
     assert "DreamerV1 as published" in lines["door-multi-front-side"]
     assert "rendered by the simulator (oracle" in lines["lift-vi-learn-22-oracle-cpu"]
+    assert "the posed world model" in lines["lift-vi-learn-22-oracle-posed-cpu"]
+    assert "the posed world model" not in lines["lift-vi-learn-22-oracle-cpu"]
     oracle, nerf = train.preset("lift-vi-learn-22-oracle-cpu"), train.preset("lift-vi-learn-22-cpu")
     assert oracle.synthesis.name == "oracle" and nerf.synthesis.name == "nerf"
     nerf.synthesis.name = "oracle"

@@ -554,6 +554,22 @@ def test_view_imagination_s_candidates_are_resolved_once_and_kept(monkeypatch):
     assert preset("lift-single-front-cpu").candidates() == []
 
 
+def test_a_posed_preset_is_its_base_preset_with_the_three_world_model_levers_and_nothing_else():
+    from viewimag.config import flat
+    from viewimag.run.presets import preset
+
+    for task in ("lift", "liftoccluded"):
+        for base in ("vi-learn-22", "vi-random-22", "vi-learn-22-oracle"):
+            name = f"{task}-{base}-posed-cpu"
+            if task == "liftoccluded" and base.endswith("oracle"):  # LiftOccluded's vi presets imagine by the oracle
+                continue
+            posed, plain = flat(preset(name)), flat(preset(f"{task}-{base}-cpu"))
+            assert {k: v for k, v in posed.items() if plain[k] != v} == {
+                "agent.model.pose_film": "decoder", "agent.model.prior_pose": True,
+                "agent.model.view_dropout": 0.5}, name
+    assert flat(preset("lift-vi-learn-22-oracle-posed-cpu"))["synthesis.name"] == "oracle"
+
+
 def test_presets_applied_as_typed_settings_equal_their_key_value_text():
     """The presets set their changes as typed values (config.apply_settings); the same changes given as key=value
     text, as they were applied before, build the same config for every preset."""
@@ -563,13 +579,15 @@ def test_presets_applied_as_typed_settings_equal_their_key_value_text():
     for name, (task, variant, cpu, proprio) in presets.PRESETS.items():
         if not cpu:
             continue
+        posed = presets.POSED_CHANGES if variant in presets.POSED_VARIANTS else {}
+        variant = presets.POSED_VARIANTS.get(variant, variant)
         base = presets._preset(task, variant, False)
         variant = presets.ORACLE_VARIANTS.get(variant, variant)
         changes = presets.CPU_CHANGES | (presets.CPU_VI_CHANGES if variant in presets.VI_VARIANTS else {})
         changes |= presets.LIFT_CPU_CHANGES if task.startswith("Lift") else {}
         changes |= presets.CPU_GRID_BUDGET if task == "LiftOccluded" else {}
         changes |= presets.DOOR_PROPRIO_CHANGES if proprio else {}
-        text = apply_overrides(base, [f"{k}={v}" for k, v in changes.items()])
+        text = apply_overrides(base, [f"{k}={v}" for k, v in (changes | posed).items()])
         assert flat(presets.preset(name)) == flat(text), name
     cfg = presets.preset("lift-single-front-cpu", "tiny")
     assert (cfg.steps, cfg.env.horizon, cfg.agent.model.deter) == (200_000, 40, 16)  # the budget over the preset

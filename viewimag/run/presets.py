@@ -171,6 +171,13 @@ VI_VARIANTS = {f"vi-{mode}-{n}": (mode, str(n)) for mode in ("learn", "random") 
 # the upper bound beside the NeRF arm.
 ORACLE_VARIANTS = {"vi-learn-22-oracle": "vi-learn-22"}
 CPU_VI_CHANGES = {"agent.viewpoint.value_states": 16}  # states per value-learning step 32 -> 16
+# A world model for a second view whose pose changes every step (issue 64; docs/view-imagination.md, "The posed
+# world model"), beyond the paper, so named "-posed": the decoder renders through the pose (FiLM), the prior takes
+# the pose of the view that comes next, and the posterior is trained without that view half the time (MV-MWM's
+# masking). Of the world-model screens only these together bring the post-prior KL of 22 moving candidates to
+# the fixed front + side pair's (results/screen-lift/).
+POSED_CHANGES = {"agent.model.pose_film": "decoder", "agent.model.prior_pose": True, "agent.model.view_dropout": 0.5}
+POSED_VARIANTS = {f"{name}-posed": name for name in ("vi-learn-22", "vi-random-22", "vi-learn-22-oracle")}
 
 
 # The CPU-scale protocol on LiftOccluded: Lift's CPU presets (their mixed prefill is the
@@ -188,6 +195,8 @@ DOOR_PROPRIO_CHANGES = {"env.actions": "position_yaw", "agent.proprio": True}
 
 
 def _preset(task: str, name: str, cpu: bool, proprio: bool = False) -> TrainConfig:
+    if name in POSED_VARIANTS:
+        return apply_settings(_preset(task, POSED_VARIANTS[name], cpu, proprio), POSED_CHANGES)
     if name in ORACLE_VARIANTS:
         cfg = _preset(task, ORACLE_VARIANTS[name], cpu, proprio)
         cfg.synthesis.name = "oracle"
@@ -214,11 +223,17 @@ PRESETS |= {f"door-{name}-proprio-cpu": ("Door", name, True, True)
             for name in (*BASELINE_VIEWS, *VI_VARIANTS, *ORACLE_VARIANTS)}
 PRESETS |= {f"liftoccluded-{name}-cpu": ("LiftOccluded", name, True, False)
             for name in (*OCCLUDED_VIEWS, *OCCLUDED_VI)}
+PRESETS |= {f"lift-{name}-cpu": ("Lift", name, True, False) for name in POSED_VARIANTS}
+PRESETS |= {f"liftoccluded-{name}-cpu": ("LiftOccluded", name, True, False)
+            for name in POSED_VARIANTS if POSED_VARIANTS[name] in OCCLUDED_VI}
 
 
 def describe(name: str) -> str:
     """One line on what a preset runs."""
     task, variant, cpu, proprio = PRESETS[name]
+    posed = ("; the posed world model (decoder FiLM, posed prior, view masking)" if variant in POSED_VARIANTS
+             else "")
+    variant = POSED_VARIANTS.get(variant, variant)
     if variant in VI_VARIANTS | ORACLE_VARIANTS:
         mode, n = VI_VARIANTS[ORACLE_VARIANTS.get(variant, variant)]
         seen = f"the front view + one imagined view, {'learned' if mode == 'learn' else 'uniform'} viewpoint of {n}"
@@ -227,7 +242,7 @@ def describe(name: str) -> str:
         seen = f"real views {(BASELINE_VIEWS | OCCLUDED_VIEWS)[variant]}"
     seen += " + the robot's proprioception, position-and-yaw actions" if proprio else ""
     size = "CPU size, DreamerV3 behaviour learning (README: what -cpu changes)" if cpu else "DreamerV1 as published"
-    return f"{task}, {seen}; {size}"
+    return f"{task}, {seen}; {size}{posed}"
 
 
 def preset(name: str, budget_name: str | None = None) -> TrainConfig:
@@ -330,8 +345,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> None:
     print("train --preset NAME [--budget NAME] (key=value overrides on top)")
+    width = max(map(len, PRESETS))
     for name in PRESETS:
-        print(f"  {name:<34} {describe(name)}")
+        print(f"  {name:<{width}} {describe(name)}")
     print("\nwhat the -cpu presets change from the paper's DreamerV1 (Lift view-imagination; why: docs/agent.md)")
     for key, paper, cpu in cpu_changes():
         print(f"  {key:<34} {paper!s:>10} -> {cpu}")
