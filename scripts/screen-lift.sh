@@ -29,11 +29,14 @@ declare -A SCREEN=(
   [v22-decoder-film-view-dropout]="$V22 agent.model.pose_film=decoder agent.model.view_dropout=0.5"
   # LiftOccluded (the front view never sees the cube): does the information score pick views that see it?
   [occluded-v22]="--preset liftoccluded-vi-learn-22-cpu"
+  # ... and with the posed world model, whose prior predicts what a pose alone shows (the arm), so that the KL is left
+  # with what the view adds beyond it
+  [occluded-v22-posed]="--preset liftoccluded-vi-learn-22-posed-cpu"
 )
 NAMES=("$@"); [ ${#NAMES[@]} -gt 0 ] || NAMES=(single pair v22 v3 v22-prior-pose v22-hold5 v22-view-dropout
   v22-view-dropout75 v22-prior-pose-view-dropout v22-prior-pose-hold5 v22-decoder-film v22-film pair-decoder-film
   v22-decoder-film-prior-pose-view-dropout v22-film-prior-pose-view-dropout v22-decoder-film-view-dropout
-  occluded-v22)
+  occluded-v22 occluded-v22-posed)
 for name in "${NAMES[@]}"; do
   [ -n "${SCREEN[$name]+set}" ] || { echo "screen-lift: unknown screen '$name'; screens: ${!SCREEN[*]}" >&2; exit 2; }
   [ -e "$OUT/runs/$name/screen.json" ] && continue
