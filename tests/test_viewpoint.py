@@ -424,3 +424,42 @@ def test_reward_errors_roll_each_candidate_s_posterior_forward_one_by_one():
     a = value_anatomy(np.zeros((2, 3)), np.zeros((2, 3)), visible, np.zeros(2), planted)
     assert a["top_reward_sees"] == 1.0
     assert a["reward_error_paired"] == pytest.approx(((0.1 - 0.4) + (0.3 - 0.9)) / 2)
+
+
+def test_information_scores_against_torch_distributions_one_candidate_at_a_time():
+    """kl_beyond_real: each candidate's posterior against the real view's alone (second slot zeroed); kl_posed:
+    against the prior at the candidate's pose; both by torch.distributions on states built one at a time."""
+    from torch.distributions import Normal, kl_divergence
+
+    from viewimag.agent.dreamer import AgentConfig, Dreamer
+    from viewimag.agent.world_model import WorldModelConfig
+    from viewimag.analysis.viewpoints import information_scores, value_anatomy
+
+    torch.manual_seed(0)
+    cfg = AgentConfig(model=WorldModelConfig(cnn_depth=4, deter=16, stoch=4, hidden=16, reward_units=16,
+                                             prior_pose=True), device="cpu")
+    agent = Dreamer(2, 7, cfg, 3)
+    rssm, S, N, D = agent.wm.rssm, 2, 3, agent.wm.encoder.view_dim
+    g = torch.Generator().manual_seed(1)
+    prior = rssm.img_step(rssm.initial(S, "cpu"), torch.rand(S, 7, generator=g))
+    real, cand = torch.randn(S, D, generator=g), torch.randn(S, N, D, generator=g)
+    poses = torch.randn(N, 12, generator=g)
+    out = information_scores(agent, prior, real, cand, poses)
+    with torch.no_grad():
+        for i in range(S):
+            p = prior.map(lambda x, i=i: x[i:i + 1].float())
+            alone = rssm.posterior(p, torch.cat([real[i], torch.zeros(D)])[None])
+            for j in range(N):
+                post = rssm.posterior(p, torch.cat([real[i], cand[i, j]])[None])
+                posed = rssm.img_out(torch.cat([p.deter, poses[j][None]], -1))
+                mean, std = posed.chunk(2, -1)
+                q = Normal(mean, torch.nn.functional.softplus(std) + rssm.min_std)
+                ref_beyond = kl_divergence(Normal(post.mean, post.std), Normal(alone.mean, alone.std)).sum()
+                assert float(out["kl_beyond_real"][i, j]) == pytest.approx(float(ref_beyond), rel=1e-4, abs=1e-6)
+                ref_posed = kl_divergence(Normal(post.mean, post.std), q).sum()
+                assert float(out["kl_posed"][i, j]) == pytest.approx(float(ref_posed), rel=1e-4, abs=1e-6)
+    assert "kl_posed" not in information_scores(small_agent(candidates=N), prior, real, cand, poses)
+    visible = np.array([[1, 0, 0], [0, 1, 1]], bool)
+    planted = np.array([[0.9, 0.5, 0.3], [0.1, 0.2, 0.4]])  # the highest: 0 (sees), 2 (sees)
+    a = value_anatomy(np.zeros((2, 3)), np.zeros((2, 3)), visible, np.zeros(2), extra={"planted": planted})
+    assert a["top_planted_sees"] == 1.0 and a["planted_paired"] == pytest.approx(((0.9 - 0.4) + (0.3 - 0.1)) / 2)

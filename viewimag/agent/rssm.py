@@ -81,7 +81,11 @@ class RSSM(nn.Module):
         """The prior of the next step given the current state and action (and, for a model that takes it, the
         pose its view will be seen from)."""
         x = F.elu(self.img_in(torch.cat([state.stoch, action], -1)))
-        deter = self.gru(x.float(), state.deter.float())
+        return self.prior_at(self.gru(x.float(), state.deter.float()), pose)
+
+    def prior_at(self, deter: torch.Tensor, pose: torch.Tensor | None = None) -> State:
+        """The prior's stochastic state given its deterministic one (and, for a model that takes it, the pose its
+        view will be seen from; zeros while none is chosen)."""
         if not self.pose_dim:
             return self._gaussian(self.img_out(deter), deter)
         pose = deter.new_zeros(*deter.shape[:-1], self.pose_dim) if pose is None else pose.to(deter.dtype)

@@ -238,19 +238,21 @@ def choices_report(run: str | Path, out: str | Path | None = None) -> Path:
 
 
 def value_anatomy(values: np.ndarray, kl: np.ndarray, visible: np.ndarray, prior_value: np.ndarray,
-                  reward_error: np.ndarray | None = None) -> dict:
+                  reward_error: np.ndarray | None = None, extra: dict[str, np.ndarray] | None = None) -> dict:
     """What the candidates' scores (S, N) are made of, against which candidates see the target (S, N) and the
     prior's value (S,): over the states where some but not all candidates see it, the mean gain over the prior's
     value of the candidates that see it and of those that do not, and their paired difference per state (with a
     95% half-width); the same of the KL; how often the top candidate by value, by KL and a uniform one see the
     target; and the share of the candidates' within-state spread that is a constant offset per candidate (1: the
     score ranks the viewpoints alike in every state, whatever their views show); given each candidate's
-    ``reward_error`` (S, N), the same of it, its top candidate the one with the smallest error."""
+    ``reward_error`` (S, N), the same of it, its top candidate the one with the smallest error; the same of each
+    score (S, N) of ``extra``, its top candidate the one with the highest."""
     vis = visible.astype(bool)
     rows = np.flatnonzero(vis.any(1) & ~vis.all(1))
     out: dict[str, float] = {"states": int(len(vis)), "mixed_states": int(len(rows)),
                              "prior_value": float(prior_value.mean()), "value": float(values.mean())}
-    scores = {"value": values, "kl": kl} | ({} if reward_error is None else {"reward_error": reward_error})
+    extra = extra or {}
+    scores = {"value": values, "kl": kl} | ({} if reward_error is None else {"reward_error": reward_error}) | extra
     gains = {"value_gain": values - prior_value[:, None]} | {k: x for k, x in scores.items() if k != "value"}
     for name, x in gains.items():
         sees = np.array([x[i][vis[i]].mean() for i in rows])
@@ -264,6 +266,7 @@ def value_anatomy(values: np.ndarray, kl: np.ndarray, visible: np.ndarray, prior
             "top_kl_sees": float(vis[pick, kl.argmax(1)].mean()), "uniform_sees": float(vis.mean())}
     if reward_error is not None:
         out["top_reward_sees"] = float(vis[pick, reward_error.argmin(1)].mean())
+    out |= {f"top_{name}_sees": float(vis[pick, x.argmax(1)].mean()) for name, x in extra.items()}
     for name, x in scores.items():
         c = x - x.mean(1, keepdims=True)
         out[f"{name}_offset_share"] = float(1 - ((c - c.mean(0)) ** 2).sum() / max((c ** 2).sum(), 1e-12))
@@ -289,25 +292,57 @@ def reward_errors(agent, post, actions: torch.Tensor, rewards: torch.Tensor) -> 
     return ((torch.stack(preds, -1) - rewards[:, None].to(preds[0])) ** 2).sum(-1)
 
 
-def anatomy_report(run: str | Path, episodes: int = 40, states: int = 512, horizon: int = 5) -> dict:
+def information_scores(agent, prior, real_embed: torch.Tensor, cand_embed: torch.Tensor, cand_poses: torch.Tensor,
+                       proprio_embed: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """Two more information scores (S, N) of the candidates (the arguments as ``candidate_scores`` takes them, and
+    the candidates' pose features (N, POSE_DIM)): what a candidate's view tells beyond the real view,
+    KL(s_t(o_t, õ_t(v_i)) ‖ s_t(o_t, ·)), the second view's slot empty as view masking trains it (kl_beyond_real;
+    meaningful for a model trained with ``view_dropout``); and, for a model whose prior takes the pose, the KL
+    from the prior at the candidate's own pose instead of the not-yet-chosen (zero) pose (kl_posed)."""
+    import torch
+
+    from viewimag.agent.rssm import gaussian_kl
+    from viewimag.agent.viewpoint import candidate_posteriors
+
+    with torch.no_grad():
+        shared, post = candidate_posteriors(agent, prior, real_embed, cand_embed, proprio_embed)
+        _, alone = candidate_posteriors(agent, prior, real_embed, torch.zeros_like(cand_embed[:, :1]), proprio_embed)
+        out = {"kl_beyond_real": gaussian_kl(post, alone)}
+        rssm = agent.wm.rssm
+        if rssm.pose_dim:
+            poses = cand_poses.to(shared.deter)[None].expand(*shared.deter.shape[:2], -1)
+            out["kl_posed"] = gaussian_kl(post, rssm.prior_at(shared.deter, poses))
+    return out
+
+
+def anatomy_report(run: str | Path, episodes: int = 40, states: int = 512, horizon: int = 5,
+                   held_out: int = 0) -> dict:
     """``value_anatomy`` of a run's checkpoint on up to ``states`` pool states of its last ``episodes`` replay
     episodes (their recorded visibility; those at least ``horizon`` steps before their episode's end), with the
-    reward error over ``horizon`` steps, written to RUN/value_anatomy.json."""
+    reward error over ``horizon`` steps, the EMA critic's values and the ``information_scores``, written to
+    RUN/value_anatomy.json. ``held_out`` > 0: on that many new episodes of the run's prefill policy instead (a
+    screen's held-out episodes, the same seeds: a screen's replay keeps no candidate images)."""
     import json
 
     import torch
 
+    from viewimag.agent.networks import pose_features
     from viewimag.agent.viewpoint import candidate_posteriors
     from viewimag.errors import UserError
     from viewimag.run.checkpoint import open_run
     from viewimag.run.imagine import Probe
+    from viewimag.run.screen import held_out_episodes
 
+    if held_out < 0:
+        raise UserError(f"--held-out {held_out}: a number of episodes, >= 0")
     cfg, state, env, agent, imaginer = open_run(run)
-    env.close()
-    if imaginer is None:
-        raise UserError(f"{run}: not a view-imagination run (agent.viewpoint.mode=none)")
-    loaded = []
-    for name in state["episodes"][-episodes:]:
+    try:
+        if imaginer is None:
+            raise UserError(f"{run}: not a view-imagination run (agent.viewpoint.mode=none)")
+        loaded = held_out_episodes(env, agent, imaginer, cfg, held_out) if held_out > 0 else []
+    finally:
+        env.close()
+    for name in state["episodes"][-episodes:] if held_out <= 0 else []:
         with np.load(Path(run) / "episodes" / name) as f:
             loaded.append({k: f[k] for k in f.files})
     # pool steps with ``horizon`` steps after them: a prefix of each (ascending) pool_t, so its images keep their rows
@@ -317,14 +352,19 @@ def anatomy_report(run: str | Path, episodes: int = 40, states: int = 512, horiz
         raise UserError(f"{run}: its last {episodes} episodes have no pool with recorded visibility")
     inputs = probe.inputs(imaginer, loaded, cfg.batch_length)
     _, scores = imaginer.scores(*inputs)
-    _, post = candidate_posteriors(agent, inputs[0], *imaginer.embeddings(*inputs[1:]))
+    embeds = imaginer.embeddings(*inputs[1:])
+    _, post = candidate_posteriors(agent, inputs[0], *embeds)
+    extra = {"ema": scores["ema"]} | information_scores(agent, inputs[0], *embeds[:2],
+                                                        pose_features(imaginer.c2w.to(agent.device)), embeds[2])
     after = [(loaded[e], t) for e, t in zip(probe.episode, probe.t, strict=True)]
     actions = torch.from_numpy(np.stack([ep["action"][t + 1:t + 1 + horizon] for ep, t in after]))
     rewards = torch.from_numpy(np.stack([ep["reward"][t:t + 1 + horizon] for ep, t in after]))
     errors = reward_errors(agent, post, actions, rewards).cpu().numpy()
     result = value_anatomy(*(scores[k].cpu().numpy() for k in ("value", "kl")), probe.visible,
-                           scores["prior_value"].cpu().numpy(), errors)
-    result |= {"run": str(run), "env_steps": state["counters"]["env_steps"], "episodes": len(loaded)}
+                           scores["prior_value"].cpu().numpy(), errors,
+                           {k: x.float().cpu().numpy() for k, x in extra.items()})
+    result |= {"run": str(run), "env_steps": state["counters"]["env_steps"], "episodes": len(loaded),
+               "held_out": held_out > 0}
     (Path(run) / "value_anatomy.json").write_text(json.dumps(result, indent=1))
     return result
 
@@ -343,6 +383,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--anatomy", action="store_true",
                    help="instead: what the checkpoint's candidate values and KL are made of, on pool states of its "
                         "last episodes, against which candidates see the target (<run>/value_anatomy.json)")
+    p.add_argument("--held-out", type=int, default=0, metavar="K",
+                   help="with --anatomy: on K new episodes of the run's prefill policy (a screen's held-out "
+                        "episodes) instead of its replay's last ones")
     p.add_argument("--out", help=".png or .pdf (default: <run>/viewpoints.png, or <run>/choices.png)")
 
 
@@ -350,8 +393,8 @@ def main(args: argparse.Namespace) -> None:
     if args.choices:
         print(choices_report(args.run, args.out))
     elif args.anatomy:
-        print("\n".join(f"{k:<22} {v:.3f}" if isinstance(v, float) else f"{k:<22} {v}"
-                        for k, v in anatomy_report(args.run).items()))
+        print("\n".join(f"{k:<26} {v:.3f}" if isinstance(v, float) else f"{k:<26} {v}"
+                        for k, v in anatomy_report(args.run, held_out=args.held_out).items()))
     elif args.signal:
         summary, png = signal_report(args.run, args.out)
         print("\n".join(f"{k:<28} {v:.3f}" for k, v in summary.items()))

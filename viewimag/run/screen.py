@@ -92,6 +92,16 @@ def copy_prefill(run: Run, source: Path) -> None:
     run.checkpoint()
 
 
+def held_out_episodes(env, agent: Dreamer, imaginer: Imaginer | None, cfg: TrainConfig,
+                      episodes: int) -> list[dict[str, np.ndarray]]:
+    """The screen's held-out episodes: ``episodes`` new episodes of the prefill's data policy (seeds of their
+    own), with every candidate's view at the pool steps for an imagining config."""
+    rng = np.random.default_rng([cfg.seed, 5])
+    return [run_episode(env, agent, episode_seed(cfg.seed, k, "screen"), "prefill", rng, imaginer,
+                        pool=imaginer is not None, prefill=cfg.prefill_spec, executed=cfg.executed_actions)
+            for k in range(episodes)]
+
+
 def target_visibility(imaginer: Imaginer, episodes: list[dict[str, np.ndarray]], length: int) -> dict[str, float]:
     """Whether the information score (``agent.viewpoint.score=kl``) of the warmed-up world model prefers the views
     that see the task's target, on the pool states of ``episodes`` (every ``pool_stride``-th step whose window
@@ -133,11 +143,7 @@ def screen(run_dir: str | Path, cfg: TrainConfig, episodes: int = 4, log=print,
             run.checkpoint()
             log(f"[screen] prefill: env step {c.env_steps:,}/{cfg.prefill:,}")
         run.warm_up()
-        rng = np.random.default_rng([cfg.seed, 5])
-        held_out = [run_episode(run.env, run.agent, episode_seed(cfg.seed, k, "screen"), "prefill", rng,
-                                run.imaginer, pool=run.imaginer is not None,
-                                prefill=cfg.prefill_spec, executed=cfg.executed_actions)
-                    for k in range(episodes)]
+        held_out = held_out_episodes(run.env, run.agent, run.imaginer, cfg, episodes)
         scores = score_episodes(run.agent, held_out, cfg.batch_length)
         views = [v.name for v in run.env.viewpoints] + (["imagined"] if cfg.imagines else [])
         result = {
