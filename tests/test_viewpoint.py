@@ -387,6 +387,7 @@ def test_value_anatomy_by_hand():
     # top by value: 1 (hidden), 0 (hidden), 0 (sees); by KL: 0 (sees), 2 (sees), 0 (sees)
     assert a["top_value_sees"] == pytest.approx(1 / 3) and a["top_kl_sees"] == pytest.approx(1.0)
     assert a["uniform_sees"] == pytest.approx(6 / 9) and a["mixed_states"] == 2
+    assert a["best_fixed_sees"] == pytest.approx(2 / 3)  # every candidate sees it in 2 of the 3 states
     offset = np.tile([[-1.0, 1.0, 0.0]], (3, 1))  # the same ranking in every state: all offset
     assert value_anatomy(offset + prior[:, None], kl, visible, prior)["value_offset_share"] == pytest.approx(1.0)
     centred = values - values.mean(1, keepdims=True)
@@ -462,4 +463,5 @@ def test_information_scores_against_torch_distributions_one_candidate_at_a_time(
     visible = np.array([[1, 0, 0], [0, 1, 1]], bool)
     planted = np.array([[0.9, 0.5, 0.3], [0.1, 0.2, 0.4]])  # the highest: 0 (sees), 2 (sees)
     a = value_anatomy(np.zeros((2, 3)), np.zeros((2, 3)), visible, np.zeros(2), extra={"planted": planted})
+    assert a["best_fixed_sees"] == 0.5
     assert a["top_planted_sees"] == 1.0 and a["planted_paired"] == pytest.approx(((0.9 - 0.4) + (0.3 - 0.1)) / 2)

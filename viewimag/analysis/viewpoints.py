@@ -242,11 +242,11 @@ def value_anatomy(values: np.ndarray, kl: np.ndarray, visible: np.ndarray, prior
     """What the candidates' scores (S, N) are made of, against which candidates see the target (S, N) and the
     prior's value (S,): over the states where some but not all candidates see it, the mean gain over the prior's
     value of the candidates that see it and of those that do not, and their paired difference per state (with a
-    95% half-width); the same of the KL; how often the top candidate by value, by KL and a uniform one see the
-    target; and the share of the candidates' within-state spread that is a constant offset per candidate (1: the
-    score ranks the viewpoints alike in every state, whatever their views show); given each candidate's
-    ``reward_error`` (S, N), the same of it, its top candidate the one with the smallest error; the same of each
-    score (S, N) of ``extra``, its top candidate the one with the highest."""
+    95% half-width); the same of the KL; how often the top candidate by value, by KL, a uniform one and the best
+    fixed one see the target; and the share of the candidates' within-state spread that is a constant offset per
+    candidate (1: the score ranks the viewpoints alike in every state, whatever their views show); given each
+    candidate's ``reward_error`` (S, N), the same of it, its top candidate the one with the smallest error; the
+    same of each score (S, N) of ``extra``, its top candidate the one with the highest."""
     vis = visible.astype(bool)
     rows = np.flatnonzero(vis.any(1) & ~vis.all(1))
     out: dict[str, float] = {"states": int(len(vis)), "mixed_states": int(len(rows)),
@@ -263,7 +263,8 @@ def value_anatomy(values: np.ndarray, kl: np.ndarray, visible: np.ndarray, prior
                 f"{name}_paired_95": float(1.96 * diff.std() / np.sqrt(len(diff)))}
     pick = np.arange(len(vis))
     out |= {"top_value_sees": float(vis[pick, values.argmax(1)].mean()),
-            "top_kl_sees": float(vis[pick, kl.argmax(1)].mean()), "uniform_sees": float(vis.mean())}
+            "top_kl_sees": float(vis[pick, kl.argmax(1)].mean()), "uniform_sees": float(vis.mean()),
+            "best_fixed_sees": float(vis.mean(0).max())}
     if reward_error is not None:
         out["top_reward_sees"] = float(vis[pick, reward_error.argmin(1)].mean())
     out |= {f"top_{name}_sees": float(vis[pick, x.argmax(1)].mean()) for name, x in extra.items()}
