@@ -32,11 +32,15 @@ declare -A SCREEN=(
   # ... and with the posed world model, whose prior predicts what a pose alone shows (the arm), so that the KL is left
   # with what the view adds beyond it
   [occluded-v22-posed]="--preset liftoccluded-vi-learn-22-posed-cpu"
+  # ... and with the proprioception in every candidate's posterior (an every-arm input), which tells the arm's state
+  # without a view, so that what a view adds beyond it is the rest of the scene: the cube
+  [occluded-v22-proprio]="--preset liftoccluded-vi-learn-22-cpu agent.proprio=true"
+  [occluded-v22-posed-proprio]="--preset liftoccluded-vi-learn-22-posed-cpu agent.proprio=true"
 )
 NAMES=("$@"); [ ${#NAMES[@]} -gt 0 ] || NAMES=(single pair v22 v3 v22-prior-pose v22-hold5 v22-view-dropout
   v22-view-dropout75 v22-prior-pose-view-dropout v22-prior-pose-hold5 v22-decoder-film v22-film pair-decoder-film
   v22-decoder-film-prior-pose-view-dropout v22-film-prior-pose-view-dropout v22-decoder-film-view-dropout
-  occluded-v22 occluded-v22-posed)
+  occluded-v22 occluded-v22-posed occluded-v22-proprio occluded-v22-posed-proprio)
 for name in "${NAMES[@]}"; do
   [ -n "${SCREEN[$name]+set}" ] || { echo "screen-lift: unknown screen '$name'; screens: ${!SCREEN[*]}" >&2; exit 2; }
   [ -e "$OUT/runs/$name/screen.json" ] && continue

@@ -648,10 +648,10 @@ def test_a_screen_takes_the_prefill_of_a_finished_screen_that_differs_only_in_th
 
     screen(tmp_path / "screens" / "base", cfg(), episodes=1, log=quiet)
     said: list[str] = []
-    screen(tmp_path / "film", cfg("agent.model.pose_film=decoder"), episodes=1, log=said.append,
-           prefill_from=tmp_path / "screens")
+    other = ("agent.model.pose_film=decoder", "agent.proprio=true")  # neither is read by the prefill
+    screen(tmp_path / "film", cfg(*other), episodes=1, log=said.append, prefill_from=tmp_path / "screens")
     assert any(f"copied from {tmp_path / 'screens' / 'base'}" in line for line in said)
-    screen(tmp_path / "own", cfg("agent.model.pose_film=decoder"), episodes=1, log=quiet)
+    screen(tmp_path / "own", cfg(*other), episodes=1, log=quiet)
     names = sorted(p.name for p in (tmp_path / "own" / "episodes").glob("*.npz"))
     assert len(names) > 1 and names == sorted(p.name for p in (tmp_path / "film" / "episodes").glob("*.npz"))
     for name in names:

@@ -50,8 +50,9 @@ def score_episodes(agent: Dreamer, episodes: list[dict[str, np.ndarray]], length
 
 
 # What a screen's prefill does not read, so screens that differ only here share one (--prefill-from): the world
-# model's settings (the prefill's policy is scripted, its views rendered by the simulator or the named synthesizer).
-PREFILL_BLIND = "agent.model."
+# model's settings and whether the agent takes the proprioception (the prefill's policy is scripted, its views
+# rendered by the simulator or the named synthesizer, and every episode records the proprioception).
+PREFILL_BLIND = ("agent.model.", "agent.proprio")
 
 
 def prefill_differences(cfg: TrainConfig, screen_dir: Path) -> list[str]:
