@@ -336,16 +336,18 @@ def anatomy_report(run: str | Path, episodes: int = 40, states: int = 512, horiz
 
     if held_out < 0:
         raise UserError(f"--held-out {held_out}: a number of episodes, >= 0")
+    def replayed(name: str) -> dict[str, np.ndarray]:
+        with np.load(Path(run) / "episodes" / name) as f:
+            return {k: f[k] for k in f.files}
+
     cfg, state, env, agent, imaginer = open_run(run)
     try:
         if imaginer is None:
             raise UserError(f"{run}: not a view-imagination run (agent.viewpoint.mode=none)")
-        loaded = held_out_episodes(env, agent, imaginer, cfg, held_out) if held_out > 0 else []
+        loaded = (held_out_episodes(env, agent, imaginer, cfg, held_out) if held_out
+                  else [replayed(name) for name in state["episodes"][-episodes:]])
     finally:
         env.close()
-    for name in state["episodes"][-episodes:] if held_out <= 0 else []:
-        with np.load(Path(run) / "episodes" / name) as f:
-            loaded.append({k: f[k] for k in f.files})
     # pool steps with ``horizon`` steps after them: a prefix of each (ascending) pool_t, so its images keep their rows
     probe = Probe.choose([{**e, "pool_t": e["pool_t"][e["pool_t"] + horizon < len(e["reward"])]}
                           if "pool_t" in e else e for e in loaded], cfg.batch_length, states, np.random.default_rng(0))
