@@ -66,6 +66,14 @@ def test_vi_learn_takes_the_proprioception_for_every_arm_alike(tmp_path):
     assert any(k.startswith("wm.proprio_encoder.") for k in state["agent"])
     r = viewimag("viewpoints", "--run", str(run), "--states", "2")
     assert r.returncode == 0 and (run / "viewpoints.png").stat().st_size > 0, r.stderr
+    for extra in ([], ["--held-out", "1"]):  # the replay's pools, then a new episode's
+        r = viewimag("viewpoints", "--run", str(run), "--anatomy", *extra)
+        assert r.returncode == 0, r.stderr
+        a = json.loads((run / "value_anatomy.json").read_text())
+        assert a["held_out"] == bool(extra) and a["states"] > 0
+        assert 0 <= a["top_kl_beyond_real_sees"] <= 1 and a["uniform_sees"] <= a["best_fixed_sees"]
+    r = viewimag("viewpoints", "--run", str(run), "--anatomy", "--held-out", "-1")
+    assert r.returncode != 0 and "--held-out -1" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_vi_learn_with_a_small_nerf_trains_and_resumes_after_sigkill(tiny_nerf, tmp_path):
