@@ -336,6 +336,7 @@ def anatomy_report(run: str | Path, episodes: int = 40, states: int = 512, horiz
 
     if held_out < 0:
         raise UserError(f"--held-out {held_out}: a number of episodes, >= 0")
+
     def replayed(name: str) -> dict[str, np.ndarray]:
         with np.load(Path(run) / "episodes" / name) as f:
             return {k: f[k] for k in f.files}
@@ -352,7 +353,8 @@ def anatomy_report(run: str | Path, episodes: int = 40, states: int = 512, horiz
     probe = Probe.choose([{**e, "pool_t": e["pool_t"][e["pool_t"] + horizon < len(e["reward"])]}
                           if "pool_t" in e else e for e in loaded], cfg.batch_length, states, np.random.default_rng(0))
     if probe is None or probe.visible is None:
-        raise UserError(f"{run}: its last {episodes} episodes have no pool with recorded visibility")
+        which = f"its {held_out} held-out episodes" if held_out else f"its last {episodes} episodes"
+        raise UserError(f"{run}: {which} have no pool with recorded visibility")
     inputs = probe.inputs(imaginer, loaded, cfg.batch_length)
     _, scores = imaginer.scores(*inputs)
     embeds = imaginer.embeddings(*inputs[1:])
