@@ -1,0 +1,130 @@
+# ran on cpu in bf16
+env:
+  task: Lift
+  views: front
+  image_size: 64
+  horizon: 200
+  action_repeat: 2
+  control_freq: 20
+  controller: OSC_POSITION
+  hand_box: true
+  hand_box_penalty: 0.0
+  actions: all
+  reward_shaping: true
+  hard_reset: false
+  render:
+    antialias: false
+    reflections: false
+    shadows: true
+    retries: 3
+  occlusion:
+    front_wall_x: 0.25
+    front_wall_top: 1.25
+    front_wall_width: 0.45
+    divider_top: 1.3
+    divider_length: 0.3
+    cross: true
+    thickness: 0.004
+    cube_x: 0.15
+    cube_y: 0.2
+    cube_gap: 0.05
+  door_occlusion:
+    wall_y: -0.05
+    wall_bottom: 0.75
+    wall_top: 1.6
+    slot_x: -0.1
+    slot_range: 0.175
+    slot_width: 0.05
+    wall_back: 0.6
+    wall_front: 0.8
+    roof_depth: 0.5
+    end_x: 0.35
+    thickness: 0.004
+agent:
+  model:
+    cnn_depth: 16
+    deter: 200
+    stoch: 30
+    hidden: 200
+    reward_layers: 2
+    reward_units: 200
+    min_std: 0.1
+    free_nats: 1.0
+    kl_balance: 0.8
+    kl_scale: 1.0
+    lr: 0.0006
+    grad_clip: 100.0
+    reward_head: twohot
+    decode_stride: 4
+    prior_pose: false
+    view_dropout: 0.0
+    pose_film: none
+  behavior:
+    horizon: 15
+    start_stride: 4
+    gamma: 0.99
+    lam: 0.95
+    actor_lr: 8.0e-05
+    value_lr: 0.0003
+    layers: 4
+    actor_layers: 4
+    units: 200
+    grad_clip: 100.0
+    actor_dist: bounded_normal
+    init_std: 5.0
+    min_std: 0.1
+    max_std: 1.0
+    mean_scale: 5.0
+    actor_grad_mix: 0.0
+    actor_entropy: 0.0003
+    return_norm: true
+    target_every: 0
+    target_ema: 0.02
+    value_reg: 1.0
+    critic: twohot
+    act: silu
+    norm: true
+  viewpoint:
+    mode: none
+    candidates: '3'
+    layers: 2
+    units: 200
+    lr: 0.0003
+    value_steps: 1
+    value_states: 32
+    pool_stride: 10
+    pool_episodes: 200
+    sample_train: true
+    sample_test: false
+    explore: 0.0
+    target_temperature: 0.0
+    hold: 1
+    score: value
+    critic: online
+    target_units: state
+  expl_noise: 0.3
+  precision: auto
+  adam_eps: 1.0e-07
+  device: auto
+  proprio: false
+  compile: false
+steps: 30000
+prefill: 10000
+prefill_policy: mixed
+prefill_noise: 0.1
+prefill_wander: 0.0
+train_every: 1000
+train_steps: 100
+model_warmup: 1000
+batch_size: 16
+batch_length: 32
+test_every: 5000
+test_episodes: 8
+seed: 2
+prefill_share: 0.0
+replay_action: raw
+synthesis:
+  name: nerf
+  checkpoint: models/nerf-lift/nerf.pt
+  options: {}
+snapshots: false
